@@ -1,0 +1,3 @@
+from patchvote.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,396 @@
+"""Reading and writing the files of a BOP dataset (see bop_toolkit ``docs/bop_datasets_format.md``).
+
+Every reader validates what it returns and raises ``BopFormatError`` naming the file and the field.
+Writers are atomic: a temporary file in the same folder, then a rename.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from patchvote.errors import BopFormatError, MeshError
+from patchvote.geometry.mesh import Mesh, load_mesh
+
+__all__ = [
+    "Camera", "ModelInfo", "SceneCamera", "GtPose", "GtInfo",
+    "atomic_write", "load_json", "save_json",
+    "load_camera", "save_camera", "load_models_info", "save_models_info",
+    "load_scene_camera", "save_scene_camera", "load_scene_gt", "save_scene_gt",
+    "load_scene_gt_info", "save_scene_gt_info", "load_test_targets", "save_test_targets",
+    "load_depth", "save_depth", "load_mask", "save_mask", "load_rgb", "save_rgb", "load_model",
+]
+
+
+# ---------------------------------------------------------------------------------------------- records
+@dataclass(frozen=True)
+class Camera:
+    """Dataset-level camera (camera.json). K (3, 3); width, height px; depth_scale: PNG value x scale = mm."""
+
+    K: np.ndarray
+    width: int
+    height: int
+    depth_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """One entry of models_info.json. Lengths in mm.
+
+    symmetries_discrete: list of (4, 4) T_m2m; symmetries_continuous: list of (axis (3,), offset (3,) mm).
+    """
+
+    diameter: float
+    min: np.ndarray
+    size: np.ndarray
+    symmetries_discrete: tuple[np.ndarray, ...] = ()
+    symmetries_continuous: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+
+    @property
+    def symmetric(self) -> bool:
+        return bool(self.symmetries_discrete or self.symmetries_continuous)
+
+
+@dataclass(frozen=True)
+class SceneCamera:
+    """One image's entry of scene_camera.json. K (3, 3); depth_scale; optional world-to-camera pose."""
+
+    K: np.ndarray
+    depth_scale: float = 1.0
+    R_w2c: np.ndarray | None = None
+    t_w2c: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class GtPose:
+    """One instance of scene_gt.json: obj_id and its pose, R (3, 3), t (3,) mm (model to camera)."""
+
+    obj_id: int
+    R: np.ndarray
+    t: np.ndarray
+
+    @property
+    def T_m2c(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.t
+        return T
+
+
+@dataclass(frozen=True)
+class GtInfo:
+    """One instance of scene_gt_info.json. Boxes are (x, y, w, h) px; -1 boxes when invisible."""
+
+    bbox_obj: tuple[int, int, int, int]
+    bbox_visib: tuple[int, int, int, int]
+    px_count_all: int
+    px_count_valid: int
+    px_count_visib: int
+    visib_fract: float
+
+
+# ------------------------------------------------------------------------------------------ primitives
+def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary path beside ``path``, then rename it over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_json(path: str | Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(path, "file not found")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BopFormatError(path, f"not valid JSON ({e})") from None
+
+
+def save_json(path: str | Path, data: Any) -> None:
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n"))
+
+
+def _mapping(data: Any, path: Path, what: str) -> dict:
+    if not isinstance(data, dict):
+        raise BopFormatError(path, f"expected a JSON object mapping {what}, got {type(data).__name__}")
+    return data
+
+
+def _int_key(key: str, path: Path) -> int:
+    try:
+        return int(key)
+    except ValueError:
+        raise BopFormatError(path, f"expected an integer id as key, got '{key}'") from None
+
+
+def _number(d: dict, key: str, path: Path, where: str, default: Any = ...) -> float:
+    if key not in d:
+        if default is not ...:
+            return default
+        raise BopFormatError(path, "missing", f"{where}{key}")
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise BopFormatError(path, f"expected a finite number, got {v!r}", f"{where}{key}")
+    return float(v)
+
+
+def _array(d: dict, key: str, path: Path, where: str, n: int, optional: bool = False) -> np.ndarray | None:
+    if key not in d:
+        if optional:
+            return None
+        raise BopFormatError(path, "missing", f"{where}{key}")
+    v = d[key]
+    try:
+        a = np.asarray(v, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise BopFormatError(path, f"expected a list of {n} numbers, got {v!r}", f"{where}{key}") from None
+    if a.size != n or not isinstance(v, list):
+        raise BopFormatError(path, f"expected a list of {n} numbers, got {a.size}", f"{where}{key}")
+    if not np.all(np.isfinite(a)):
+        raise BopFormatError(path, "contains non-finite values", f"{where}{key}")
+    return a
+
+
+def _floats(a: np.ndarray) -> list[float]:
+    return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
+
+
+# ------------------------------------------------------------------------------------------ camera.json
+def load_camera(path: str | Path) -> Camera:
+    path = Path(path)
+    d = _mapping(load_json(path), path, "camera parameters")
+    fx, fy, cx, cy = (_number(d, k, path, "") for k in ("fx", "fy", "cx", "cy"))
+    if fx <= 0 or fy <= 0:
+        raise BopFormatError(path, f"expected positive focal lengths, got fx={fx}, fy={fy}", "fx/fy")
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    w, h = int(_number(d, "width", path, "")), int(_number(d, "height", path, ""))
+    return Camera(K, w, h, _number(d, "depth_scale", path, "", 1.0))
+
+
+def save_camera(path: str | Path, cam: Camera) -> None:
+    K = cam.K
+    save_json(path, {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": float(cam.depth_scale),
+                     "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": int(cam.height), "width": int(cam.width)})
+
+
+# ------------------------------------------------------------------------------------ models_info.json
+def load_models_info(path: str | Path) -> dict[int, ModelInfo]:
+    path = Path(path)
+    out = {}
+    for key, d in _mapping(load_json(path), path, "object ids to model info").items():
+        obj_id = _int_key(key, path)
+        where = f"{key}."
+        if not isinstance(d, dict):
+            raise BopFormatError(path, f"expected an object, got {type(d).__name__}", key)
+        diameter = _number(d, "diameter", path, where)
+        if diameter <= 0:
+            raise BopFormatError(path, f"expected a positive diameter, got {diameter}", f"{where}diameter")
+        mins = np.array([_number(d, f"min_{a}", path, where, 0.0) for a in "xyz"])
+        size = np.array([_number(d, f"size_{a}", path, where, 0.0) for a in "xyz"])
+        disc = []
+        for i, s in enumerate(d.get("symmetries_discrete", [])):
+            disc.append(_array({"s": s}, "s", path, f"{where}symmetries_discrete[{i}]", 16).reshape(4, 4))
+        cont = []
+        for i, s in enumerate(d.get("symmetries_continuous", [])):
+            w = f"{where}symmetries_continuous[{i}]."
+            if not isinstance(s, dict):
+                raise BopFormatError(path, "expected an object with 'axis' and 'offset'", w[:-1])
+            cont.append((_array(s, "axis", path, w, 3), _array(s, "offset", path, w, 3)))
+        out[obj_id] = ModelInfo(diameter, mins, size, tuple(disc), tuple(cont))
+    return out
+
+
+def save_models_info(path: str | Path, infos: dict[int, ModelInfo]) -> None:
+    data = {}
+    for obj_id, m in sorted(infos.items()):
+        d = {"diameter": float(m.diameter)}
+        d.update({f"min_{a}": float(v) for a, v in zip("xyz", m.min)})
+        d.update({f"size_{a}": float(v) for a, v in zip("xyz", m.size)})
+        if m.symmetries_discrete:
+            d["symmetries_discrete"] = [_floats(s) for s in m.symmetries_discrete]
+        if m.symmetries_continuous:
+            d["symmetries_continuous"] = [{"axis": _floats(a), "offset": _floats(o)} for a, o in m.symmetries_continuous]
+        data[str(obj_id)] = d
+    save_json(path, data)
+
+
+# ----------------------------------------------------------------------------------- scene_camera.json
+def load_scene_camera(path: str | Path) -> dict[int, SceneCamera]:
+    path = Path(path)
+    out = {}
+    for key, d in _mapping(load_json(path), path, "image ids to cameras").items():
+        im_id = _int_key(key, path)
+        if not isinstance(d, dict):
+            raise BopFormatError(path, f"expected an object, got {type(d).__name__}", key)
+        K = _array(d, "cam_K", path, f"{key}.", 9).reshape(3, 3)
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise BopFormatError(path, "expected positive focal lengths", f"{key}.cam_K")
+        R = _array(d, "cam_R_w2c", path, f"{key}.", 9, optional=True)
+        t = _array(d, "cam_t_w2c", path, f"{key}.", 3, optional=True)
+        out[im_id] = SceneCamera(K, _number(d, "depth_scale", path, f"{key}.", 1.0), None if R is None else R.reshape(3, 3), t)
+    return out
+
+
+def save_scene_camera(path: str | Path, cams: dict[int, SceneCamera]) -> None:
+    data = {}
+    for im_id, c in sorted(cams.items()):
+        d = {"cam_K": _floats(c.K), "depth_scale": float(c.depth_scale)}
+        if c.R_w2c is not None:
+            d["cam_R_w2c"], d["cam_t_w2c"] = _floats(c.R_w2c), _floats(c.t_w2c)
+        data[str(im_id)] = d
+    save_json(path, data)
+
+
+# --------------------------------------------------------------------------------------- scene_gt.json
+def _instances(data: Any, path: Path) -> dict[int, list[dict]]:
+    out = {}
+    for key, lst in _mapping(data, path, "image ids to instance lists").items():
+        im_id = _int_key(key, path)
+        if not isinstance(lst, list) or not all(isinstance(x, dict) for x in lst):
+            raise BopFormatError(path, "expected a list of objects", key)
+        out[im_id] = lst
+    return out
+
+
+def load_scene_gt(path: str | Path) -> dict[int, list[GtPose]]:
+    path = Path(path)
+    out = {}
+    for im_id, lst in _instances(load_json(path), path).items():
+        poses = []
+        for i, d in enumerate(lst):
+            w = f"{im_id}[{i}]."
+            R = _array(d, "cam_R_m2c", path, w, 9).reshape(3, 3)
+            if abs(np.linalg.det(R) - 1) > 0.05:  # real annotations are orthonormal to ~1e-2
+                raise BopFormatError(path, f"not a rotation matrix (det {np.linalg.det(R):.4f})", f"{w}cam_R_m2c")
+            poses.append(GtPose(int(_number(d, "obj_id", path, w)), R, _array(d, "cam_t_m2c", path, w, 3)))
+        out[im_id] = poses
+    return out
+
+
+def save_scene_gt(path: str | Path, gts: dict[int, list[GtPose]]) -> None:
+    save_json(path, {str(k): [{"cam_R_m2c": _floats(g.R), "cam_t_m2c": _floats(g.t), "obj_id": int(g.obj_id)} for g in v]
+                     for k, v in sorted(gts.items())})
+
+
+def load_scene_gt_info(path: str | Path) -> dict[int, list[GtInfo]]:
+    path = Path(path)
+    out = {}
+    for im_id, lst in _instances(load_json(path), path).items():
+        infos = []
+        for i, d in enumerate(lst):
+            w = f"{im_id}[{i}]."
+            boxes = [tuple(int(x) for x in _array(d, b, path, w, 4)) for b in ("bbox_obj", "bbox_visib")]
+            counts = [int(_number(d, c, path, w)) for c in ("px_count_all", "px_count_valid", "px_count_visib")]
+            infos.append(GtInfo(boxes[0], boxes[1], *counts, _number(d, "visib_fract", path, w)))
+        out[im_id] = infos
+    return out
+
+
+def save_scene_gt_info(path: str | Path, infos: dict[int, list[GtInfo]]) -> None:
+    save_json(path, {str(k): [{"bbox_obj": list(g.bbox_obj), "bbox_visib": list(g.bbox_visib),
+                               "px_count_all": g.px_count_all, "px_count_valid": g.px_count_valid,
+                               "px_count_visib": g.px_count_visib, "visib_fract": float(g.visib_fract)} for g in v]
+                     for k, v in sorted(infos.items())})
+
+
+# ---------------------------------------------------------------------------------- test targets (BOP19)
+def load_test_targets(path: str | Path) -> list[dict[str, int]]:
+    """Returns: list of {scene_id, im_id, obj_id, inst_count}."""
+    path = Path(path)
+    data = load_json(path)
+    if not isinstance(data, list):
+        raise BopFormatError(path, f"expected a list of targets, got {type(data).__name__}")
+    out = []
+    for i, d in enumerate(data):
+        if not isinstance(d, dict):
+            raise BopFormatError(path, "expected an object", f"[{i}]")
+        out.append({k: int(_number(d, k, path, f"[{i}].")) for k in ("scene_id", "im_id", "obj_id", "inst_count")})
+    return out
+
+
+def save_test_targets(path: str | Path, targets: list[dict[str, int]]) -> None:
+    save_json(path, [{k: int(t[k]) for k in ("im_id", "inst_count", "obj_id", "scene_id")} for t in targets])
+
+
+# -------------------------------------------------------------------------------------------- images
+def _read_image(path: Path, flags: int) -> np.ndarray:
+    if not path.is_file():
+        raise BopFormatError(path, "image file not found")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise BopFormatError(path, "not a readable image")
+    return img
+
+
+def _write_image(path: str | Path, img: np.ndarray) -> None:
+    path = Path(path)
+
+    def write(tmp: Path) -> None:
+        if not cv2.imwrite(str(tmp), img):
+            raise BopFormatError(path, "could not write image")
+
+    atomic_write(path, write)
+
+
+def load_depth(path: str | Path, depth_scale: float, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Returns: (H, W) float32 depth in mm (0 = missing). Checks a 16-bit single-channel PNG of ``shape``."""
+    path = Path(path)
+    img = _read_image(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
+    if img.ndim != 2 or img.dtype != np.uint16:
+        raise BopFormatError(path, f"expected a single-channel 16-bit depth PNG, got {img.dtype} of shape {img.shape}")
+    if shape is not None and img.shape != tuple(shape):
+        raise BopFormatError(path, f"expected a depth image of shape {tuple(shape)}, got {img.shape}")
+    return img.astype(np.float32) * np.float32(depth_scale)
+
+
+def save_depth(path: str | Path, depth_mm: np.ndarray, depth_scale: float) -> None:
+    """Args: depth_mm (H, W) mm, 0 or non-finite = missing; written as uint16 = round(mm / depth_scale)."""
+    d = np.nan_to_num(np.asarray(depth_mm, dtype=np.float64) / depth_scale, nan=0.0, posinf=0.0, neginf=0.0)
+    if d.max(initial=0) > 65535:
+        raise BopFormatError(path, f"depth {d.max() * depth_scale:.0f} mm does not fit uint16 with depth_scale {depth_scale}")
+    _write_image(path, np.round(d).astype(np.uint16))
+
+
+def load_mask(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Returns: (H, W) bool."""
+    path = Path(path)
+    img = _read_image(path, cv2.IMREAD_GRAYSCALE)
+    if shape is not None and img.shape != tuple(shape):
+        raise BopFormatError(path, f"expected a mask of shape {tuple(shape)}, got {img.shape}")
+    return img > 127
+
+
+def save_mask(path: str | Path, mask: np.ndarray) -> None:
+    _write_image(path, np.asarray(mask, dtype=np.uint8) * 255)
+
+
+def load_rgb(path: str | Path) -> np.ndarray:
+    """Returns: (H, W, 3) uint8 RGB."""
+    img = _read_image(Path(path), cv2.IMREAD_COLOR)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def save_rgb(path: str | Path, rgb: np.ndarray) -> None:
+    """Args: rgb (H, W, 3) uint8 RGB; png or jpg by the suffix."""
+    _write_image(path, cv2.cvtColor(np.asarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR))
+
+
+def load_model(path: str | Path) -> Mesh:
+    """A BOP object model (PLY, mm, with normals and colours when present). Raises BopFormatError."""
+    try:
+        return load_mesh(path)
+    except MeshError as e:
+        raise BopFormatError(path, str(e).split(": ", 1)[-1]) from None

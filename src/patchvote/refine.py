@@ -1,0 +1,64 @@
+"""Refinement: coarse-to-fine point-to-plane ICP (Open3D) of a scene segment onto the object model.
+
+The scene points are registered *to* the model (whose normals are exact), so every scene point has a
+true counterpart and the model's hidden side cannot attract it; the pose is the inverse of the result.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from patchvote.geometry.se3 import invert
+
+__all__ = ["ModelCloud", "IcpResult", "refine_icp"]
+
+# Correspondence distances of the coarse-to-fine schedule, as fractions of the object diameter.
+SCHEDULE = (0.1, 0.05, 0.025)
+
+
+class ModelCloud:
+    """A dense model cloud with normals in the model frame, prepared once per object for ICP.
+
+    Args: points (N, 3) mm and normals (N, 3) unit, model frame; diameter mm.
+    """
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, diameter: float):
+        self.points = np.asarray(points, dtype=np.float64)
+        self.diameter = float(diameter)
+        self.cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
+        self.cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    """T_m2c (4, 4) refined pose; fitness: fraction of scene points within the last correspondence
+    distance of the model; rmse: their RMS distance, mm."""
+
+    T_m2c: np.ndarray
+    fitness: float
+    rmse: float
+
+
+def refine_icp(model: ModelCloud, scene_points: np.ndarray, T_m2c: np.ndarray, schedule: tuple[float, ...] = SCHEDULE,
+               iterations: int = 15, voxel: float = 0.015) -> IcpResult:
+    """Refine a pose.
+
+    Args: model; scene_points (N, 3) mm, camera frame (the object's segment); T_m2c (4, 4) initial
+    pose; schedule: correspondence distances / diameter; iterations per stage; voxel: scene
+    down-sampling size / diameter (0 = none).
+    Returns: IcpResult.
+    """
+    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(scene_points, dtype=np.float64)))
+    if voxel > 0:
+        scene = scene.voxel_down_sample(voxel * model.diameter)
+    T_c2m = invert(T_m2c)
+    result = None
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)
+    estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    for frac in schedule:
+        result = o3d.pipelines.registration.registration_icp(
+            scene, model.cloud, frac * model.diameter, T_c2m, estimation, criteria)
+        T_c2m = np.asarray(result.transformation)
+    return IcpResult(invert(T_c2m), float(result.fitness), float(result.inlier_rmse))
