@@ -44,3 +44,53 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"patchvote {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+# ------------------------------------------------------------------------------------------------ train
+@command
+def _train(sub) -> None:
+    p = sub.add_parser("train", help="train 3DPVNet for one object from its CAD model",
+                       description="Train 3DPVNet from a BOP models folder (models_info.json + obj_XXXXXX.ply). "
+                                   "Writes CKPTS/obj_XXXXXX/{weights.safetensors, config.json, model.ply, metrics.jsonl}.")
+    p.add_argument("--models", required=True, help="BOP models folder")
+    p.add_argument("--obj-id", type=int, required=True)
+    p.add_argument("--out", required=True, help="checkpoints root folder")
+    p.add_argument("--preset", choices=["fast", "paper"], default="fast")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--views", type=int, help="rendered training views (data.views)")
+    p.add_argument("--source", choices=["views", "model", "both"], help="training patches (data.source)")
+    p.add_argument("--fusion", choices=["wnff", "concat", "none"])
+    p.add_argument("--neighbours", type=int, help="k (paper: 8)")
+    p.add_argument("--rotation", choices=["rot6d", "axis-angle"])
+    p.add_argument("--seed", type=int)
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_train)
+
+
+def _run_train(args) -> int:
+    from pathlib import Path
+
+    from patchvote.bop.io import load_models_info
+    from patchvote.config import Config
+    from patchvote.errors import ConfigError
+    from patchvote.train.loop import train
+
+    models = Path(args.models)
+    infos = load_models_info(models / "models_info.json")
+    if args.obj_id not in infos:
+        raise ConfigError(f"--obj-id {args.obj_id}: not in {models / 'models_info.json'} (known: {sorted(infos)})")
+    pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
+    cfg = Config.preset(args.preset).replace(
+        train=pick(epochs=args.epochs, seed=args.seed), data=pick(views=args.views, source=args.source),
+        net=pick(fusion=args.fusion, rotation=args.rotation), patch=pick(neighbours=args.neighbours))
+    if args.epochs is not None and args.epochs < 1:
+        raise ConfigError(f"--epochs: expected at least 1, got {args.epochs}")
+    res = train(models / f"obj_{args.obj_id:06d}.ply", args.obj_id, infos[args.obj_id], args.out, cfg,
+                resume=args.resume, progress=not args.quiet)
+    if res.metrics:
+        v = res.metrics.get("val_views") or res.metrics.get("val_model")
+        print(f"obj {args.obj_id}: {res.epochs} epochs in {res.seconds:.0f} s -> {res.folder}; validation votes: "
+              f"median {v['rot_median_deg']:.1f} deg / {v['trans_median_mm']:.1f} mm, "
+              f"{100 * v['within_15deg_0.1d']:.0f}% within 15 deg & 0.1 d")
+    return 0

@@ -10,14 +10,26 @@ import abc
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+import torch
+from scipy.spatial import cKDTree
 
-from patchvote.errors import EstimationError, PatchvoteError
+from patchvote.config import Config
+from patchvote.errors import CheckpointError, EstimationError, PatchvoteError
 from patchvote.geometry.camera import check_K
+from patchvote.geometry.mesh import Mesh, load_mesh, sample_surface
+from patchvote.geometry.se3 import make_T, transform_points
+from patchvote.model.net import PatchVoteNet
+from patchvote.patches import Patches, cut_patches
+from patchvote.refine import ModelCloud, refine_icp
 from patchvote.segment.masks import object_cloud
+from patchvote.synth.render import Renderer
+from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, load_checkpoint
+from patchvote.voting import ClusterConfig, cluster_votes, votes
 
-__all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator"]
+__all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "EstimatorConfig", "Estimator"]
 
 log = logging.getLogger(__name__)
 
@@ -131,3 +143,130 @@ class PoseEstimator(abc.ABC):
     def _skip(self, obj_id: int, reason: str) -> None:
         self.skips.append(Skip(obj_id, reason))
         log.warning("%s: no pose for object %d: %s", self.method, obj_id, reason)
+
+
+# ----------------------------------------------------------------------------------------------- 3DPVNet
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """cluster: vote aggregation; hypotheses: clusters refined by ICP per expected instance;
+    model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the
+    depth-consistency score; duplicate: refined poses closer than this (ADD-S / D) are one instance;
+    seed: patch sampling seed (estimates are deterministic)."""
+
+    cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
+    hypotheses: int = 4
+    model_points: int = 8000
+    score_tolerance: float = 0.05
+    duplicate: float = 0.1
+    seed: int = 0
+
+
+@dataclass
+class ObjectModel:
+    """Everything the estimator holds for one object: the trained network and its configuration,
+    the checkpoint's record, the CAD model, its ICP cloud, its renderer and evaluation points."""
+
+    net: PatchVoteNet
+    cfg: Config
+    info: CheckpointInfo
+    mesh: Mesh
+    cloud: ModelCloud
+    renderer: Renderer
+    points: np.ndarray
+    symmetries: np.ndarray
+
+
+class Estimator(PoseEstimator):
+    """3DPVNet: patches -> votes -> clustering -> ICP -> scored poses. Build with ``Estimator.load``."""
+
+    method = "3dpvnet"
+
+    def __init__(self, objects: dict[int, ObjectModel], config: EstimatorConfig = EstimatorConfig()):
+        super().__init__()
+        self.objects = objects
+        self.obj_ids = frozenset(objects)
+        self.config = config
+        self.min_points = min((o.cfg.patch.min_points * 4 for o in objects.values()), default=50)
+
+    @classmethod
+    def load(cls, checkpoints: str | Path, obj_ids: list[int] | None = None, config: EstimatorConfig = EstimatorConfig()) -> "Estimator":
+        """Load ``checkpoints/obj_XXXXXX/`` folders (all of them, or those of ``obj_ids``)."""
+        root = Path(checkpoints)
+        if obj_ids is None:
+            folders = sorted(p for p in root.glob("obj_*") if (p / "config.json").exists()) if root.is_dir() else []
+            if not folders:
+                raise CheckpointError(f"{root}: no checkpoint folders obj_XXXXXX/ with a config.json")
+        else:
+            folders = [checkpoint_dir(root, i) for i in obj_ids]
+        objects = {}
+        rng = np.random.default_rng(config.seed)
+        for folder in folders:
+            net, cfg, info = load_checkpoint(folder)
+            mesh = load_mesh(folder / "model.ply")
+            pts, nrm = sample_surface(mesh, config.model_points, rng)
+            symmetries = np.asarray(info.symmetries, dtype=np.float64).reshape(-1, 4, 4)
+            objects[info.obj_id] = ObjectModel(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter),
+                                               Renderer({0: mesh}), pts[:500], symmetries)
+        return cls(objects, config)
+
+    # ------------------------------------------------------------------------------------ stages
+    def vote(self, obj_id: int, cloud: np.ndarray) -> tuple[Patches, np.ndarray]:
+        """Cut the cloud into patches and let every patch vote. Args: cloud (N, 3) mm camera frame.
+        Returns: the patches and their votes P (m, 4, 4) T_m2c."""
+        o = self.objects[obj_id]
+        patches = cut_patches(cloud, o.info.diameter, o.cfg.patch, np.random.default_rng(self.config.seed))
+        if len(patches) == 0:
+            return patches, np.zeros((0, 4, 4))
+        f = torch.from_numpy
+        with torch.inference_mode():
+            raw = o.net(f(patches.inputs), torch.arange(len(patches)), f(patches.neighbours), f(patches.omega), f(patches.geometry))
+            R, t = o.net.decode(raw)
+        T_l2o = make_T(R.double().numpy(), t.double().numpy() * o.cfg.patch.radius * o.info.diameter)
+        return patches, votes(patches.T_g2l, T_l2o)
+
+    def depth_consistency(self, o: ObjectModel, T_m2c: np.ndarray, frame: FrameContext) -> float:
+        """Fraction of the model's rendered pixels whose observed depth agrees with it or lies in
+        front of it (occlusion), among those with a depth: a pose whose model would hide what the
+        camera sees behind it scores low. Returns: [0, 1]."""
+        h, w = frame.depth.shape
+        rend = o.renderer.render(frame.K, w, h, [(0, T_m2c)])
+        on = (rend.depth > 0) & (frame.depth > 0)
+        if not on.any():
+            return 0.0
+        diff = frame.depth[on] - rend.depth[on]
+        tol = self.config.score_tolerance * o.info.diameter
+        return float(np.mean(diff < tol))
+
+    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
+        o = self.objects[obj_id]
+        timings = {}
+        t0 = time.perf_counter()
+        patches, P = self.vote(obj_id, cloud)
+        t1 = time.perf_counter()
+        if len(P) == 0:
+            raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud (too sparse for r = "
+                                  f"{o.cfg.patch.radius * o.info.diameter:.0f} mm)")
+        clusters = cluster_votes(P, o.info.diameter, self.config.cluster, np.random.default_rng(self.config.seed))
+        t2 = time.perf_counter()
+        hyps = []
+        for cl in clusters[: self.config.hypotheses * max_instances]:
+            res = refine_icp(o.cloud, cloud, cl.T_m2c)
+            score = res.fitness * self.depth_consistency(o, res.T_m2c, frame)
+            hyps.append((score, res.T_m2c, cl.support))
+        t3 = time.perf_counter()
+        timings = {"patches+network": t1 - t0, "clustering": t2 - t1, "icp+scoring": t3 - t2}
+        hyps.sort(key=lambda h: -h[0])
+        out: list[PoseEstimate] = []
+        for score, T, support in hyps:
+            if any(self._same_instance(o, T, e.T_m2c) for e in out):
+                continue
+            out.append(PoseEstimate(obj_id, T, score, support, dict(timings)))
+            if len(out) == max_instances:
+                break
+        return out
+
+    def _same_instance(self, o: ObjectModel, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+        a = transform_points(T_a, o.points)
+        b = transform_points(T_b, o.points)
+        d, _ = cKDTree(b).query(a)
+        return float(d.mean()) < self.config.duplicate * o.info.diameter

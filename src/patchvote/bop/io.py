@@ -56,6 +56,25 @@ class ModelInfo:
     def symmetric(self) -> bool:
         return bool(self.symmetries_discrete or self.symmetries_continuous)
 
+    def symmetry_transforms(self, max_step: float = 0.01) -> np.ndarray:
+        """All symmetry transformations T_m2m, identity first, as bop_toolkit's
+        ``get_symmetry_transformations``: each discrete one combined with each continuous rotation,
+        discretised so that the point farthest from the axis moves at most ``max_step`` x diameter
+        between consecutive steps. Returns: (S, 4, 4)."""
+        disc = [np.eye(4)] + [np.asarray(s, dtype=np.float64) for s in self.symmetries_discrete]
+        cont = [np.eye(4)]
+        for axis, offset in self.symmetries_continuous:
+            steps = int(np.ceil(np.pi / max_step))
+            axis = axis / np.linalg.norm(axis)
+            for i in range(1, steps):
+                a = 2 * np.pi * i / steps
+                K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+                R = np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R, offset - R @ offset
+                cont.append(T)
+        return np.stack([c @ d for d in disc for c in cont])
+
 
 @dataclass(frozen=True)
 class SceneCamera:

@@ -1,0 +1,108 @@
+"""PU module (Patch Unification) and patch neighbourhoods.
+
+*Patch Normalization* fixes a patch to n points by random up/down-sampling; *Patch Standardization*
+builds its LPCF (``geometry.lrf``), giving ``T_g2l``. The network input of a patch is its n points in
+its own LPCF, divided by r, so the network never sees the frame g (camera or model) it came from.
+Each patch's k neighbours are the k nearest other patch centres of the same cloud, with the WNFF
+weights ``omega_i = 1 - dist(c_i, c_0) / D``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from patchvote.config import PatchConfig
+from patchvote.geometry.lrf import local_frames
+from patchvote.geometry.sampling import farthest_point_sampling
+
+__all__ = ["Patches", "cut_patches", "normalize_patch"]
+
+
+@dataclass(frozen=True)
+class Patches:
+    """The patches of one cloud and their neighbourhoods (frame g: camera or model), m kept patches.
+
+    inputs (m, n, 3) float32: points in each patch's LPCF / r; T_g2l (m, 4, 4); centres (m, 3) mm:
+    patch centroids in g; neighbours (m, k) int64: indices of each patch's k nearest patches (itself
+    where fewer than k exist); omega (m, k) float32: WNFF weights of those neighbours; geometry
+    (m, k, 9) float32: each neighbour's centroid / r and first and third axes, in the centre's LPCF;
+    dropped: centres whose ball held too few points or whose frame was degenerate.
+    """
+
+    inputs: np.ndarray
+    T_g2l: np.ndarray
+    centres: np.ndarray
+    neighbours: np.ndarray
+    omega: np.ndarray
+    geometry: np.ndarray
+    dropped: int
+
+    def __len__(self) -> int:
+        return len(self.inputs)
+
+
+def normalize_patch(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Patch Normalization's resampling: n indices drawn from ``index`` (without replacement when it
+    has at least n, else all of them plus random repeats). Args: index (p,) int. Returns: (n,) int."""
+    if len(index) >= n:
+        return rng.choice(index, size=n, replace=False)
+    return np.concatenate([index, rng.choice(index, size=n - len(index), replace=True)])
+
+
+def cut_patches(points: np.ndarray, diameter: float, cfg: PatchConfig, rng: np.random.Generator,
+                normals: np.ndarray | None = None, patches: int | None = None) -> Patches:
+    """Sample patch centres by FPS, cut r-balls, normalise, standardise, find neighbourhoods.
+
+    Args:
+        points: (N, 3) mm cloud in frame g (an object segment in the camera frame, or a model).
+        diameter: object diameter D, mm.
+        cfg: patch parameters; ``patches`` overrides cfg.patches (m).
+        rng: seeded generator (FPS start, resampling).
+        normals: (N, 3) outward normals (model); None for a camera-frame cloud, whose patch normals
+            are oriented toward the camera at the origin.
+    Returns: Patches (possibly empty).
+    """
+    m = cfg.patches if patches is None else patches
+    r = cfg.radius * diameter
+    k, n = cfg.neighbours, cfg.points
+    centre_idx = farthest_point_sampling(points, min(m, len(points)), start=int(rng.integers(len(points))))
+    balls = cKDTree(points).query_ball_point(points[centre_idx], r)
+    keep = [i for i, b in enumerate(balls) if len(b) >= cfg.min_points]
+    sel = np.stack([normalize_patch(np.asarray(balls[i]), n, rng) for i in keep]) if keep else np.zeros((0, n), int)
+    pts = points[sel]  # (m, n, 3)
+    if normals is not None:
+        ref = normals[sel].sum(axis=1)
+    else:
+        ref = -pts.mean(axis=1)
+    T, degenerate = local_frames(pts, ref) if len(pts) else (np.zeros((0, 4, 4)), np.zeros(0, bool))
+    ok = ~degenerate
+    pts, T = pts[ok], T[ok]
+    dropped = m - int(ok.sum())
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    inputs = (np.einsum("mij,mnj->mni", R, pts) + t[:, None]) / r
+    centres = pts.mean(axis=1)
+    neighbours, omega, geometry = _neighbourhoods(centres, T, diameter, r, k)
+    return Patches(inputs.astype(np.float32), T, centres, neighbours, omega, geometry, dropped)
+
+
+def _neighbourhoods(centres: np.ndarray, T_g2l: np.ndarray, diameter: float, r: float, k: int):
+    m = len(centres)
+    if m == 0 or k == 0:
+        return np.zeros((m, k), np.int64), np.zeros((m, k), np.float32), np.zeros((m, k, 9), np.float32)
+    kk = min(k + 1, m)
+    dist, idx = cKDTree(centres).query(centres, k=kk)
+    dist, idx = dist.reshape(m, kk)[:, 1:], idx.reshape(m, kk)[:, 1:]
+    if kk - 1 < k:  # too few patches: pad with the centre patch itself
+        pad = k - (kk - 1)
+        idx = np.concatenate([idx, np.repeat(np.arange(m)[:, None], pad, 1)], axis=1)
+        dist = np.concatenate([dist, np.zeros((m, pad))], axis=1)
+    omega = np.clip(1.0 - dist / diameter, 0.0, 1.0)
+    R0 = T_g2l[:, :3, :3]
+    pos = np.einsum("mij,mkj->mki", R0, centres[idx]) + T_g2l[:, None, :3, 3]
+    axes = T_g2l[idx][:, :, :3, :3]  # rows e1, e2, e3 of each neighbour, in g
+    e1 = np.einsum("mij,mkj->mki", R0, axes[:, :, 0])
+    e3 = np.einsum("mij,mkj->mki", R0, axes[:, :, 2])
+    geometry = np.concatenate([pos / r, e1, e3], axis=-1)
+    return idx.astype(np.int64), omega.astype(np.float32), geometry.astype(np.float32)

@@ -1,0 +1,125 @@
+"""Checkpoints: ``weights.safetensors`` + ``config.json`` per object (what inference loads), and
+``resume.safetensors`` (weights, optimiser state and epoch in one atomic file) for ``--resume``.
+Nothing is ever unpickled: tensors come from safetensors, everything else from JSON."""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+
+from patchvote.bop.io import atomic_write, save_json
+from patchvote.config import Config
+from patchvote.errors import CheckpointError, ConfigError
+from patchvote.model.net import PatchVoteNet
+
+__all__ = ["FORMAT_VERSION", "CheckpointInfo", "checkpoint_dir", "file_sha256", "save_checkpoint", "load_checkpoint",
+           "save_resume", "load_resume"]
+
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """What config.json records besides the configuration: the object (id, diameter mm, model-file
+    SHA-256, symmetry transforms (S, 4, 4) as nested lists) and the training epoch reached."""
+
+    obj_id: int
+    diameter: float
+    model_sha256: str
+    symmetries: list
+    epoch: int
+
+
+def checkpoint_dir(root: str | Path, obj_id: int) -> Path:
+    return Path(root) / f"obj_{obj_id:06d}"
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def save_checkpoint(folder: Path, net: PatchVoteNet, cfg: Config, info: CheckpointInfo) -> None:
+    """Write weights then config, each atomically (config.json last: its presence marks a usable
+    checkpoint)."""
+    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    atomic_write(folder / "weights.safetensors", lambda tmp: save_file(state, str(tmp), metadata={"format_version": str(FORMAT_VERSION)}))
+    save_json(folder / "config.json", {"format_version": FORMAT_VERSION, "obj_id": info.obj_id, "diameter": info.diameter,
+                                       "model_sha256": info.model_sha256, "symmetries": info.symmetries,
+                                       "epoch": info.epoch, "config": cfg.to_dict()})
+
+
+def load_checkpoint(folder: str | Path, map_location: str = "cpu") -> tuple[PatchVoteNet, Config, CheckpointInfo]:
+    """Load a checkpoint folder for inference (network in eval mode). Raises CheckpointError for a
+    missing, foreign, corrupted or incompatible checkpoint."""
+    folder = Path(folder)
+    cfg_path, w_path = folder / "config.json", folder / "weights.safetensors"
+    for p in (cfg_path, w_path):
+        if not p.is_file():
+            raise CheckpointError(f"{p}: checkpoint file not found")
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{cfg_path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+        got = meta.get("format_version") if isinstance(meta, dict) else type(meta).__name__
+        raise CheckpointError(f"{cfg_path}: field 'format_version': expected {FORMAT_VERSION}, got {got!r} "
+                              "(not a patchvote 3DPVNet checkpoint, or one of another version)")
+    try:
+        cfg = Config.from_dict(meta["config"])
+        info = CheckpointInfo(int(meta["obj_id"]), float(meta["diameter"]), str(meta["model_sha256"]),
+                              list(meta["symmetries"]), int(meta["epoch"]))
+    except (KeyError, TypeError, ValueError, ConfigError) as e:
+        raise CheckpointError(f"{cfg_path}: malformed checkpoint configuration ({e})") from None
+    try:
+        state = load_file(str(w_path), device=map_location)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{w_path}: unreadable weights ({e})") from None
+    net = PatchVoteNet(cfg.net, cfg.patch.neighbours)
+    try:
+        net.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{w_path}: weights do not fit the configured network ({str(e).splitlines()[0]})") from None
+    for k, v in state.items():
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise CheckpointError(f"{w_path}: tensor '{k}' has non-finite values")
+    return net.eval(), cfg, info
+
+
+def save_resume(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optimizer, epoch: int) -> None:
+    """Everything needed to continue after ``epoch`` (completed), in one atomically written file."""
+    tensors = {f"net.{k}": v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    opt = optimizer.state_dict()
+    for pid, st in opt["state"].items():
+        for name, v in st.items():
+            tensors[f"opt.{pid}.{name}"] = torch.as_tensor(v).detach().cpu().contiguous()
+    meta = {"epoch": str(epoch), "param_groups": json.dumps(opt["param_groups"]), "format_version": str(FORMAT_VERSION)}
+    atomic_write(folder / "resume.safetensors", lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+
+
+def load_resume(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optimizer) -> int:
+    """Restore net and optimiser from ``resume.safetensors``; returns the last completed epoch."""
+    path = folder / "resume.safetensors"
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: unreadable resume state ({e})") from None
+    if meta.get("format_version") != str(FORMAT_VERSION):
+        raise CheckpointError(f"{path}: field 'format_version': expected {FORMAT_VERSION}, got {meta.get('format_version')!r}")
+    try:
+        net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")}, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: resume state does not fit the configured network ({str(e).splitlines()[0]})") from None
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for k, v in tensors.items():
+        if k.startswith("opt."):
+            _, pid, name = k.split(".", 2)
+            state.setdefault(int(pid), {})[name] = v
+    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    return int(meta["epoch"])

@@ -1,0 +1,231 @@
+"""The training loop: Adam with step decay, one coherent batch a step, validation of the votes,
+a checkpoint every epoch, exact resumption, and DDP when launched by torchrun.
+
+Every random choice of epoch e derives from (seed, e) alone, and the state at the end of each epoch is
+saved, so a run killed at any point and resumed ends exactly where an uninterrupted run does.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from patchvote.bop.io import ModelInfo, atomic_write
+from patchvote.config import Config
+from patchvote.errors import ConfigError, PatchvoteError
+from patchvote.geometry.mesh import load_mesh, sample_surface
+from patchvote.geometry.rotations import rotation_angle
+from patchvote.model.net import PatchVoteNet
+from patchvote.train import data
+from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_resume, save_checkpoint, save_resume
+from patchvote.train.loss import point_matching_loss
+from patchvote.voting import votes
+
+__all__ = ["TrainResult", "train", "vote_errors"]
+
+LOSS_POINTS = 512
+# Continuous symmetries are discretised more coarsely for the loss than for evaluation.
+LOSS_SYMMETRY_STEP = 0.1
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """folder: the checkpoint folder; epochs: epochs completed; seconds: wall time of this call;
+    metrics: the last epoch's log line."""
+
+    folder: Path
+    epochs: int
+    seconds: float
+    metrics: dict
+
+
+def vote_errors(P: np.ndarray, T_m2c: np.ndarray, symmetries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Errors of pose votes against the truth, the best over the object's symmetries.
+
+    Args: P (m, 4, 4) votes; T_m2c (4, 4) truth; symmetries (S, 4, 4). Returns: rotation error (m,)
+    degrees, translation error (m,) mm, of the symmetry with the smallest rotation error per vote."""
+    truths = T_m2c[None] @ symmetries  # (S, 4, 4)
+    rel = np.einsum("mji,sjk->msik", P[:, :3, :3], truths[:, :3, :3])  # R_vote^T R_true
+    rot = np.degrees(rotation_angle(rel))  # (m, S)
+    best = rot.argmin(axis=1)
+    trans = np.linalg.norm(P[:, None, :3, 3] - truths[None, :, :3, 3], axis=-1)
+    rows = np.arange(len(P))
+    return rot[rows, best], trans[rows, best]
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _lr(cfg: Config, epoch: int) -> float:
+    return cfg.train.lr * 0.1 ** sum(epoch >= s for s in cfg.train.lr_steps)
+
+
+class _Trainer:
+    def __init__(self, mesh_path: Path, obj_id: int, info: ModelInfo, cfg: Config, device: torch.device, rank: int, world: int):
+        self.cfg, self.device, self.rank, self.world = cfg, device, rank, world
+        self.diameter = info.diameter
+        self.r = cfg.patch.radius * info.diameter
+        self.mesh = load_mesh(mesh_path)
+        self.symmetries = info.symmetry_transforms()
+        rng = np.random.default_rng([cfg.train.seed, 1])
+        pts = sample_surface(self.mesh, LOSS_POINTS, rng)[0]
+        loss_sym = info.symmetry_transforms(LOSS_SYMMETRY_STEP)
+        sym_pts = np.einsum("sij,pj->spi", loss_sym[:, :3, :3], pts) + loss_sym[:, None, :3, 3]
+        self.loss_points = torch.as_tensor(sym_pts / self.r, dtype=torch.float32, device=device)
+        self.views_train, self.views_val, self.model, self.model_train, self.model_val = [], [], None, None, None
+        if cfg.data.source in ("views", "both"):
+            views = data.render_views(self.mesh, cfg, cfg.data.views, np.random.default_rng([cfg.train.seed, 2]))
+            n_val = max(1, int(round(cfg.data.val_fraction * len(views))))
+            self.views_train, self.views_val = views[:-n_val], views[-n_val:]
+            if len(self.views_train) < world:
+                raise ConfigError(f"data.views: {len(self.views_train)} training views cannot be shared by {world} processes")
+        if cfg.data.source in ("model", "both"):
+            self.model = data.model_patches(self.mesh, self.diameter, cfg, np.random.default_rng([cfg.train.seed, 3]))
+            order = np.random.default_rng([cfg.train.seed, 4]).permutation(len(self.model))
+            n_val = max(1, int(round(cfg.data.val_fraction * len(order))))
+            self.model_val, self.model_train = np.sort(order[:n_val]), np.sort(order[n_val:])
+        # Validation batches are cut once, with a fixed seed, so epochs are comparable.
+        vrng = np.random.default_rng([cfg.train.seed, 5])
+        self.val_batches = [b for v in self.views_val if (b := data.view_batch(v, self.diameter, cfg.replace(data={"point_dropout": 0.0}), vrng))]
+        self.val_model = data.model_batches(self.model, self.model_val, self.r, 256, vrng) if self.model is not None else []
+
+    def epoch_batches(self, epoch: int) -> list[data.Batch]:
+        rng = np.random.default_rng([self.cfg.train.seed, 100 + epoch])
+        batches = []
+        if self.views_train:
+            order = rng.permutation(len(self.views_train))
+            per_rank = len(order) // self.world
+            for i in order[self.rank * per_rank:(self.rank + 1) * per_rank]:
+                if (b := data.view_batch(self.views_train[i], self.diameter, self.cfg, rng)) is not None:
+                    batches.append(b)
+        if self.model is not None:
+            mb = data.model_batches(self.model, self.model_train, self.r, self.cfg.train.batch, rng)
+            per_rank = len(mb) // self.world
+            batches += mb[self.rank * per_rank:(self.rank + 1) * per_rank]
+        order = rng.permutation(len(batches))
+        return [batches[i] for i in order]
+
+    def forward(self, net, b: data.Batch):
+        d = self.device
+        raw = net(b.points.to(d), b.centres.to(d), b.neighbours.to(d), b.omega.to(d), b.geometry.to(d))
+        return raw
+
+    @torch.no_grad()
+    def validate(self, net: PatchVoteNet, batches: list[data.Batch]) -> dict:
+        if not batches:
+            return {}
+        net.eval()
+        rot, trans, losses = [], [], []
+        for b in batches:
+            raw = self.forward(net, b)
+            R, t = net.decode(raw)
+            losses.append(float(point_matching_loss(R, t, b.T_l2o.to(self.device), self.loss_points)))
+            T_l2o = np.tile(np.eye(4), (len(b), 1, 1))
+            T_l2o[:, :3, :3], T_l2o[:, :3, 3] = R.cpu().double().numpy(), t.cpu().double().numpy() * self.r
+            re, te = vote_errors(votes(b.T_g2l.numpy(), T_l2o), b.T_m2c.numpy(), self.symmetries)
+            rot.append(re)
+            trans.append(te)
+        rot, trans = np.concatenate(rot), np.concatenate(trans)
+        net.train()
+        return {"loss": float(np.mean(losses)), "rot_median_deg": float(np.median(rot)),
+                "trans_median_mm": float(np.median(trans)),
+                "within_15deg_0.1d": float(np.mean((rot < 15) & (trans < 0.1 * self.diameter)))}
+
+
+def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | Path, cfg: Config,
+          resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train 3DPVNet for one object from its mesh alone, into ``out_root/obj_{obj_id:06d}/``.
+
+    Args: mesh_path: the object model (PLY, mm); info: its models_info entry (diameter, symmetries);
+    cfg: configuration; resume: continue from ``resume.safetensors`` if present (the configuration
+    must equal the saved one); progress: show a progress bar.
+    Returns: TrainResult. Launched by torchrun (WORLD_SIZE > 1), trains with DDP; rank 0 writes.
+    """
+    start = time.perf_counter()
+    rank, world = _distributed()
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    folder = checkpoint_dir(out_root, obj_id)
+    cfg_file = folder / "config.json"
+    if cfg_file.exists() and not resume and rank == 0:
+        raise PatchvoteError(f"{folder}: a checkpoint exists already; pass --resume to continue it or choose another --out")
+    if resume and cfg_file.exists():
+        saved = Config.from_dict(json.loads(cfg_file.read_text())["config"])
+        if saved != cfg:
+            raise ConfigError(f"{cfg_file}: the saved configuration differs from the requested one; resume with the same options")
+    torch.manual_seed(cfg.train.seed)
+    trainer = _Trainer(Path(mesh_path), obj_id, info, cfg, device, rank, world)
+    net = PatchVoteNet(cfg.net, cfg.patch.neighbours).to(device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.train.lr)
+    first = 0
+    if resume and (folder / "resume.safetensors").exists():
+        first = load_resume(folder, net, optimizer) + 1
+    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
+    ckpt = CheckpointInfo(obj_id, info.diameter, file_sha256(mesh_path), trainer.symmetries.tolist(), first - 1)
+    writer = None
+    if rank == 0:
+        folder.mkdir(parents=True, exist_ok=True)
+        if not (folder / "model.ply").exists():  # the checkpoint carries its CAD model (ICP, scoring)
+            atomic_write(folder / "model.ply", lambda tmp: shutil.copyfile(mesh_path, tmp))
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(folder / "tensorboard"), purge_step=first)
+    log_path = folder / "metrics.jsonl"
+    if rank == 0 and log_path.exists():  # drop lines of epochs that were logged but not saved
+        kept = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["epoch"] < first]
+        log_path.write_text("".join(line + "\n" for line in kept))
+    bar = tqdm(range(first, cfg.train.epochs), desc=f"train obj {obj_id}", disable=not progress or rank != 0,
+               initial=first, total=cfg.train.epochs, unit="epoch")
+    last: dict = {}
+    for epoch in bar:
+        for g in optimizer.param_groups:
+            g["lr"] = _lr(cfg, epoch)
+        gen = torch.Generator(device=device).manual_seed(cfg.train.seed * 100_003 + epoch * 1_009 + rank)
+        if net.wnff is not None:
+            net.wnff.generator = gen
+        net.train()
+        losses = []
+        for b in trainer.epoch_batches(epoch):
+            raw = trainer.forward(model, b)
+            R, t = net.decode(raw)
+            loss = point_matching_loss(R, t, b.T_l2o.to(device), trainer.loss_points)
+            if not torch.isfinite(loss):
+                raise PatchvoteError(f"training diverged at epoch {epoch} (non-finite loss); lower --lr")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+        if rank != 0:
+            continue
+        val = trainer.validate(net, trainer.val_batches)
+        val_model = trainer.validate(net, trainer.val_model)
+        last = {"epoch": epoch, "lr": _lr(cfg, epoch), "train_loss": float(np.mean(losses)) if losses else math.nan,
+                "val_views": val, "val_model": val_model, "seconds": time.perf_counter() - start}
+        with open(log_path, "a") as f:
+            f.write(json.dumps(last) + "\n")
+        save_resume(folder, net, optimizer, epoch)
+        save_checkpoint(folder, net, cfg, CheckpointInfo(ckpt.obj_id, ckpt.diameter, ckpt.model_sha256, ckpt.symmetries, epoch))
+        writer.add_scalar("loss/train", last["train_loss"], epoch)
+        for name, v in (("views", val), ("model", val_model)):
+            for key, x in v.items():
+                writer.add_scalar(f"val_{name}/{key}", x, epoch)
+        shown = val or val_model
+        bar.set_postfix(loss=f"{last['train_loss']:.3f}", rot=f"{shown.get('rot_median_deg', math.nan):.1f}deg",
+                        trans=f"{shown.get('trans_median_mm', math.nan):.1f}mm", ok=f"{shown.get('within_15deg_0.1d', 0):.2f}")
+    if writer is not None:
+        writer.close()
+    if world > 1:
+        dist.barrier()
+    return TrainResult(folder, cfg.train.epochs, time.perf_counter() - start, last)

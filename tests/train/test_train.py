@@ -1,0 +1,131 @@
+"""Training: over-fitting a tiny set, checkpoints (round trip, refusal of foreign or corrupted ones),
+exact resumption after a kill, and a 2-process DDP run."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from patchvote.bop.io import load_models_info
+from patchvote.config import Config
+from patchvote.errors import CheckpointError, PatchvoteError
+from patchvote.train.checkpoint import load_checkpoint
+from patchvote.train.loop import train
+
+TINY = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours": 4},
+            net={"backbone": (16, 32), "head": (64, 32)},
+            data={"views": 10, "distance_mm": (500.0, 700.0)},
+            train={"epochs": 3, "lr_steps": (100,)})
+
+
+def tiny(**over) -> Config:
+    cfg = Config.preset("fast").replace(**TINY)
+    return cfg.replace(**over)
+
+
+def _train(models: Path, out: Path, cfg: Config, **kw):
+    info = load_models_info(models / "models_info.json")[1]
+    return train(models / "obj_000001.ply", 1, info, out, cfg, progress=False, **kw)
+
+
+def test_overfits_a_tiny_set(part_models, tmp_path):
+    cfg = tiny(data={"views": 4, "val_fraction": 0.25, "point_dropout": 0.0, "noise": "none"},
+               train={"epochs": 60, "lr_steps": (45,)})
+    res = _train(part_models, tmp_path, cfg)
+    log = [json.loads(line) for line in (res.folder / "metrics.jsonl").read_text().splitlines()]
+    assert len(log) == 60
+    first, last = log[0]["train_loss"], log[-1]["train_loss"]
+    assert last < 0.35 * first, (first, last)
+    for name, t in load_file(str(res.folder / "weights.safetensors")).items():
+        assert torch.isfinite(t).all(), name
+
+
+def test_checkpoint_round_trip_and_refusals(part_models, tmp_path):
+    res = _train(part_models, tmp_path, tiny(train={"epochs": 1}))
+    net, cfg, info = load_checkpoint(res.folder)
+    assert cfg == tiny(train={"epochs": 1}) and info.obj_id == 1 and info.epoch == 0
+    assert (res.folder / "model.ply").exists()
+    saved = load_file(str(res.folder / "weights.safetensors"))
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, saved[k])
+    # a second run into the same folder is refused rather than overwriting it
+    with pytest.raises(PatchvoteError, match="checkpoint exists"):
+        _train(part_models, tmp_path, tiny(train={"epochs": 1}))
+    # corrupted weights
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text((res.folder / "config.json").read_text())
+    (bad / "weights.safetensors").write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(CheckpointError, match="unreadable weights"):
+        load_checkpoint(bad)
+    # a foreign config (another program's checkpoint)
+    (bad / "config.json").write_text(json.dumps({"model": "resnet"}))
+    with pytest.raises(CheckpointError, match="format_version"):
+        load_checkpoint(bad)
+    # weights of another architecture
+    (bad / "config.json").write_text((res.folder / "config.json").read_text().replace('"backbone": [\n        16,', '"backbone": [\n        8,'))
+    (bad / "weights.safetensors").write_bytes((res.folder / "weights.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_checkpoint(bad)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "patchvote", *args]
+
+
+def _tiny_args(models: Path, out: Path, epochs: int) -> list[str]:
+    return ["train", "--models", str(models), "--obj-id", "1", "--out", str(out), "--epochs", str(epochs), "--quiet"]
+
+
+def test_resume_after_kill_equals_uninterrupted(part_models, tmp_path):
+    cfg = tiny(train={"epochs": 4})
+    ref = _train(part_models, tmp_path / "ref", cfg)
+    # the same run in a subprocess, killed once its second epoch is saved, then resumed
+    script = (f"import sys; from tests.train.test_train import _train, tiny; from pathlib import Path; "
+              f"_train(Path({str(part_models)!r}), Path({str(tmp_path / 'cut')!r}), tiny(train={{'epochs': 4}}))")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2]), *sys.path]))
+    proc = subprocess.Popen([sys.executable, "-c", script], env=env, cwd=Path(__file__).parents[2])
+    log = tmp_path / "cut" / "obj_000001" / "metrics.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if log.exists() and len(log.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = len(log.read_text().splitlines())
+    assert 2 <= done < 4, "the run was not interrupted mid-way"
+    res = _train(part_models, tmp_path / "cut", cfg, resume=True)
+    a = load_file(str(ref.folder / "weights.safetensors"))
+    b = load_file(str(res.folder / "weights.safetensors"))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    epochs = [json.loads(line)["epoch"] for line in log.read_text().splitlines()]
+    assert epochs == [0, 1, 2, 3]
+
+
+def test_ddp_two_processes(part_models, tmp_path):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cfg = tiny(train={"epochs": 2})
+    # the CLI builds the fast preset; pass the tiny sizes through a config override file is not offered,
+    # so run the library entry point under torchrun via a small module invocation
+    code = (f"from tests.train.test_train import _train, tiny; from pathlib import Path; "
+            f"_train(Path({str(part_models)!r}), Path({str(tmp_path)!r}), tiny(train={{'epochs': 2}}))")
+    script = tmp_path / "ddp_entry.py"
+    script.write_text(code)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2]), *sys.path]), OMP_NUM_THREADS="1")
+    out = subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29533", str(script)], env=env,
+                         cwd=Path(__file__).parents[2], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    net, loaded, info = load_checkpoint(tmp_path / "obj_000001")
+    assert loaded == cfg and info.epoch == 1
+    assert len((tmp_path / "obj_000001" / "metrics.jsonl").read_text().splitlines()) == 2
