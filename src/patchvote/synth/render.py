@@ -21,14 +21,16 @@ __all__ = ["Renderer", "Rendering"]
 class Rendering:
     """depth (H, W) float32 mm, 0 where nothing is hit; visible (H, W) int32: index of the instance
     seen at each pixel, -1 for none; masks: per instance (H, W) bool silhouette ignoring occlusion;
-    normals (H, W, 3) unit, camera frame; colors (H, W, 3) float in [0, 1] (mesh vertex colours, grey
-    when the mesh has none)."""
+    normals (H, W, 3) unit, camera frame, facing the camera; colors (H, W, 3) float in [0, 1] (mesh
+    vertex colours, grey when the mesh has none); depths: per instance (H, W) float32 mm, the
+    instance's own depth ignoring occlusion, 0 outside its silhouette."""
 
     depth: np.ndarray
     visible: np.ndarray
     masks: list[np.ndarray]
     normals: np.ndarray
     colors: np.ndarray
+    depths: list[np.ndarray]
 
 
 class _MeshScene:
@@ -58,6 +60,29 @@ class Renderer:
         u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
         return max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
 
+    def _cast(self, s: _MeshScene, T: np.ndarray, K: np.ndarray, width: int, height: int):
+        """Cast the rays of the instance's window. Returns: window (u0, v0, u1, v1), hit dict, camera
+        ray directions (h, w, 3) with z = 1; None when the window is empty."""
+        u0, v0, u1, v1 = self._window(s, T, K, width, height)
+        if u1 <= u0 or v1 <= v0:
+            return None
+        uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
+        d_cam = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu, dtype=float)], -1)
+        R, t = T[:3, :3], T[:3, 3]
+        origin = -R.T @ t
+        rays = np.concatenate([np.broadcast_to(origin, d_cam.shape), d_cam @ R], axis=-1).astype(np.float32)
+        return (u0, v0, u1, v1), s.scene.cast_rays(o3d.core.Tensor(rays)), d_cam
+
+    def silhouette(self, key: object, T_m2c: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """The instance's silhouette alone. Args: mesh key; T_m2c (4, 4) mm; K (3, 3); image size px.
+        Returns: (H, W) bool."""
+        mask = np.zeros((height, width), dtype=bool)
+        cast = self._cast(self._scenes[key], np.asarray(T_m2c, float), np.asarray(K, float), width, height)
+        if cast is not None:
+            (u0, v0, u1, v1), hit, _ = cast
+            mask[v0:v1, u0:u1] = np.isfinite(hit["t_hit"].numpy())
+        return mask
+
     def render(self, K: np.ndarray, width: int, height: int, instances: list[tuple[object, np.ndarray]]) -> Rendering:
         """Args: K (3, 3); image size px; instances: (mesh key, T_m2c (4, 4) mm). Returns: Rendering."""
         K = np.asarray(K, dtype=np.float64)
@@ -65,29 +90,29 @@ class Renderer:
         visible = np.full((height, width), -1, dtype=np.int32)
         normals = np.zeros((height, width, 3), dtype=np.float32)
         colors = np.zeros((height, width, 3), dtype=np.float32)
-        masks = []
+        masks, depths = [], []
         for i, (key, T) in enumerate(instances):
             s = self._scenes[key]
+            T = np.asarray(T, dtype=np.float64)
             mask = np.zeros((height, width), dtype=bool)
+            own = np.zeros((height, width), dtype=np.float32)
             masks.append(mask)
-            u0, v0, u1, v1 = self._window(s, T, K, width, height)
-            if u1 <= u0 or v1 <= v0:
+            depths.append(own)
+            cast = self._cast(s, T, K, width, height)
+            if cast is None:
                 continue
-            uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
-            d_cam = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu, dtype=float)], -1)
-            R, t = T[:3, :3], T[:3, 3]
-            origin = -R.T @ t
-            rays = np.concatenate([np.broadcast_to(origin, d_cam.shape), d_cam @ R], axis=-1).astype(np.float32)
-            hit = s.scene.cast_rays(o3d.core.Tensor(rays))
+            (u0, v0, u1, v1), hit, d_cam = cast
             z = hit["t_hit"].numpy()
             ok = np.isfinite(z)
             mask[v0:v1, u0:u1] = ok
+            own[v0:v1, u0:u1] = np.where(ok, z, 0.0)
             win = depth[v0:v1, u0:u1]
             front = ok & (z < win)
             if not front.any():
                 continue
             win[front] = z[front]
             visible[v0:v1, u0:u1][front] = i
+            R = T[:3, :3]
             prim = hit["primitive_ids"].numpy()[front].astype(np.int64)
             n_cam = s.face_normals[prim] @ R.T
             n_cam *= np.where((n_cam * d_cam[front]).sum(-1) > 0, -1.0, 1.0)[:, None]  # face the camera
@@ -101,4 +126,4 @@ class Renderer:
                 col = np.full((int(front.sum()), 3), 0.6)
             colors[v0:v1, u0:u1][front] = col
         depth[~np.isfinite(depth)] = 0.0
-        return Rendering(depth, visible, masks, normals, colors)
+        return Rendering(depth, visible, masks, normals, colors, depths)
