@@ -44,3 +44,68 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"patchvote {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _synth_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--models", required=True, help="BOP models folder (obj_XXXXXX.ply, models_info.json)")
+    p.add_argument("--out", required=True, help="dataset folder to create")
+    p.add_argument("--scenes", type=int, default=1, help="number of scenes (default 1)")
+    p.add_argument("--images", type=int, default=4, help="images per scene (default 4)")
+    p.add_argument("--objects", type=_int_list, default=None, help="obj ids to place, e.g. 1,5,6 (default: all)")
+    p.add_argument("--instances", type=int, default=1, help="copies of each object per scene (default 1)")
+    p.add_argument("--distractors", type=int, default=3, help="random boxes/cylinders per scene (default 3)")
+    p.add_argument("--noise", default="structured-light", choices=["none", "structured-light"], help="depth noise model")
+    p.add_argument("--layout", nargs="+", default=["random"], metavar=("random|lmo-gt", "FILE"),
+                   help="'random', or 'lmo-gt FILE' to take the poses of a BOP scene_gt.json")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--camera", default=None, help="BOP camera.json (default: the LineMOD camera)")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+
+
+def _run_synth(args) -> int:
+    from patchvote.errors import ConfigError
+    from patchvote.synth.scenes import SynthConfig, generate_dataset
+
+    layout, *rest = args.layout
+    if layout not in ("random", "lmo-gt") or (layout == "random" and rest) or (layout == "lmo-gt" and len(rest) != 1):
+        raise ConfigError(f"synth: --layout expects 'random' or 'lmo-gt FILE', got {' '.join(args.layout)!r}")
+    cfg = SynthConfig(scenes=args.scenes, images=args.images, objects=tuple(args.objects) if args.objects else None,
+                      instances=args.instances, distractors=args.distractors, noise=args.noise, layout=layout,
+                      layout_file=rest[0] if rest else None, camera=args.camera, seed=args.seed, overwrite=args.overwrite)
+    print(generate_dataset(args.models, args.out, cfg))
+    return 0
+
+
+@command
+def _add_synth(sub) -> None:
+    p = sub.add_parser("synth", help="write a synthetic BOP dataset (RGB-D, masks, GT) from CAD models")
+    _synth_args(p)
+    p.set_defaults(run=_run_synth)
+
+
+def _run_demo_objects(args) -> int:
+    from patchvote.synth.objects import write_demo_models
+
+    print(write_demo_models(args.out))
+    return 0
+
+
+@command
+def _add_demo_objects(sub) -> None:
+    p = sub.add_parser("demo-objects", help="write the project's procedural demo parts as BOP models")
+    p.add_argument("--out", required=True, help="models folder to write")
+    p.set_defaults(run=_run_demo_objects)
+
+
+def _run_demo(args) -> int:
+    from patchvote.demo import run_demo
+
+    print(run_demo(args.out))
+    return 0
+
+
+@command
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="run the demo end to end (no external data needed)")
+    p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    p.set_defaults(run=_run_demo)

@@ -7,7 +7,7 @@ Applied to an exact rendered depth image, in this order:
 2. Axial noise: N(0, sigma) with sigma growing quadratically with depth and with the angle theta
    between the surface normal and the viewing ray (Nguyen et al. 2012):
    ``sigma(z, theta) = sigma0_mm + sigma2_per_mm * (z - z0_mm)^2 + sigma_angle_mm * theta^2 / (pi/2 - theta)^2``.
-   The defaults give ~1 mm at 0.5 m and ~4 mm at 1.5 m.
+   The defaults give ~1 mm at 0.5 m and ~4 mm at 1.5 m facing the camera; theta is capped at 80 deg.
 3. Quantisation in disparity ``d = fx * baseline / z`` to steps of ``disparity_step_px``, so the depth
    step grows as z^2 (~2.9 mm at 1 m for the defaults).
 4. Missing pixels (depth 0): the projector's shadow (surfaces the projector, ``baseline_mm`` to the
@@ -29,6 +29,10 @@ from patchvote.errors import ConfigError
 from patchvote.geometry.camera import check_K
 
 __all__ = ["DepthNoise", "apply_depth_noise", "PRESETS"]
+
+
+# The angular term diverges at 90 degrees; surfaces this oblique are mostly dropped as grazing anyway.
+_THETA_CAP_DEG = 80.0
 
 
 @dataclass(frozen=True)
@@ -60,7 +64,7 @@ class DepthNoise:
 
     def sigma(self, z_mm: np.ndarray, theta_rad: np.ndarray | float = 0.0) -> np.ndarray:
         """Axial standard deviation, mm. Args: z_mm (...) depth; theta_rad (...) normal-to-ray angle."""
-        theta = np.minimum(np.asarray(theta_rad, dtype=np.float64), np.deg2rad(89.0))
+        theta = np.minimum(np.asarray(theta_rad, dtype=np.float64), np.deg2rad(_THETA_CAP_DEG))
         return (self.sigma0_mm + self.sigma2_per_mm * (np.asarray(z_mm, dtype=np.float64) - self.z0_mm) ** 2
                 + self.sigma_angle_mm * theta**2 / (np.pi / 2 - theta) ** 2)
 

@@ -1,0 +1,64 @@
+"""The RGB image of a synthetic frame: procedural textures, Lambertian shading, sensor-like jitter.
+
+Good enough for a segmentation network to learn object silhouettes against a textured table and a
+cluttered background; no shadows, no specular highlights.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["smooth_noise", "table_texture", "background_image", "shade", "finish_rgb"]
+
+
+def smooth_noise(shape: tuple[int, int], cells: int, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) float32 in [0, 1]: uniform noise on a coarse grid of about ``cells`` cells along the
+    longer side, bicubically upsampled."""
+    h, w = shape
+    gh, gw = max(2, round(cells * h / max(h, w))), max(2, round(cells * w / max(h, w)))
+    grid = rng.random((gh, gw)).astype(np.float32)
+    return np.clip(cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC), 0.0, 1.0)
+
+
+def table_texture(size_px: int, rng: np.random.Generator) -> np.ndarray:
+    """A square (size_px, size_px, 3) float32 texture in [0, 1] for the table top: a random base
+    colour, wood-like stripes along a random direction, blotches and a tile grid."""
+    base = rng.uniform(0.25, 0.85, 3)
+    u, v = np.meshgrid(np.linspace(0, 1, size_px), np.linspace(0, 1, size_px))
+    a = rng.uniform(0, np.pi)
+    warp = smooth_noise((size_px, size_px), 6, rng)
+    stripes = 0.5 + 0.5 * np.sin(2 * np.pi * (rng.uniform(8, 40) * (np.cos(a) * u + np.sin(a) * v) + 2 * warp))
+    blotch = smooth_noise((size_px, size_px), 12, rng)
+    shade = 0.7 + 0.15 * stripes + 0.2 * blotch + 0.05 * rng.random((size_px, size_px))
+    tiles = rng.integers(2, 8)
+    grid = (np.minimum((u * tiles) % 1, (v * tiles) % 1) < 0.01) & (rng.random() < 0.5)
+    shade = np.where(grid, shade * 0.6, shade)
+    return np.clip(shade[..., None] * base, 0.0, 1.0).astype(np.float32)
+
+
+def background_image(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) float32 in [0, 1]: smooth colour fields and random rectangles (walls, shelves, ...)."""
+    h, w = shape
+    img = np.stack([smooth_noise(shape, 4, rng) for _ in range(3)], axis=-1) * 0.6 + 0.2
+    for _ in range(rng.integers(3, 10)):
+        x0, y0 = rng.integers(0, w), rng.integers(0, h)
+        x1, y1 = x0 + rng.integers(20, w // 2), y0 + rng.integers(20, h // 2)
+        img[y0:y1, x0:x1] = rng.uniform(0.1, 0.9, 3)
+    return img.astype(np.float32)
+
+
+def shade(albedo: np.ndarray, normals: np.ndarray, light: np.ndarray, ambient: float) -> np.ndarray:
+    """Lambertian shading. Args: albedo (H, W, 3) in [0, 1]; normals (H, W, 3) unit, camera frame,
+    facing the camera; light (3,) unit direction toward the light, camera frame; ambient in [0, 1].
+    Returns: (H, W, 3) float32 in [0, 1]."""
+    lambert = np.clip(normals @ np.asarray(light, dtype=np.float32), 0.0, 1.0)
+    return np.clip(albedo * (ambient + (1 - ambient) * lambert)[..., None], 0.0, 1.0).astype(np.float32)
+
+
+def finish_rgb(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Camera-like finish: per-channel gain, brightness, a slight blur and pixel noise.
+    Args: img (H, W, 3) float in [0, 1]. Returns: (H, W, 3) uint8."""
+    gain = rng.uniform(0.9, 1.1, 3) * rng.uniform(0.8, 1.2)
+    out = cv2.GaussianBlur((img * gain).astype(np.float32), (0, 0), rng.uniform(0.3, 0.8))
+    out = out * 255 + rng.normal(0.0, rng.uniform(1.0, 4.0), out.shape)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)

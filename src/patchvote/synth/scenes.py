@@ -1,0 +1,478 @@
+"""Synthetic BOP datasets: objects resting on a table in cluttered layouts, seen by a LineMOD-like
+RGB-D camera, written as a complete BOP dataset.
+
+World frame: the table top is the plane z = 0, z up. A scene is one static layout (GT objects and
+distractors, each resting on the table in one of its stable poses, non-penetrating: their footprint
+discs do not overlap) seen from ``images`` cameras at distances ``distance_mm`` and elevations
+``elevation_deg`` above the table, looking at the layout. With ``layout="lmo-gt"`` each image takes
+the real poses of one frame of a BOP ``scene_gt.json`` (e.g. LM-O test scene 2) and the table is the
+supporting plane of those objects.
+
+Randomness: scene k's layout comes from ``default_rng([seed, k])``, image j of it from
+``default_rng([seed, k, 1 + j])``, so scene k is the same whatever the number of scenes. The dataset
+is written into a hidden folder beside ``out_dir`` (scene by scene, each scene renamed into place when
+complete, so a killed run resumes where it stopped) and renamed to ``out_dir`` at the end.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull
+from tqdm import tqdm
+
+from patchvote.bop import io
+from patchvote.errors import ConfigError
+from patchvote.geometry.camera import check_K
+from patchvote.geometry.mesh import Mesh
+from patchvote.geometry.se3 import compose, invert, make_T, transform_points
+from patchvote.synth import appearance
+from patchvote.synth.noise import DepthNoise, apply_depth_noise
+from patchvote.synth.objects import compute_model_info
+from patchvote.synth.render import Renderer
+
+__all__ = ["SynthConfig", "generate_dataset", "LM_CAMERA", "Placement", "random_layout", "look_at",
+           "visib_mask", "gt_info"]
+
+# LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
+LM_CAMERA = io.Camera(np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]), 640, 480)
+VISIB_DELTA_MM = 15.0  # bop_toolkit's tolerance for the visible-mask test
+TARGET_MIN_VISIB = 0.1  # BOP19 targets: instances at least this visible
+_N_DISTRACTOR_SHAPES = 24
+_SCENE_TARGETS = ".targets.json"  # a finished scene's targets, kept until the dataset is complete
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What ``generate_dataset`` makes.
+
+    scenes, images: number of scenes and images per scene (>= 1). objects: obj ids to place (None:
+    every model in the folder). instances: copies of each object per scene (> 1: bin-picking style).
+    distractors: random boxes/cylinders per scene (not GT). noise: a DepthNoise preset name.
+    layout: "random" or "lmo-gt" (then layout_file is a BOP scene_gt.json). camera: a BOP camera.json
+    (None: LineMOD's). distance_mm / elevation_deg: camera ranges (random layout). depth_scale: mm per
+    depth-PNG unit (0.1: sub-mm precision, up to 6553 mm). table_mm: half-extent range of the table.
+    """
+
+    scenes: int = 1
+    images: int = 4
+    objects: tuple[int, ...] | None = None
+    instances: int = 1
+    distractors: int = 3
+    noise: str = "structured-light"
+    layout: str = "random"
+    layout_file: str | None = None
+    camera: str | None = None
+    seed: int = 0
+    distance_mm: tuple[float, float] = (400.0, 1500.0)
+    elevation_deg: tuple[float, float] = (30.0, 85.0)
+    depth_scale: float = 0.1
+    table_mm: tuple[float, float] = (450.0, 800.0)
+    overwrite: bool = False
+
+    def check(self) -> None:
+        """Raise ConfigError for values out of range."""
+        for name in ("scenes", "images", "instances"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ConfigError(f"synth: --{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.distractors < 0:
+            raise ConfigError(f"synth: --distractors must be >= 0, got {self.distractors}")
+        if self.layout not in ("random", "lmo-gt"):
+            raise ConfigError(f"synth: --layout must be 'random' or 'lmo-gt', got '{self.layout}'")
+        if self.layout == "lmo-gt" and not self.layout_file:
+            raise ConfigError("synth: --layout lmo-gt needs the scene_gt.json file to take the poses from")
+        if not (0 < self.distance_mm[0] <= self.distance_mm[1]):
+            raise ConfigError(f"synth: camera distance range must be 0 < min <= max, got {self.distance_mm}")
+        if not (0 < self.elevation_deg[0] <= self.elevation_deg[1] <= 90):
+            raise ConfigError(f"synth: elevation range must lie in (0, 90] degrees, got {self.elevation_deg}")
+        if self.depth_scale <= 0:
+            raise ConfigError(f"synth: depth_scale must be > 0, got {self.depth_scale}")
+        DepthNoise.preset(self.noise)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """One body in a layout: mesh key (obj_id, or ("distractor", i)), T_m2w (4, 4) mm, and whether it
+    is a ground-truth instance."""
+
+    key: object
+    T_m2w: np.ndarray
+    gt: bool
+
+
+# ------------------------------------------------------------------------------------------ layout
+class _Body:
+    """A mesh's resting poses on the plane z = 0 (trimesh's stable poses, centred on the footprint),
+    their probabilities, and each pose's footprint radius (mm)."""
+
+    def __init__(self, mesh: Mesh):
+        tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+        poses, prob = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
+        if len(poses) == 0:  # open or degenerate meshes: rest on the lowest vertex, as given
+            poses, prob = np.eye(4)[None], np.ones(1)
+        self.poses, self.radii = [], []
+        hull = mesh.vertices[ConvexHull(mesh.vertices).vertices]
+        for T in poses:
+            p = transform_points(T, hull)
+            centre = (p.min(0) + p.max(0)) / 2
+            T = make_T(np.eye(3), [-centre[0], -centre[1], -p[:, 2].min()]) @ T
+            p = transform_points(T, hull)
+            self.poses.append(T)
+            self.radii.append(float(np.linalg.norm(p[:, :2], axis=1).max()))
+        self.prob = np.asarray(prob, dtype=np.float64) / np.sum(prob)
+        self.height = [float(transform_points(T, hull)[:, 2].max()) for T in self.poses]
+
+
+def _place(bodies: list[tuple[object, _Body, bool]], rng: np.random.Generator,
+           taken: list[tuple[np.ndarray, float]] | None = None) -> list[Placement]:
+    """Drop bodies on the table at random positions and yaws, their footprint discs apart by >= 2 mm.
+    ``taken``: discs (centre (2,), radius) already occupied. The area grows when it gets crowded."""
+    taken = list(taken or [])
+    out = []
+    total = sum(np.pi * max(b.radii) ** 2 for _, b, _ in bodies) + sum(np.pi * r**2 for _, r in taken)
+    spread = np.sqrt(total / np.pi) * 1.3 + 20.0
+    for key, body, gt in bodies:
+        k = rng.choice(len(body.poses), p=body.prob)
+        r = body.radii[k]
+        for attempt in range(400):
+            area = spread * (1 + attempt / 100)
+            c = rng.uniform(-area, area, 2)
+            if all(np.linalg.norm(c - c2) >= r + r2 + 2.0 for c2, r2 in taken):
+                break
+        yaw = rng.uniform(0, 2 * np.pi)
+        Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        out.append(Placement(key, make_T(Rz, [c[0], c[1], 0.0]) @ body.poses[k], gt))
+        taken.append((c, r))
+    return out
+
+
+def random_layout(objects: dict[int, "_Body"], obj_ids: list[int], instances: int,
+                  distractors: dict[object, "_Body"], n_distractors: int, rng: np.random.Generator) -> list[Placement]:
+    """A cluttered table: each of ``obj_ids`` ``instances`` times, plus ``n_distractors`` shapes drawn
+    from ``distractors``, in random order so that distractors stand among the objects."""
+    bodies = [(o, objects[o], True) for o in obj_ids for _ in range(instances)]
+    keys = list(distractors)
+    bodies += [(keys[i], distractors[keys[i]], False) for i in rng.integers(0, len(keys), n_distractors)]
+    order = rng.permutation(len(bodies))
+    placed = _place([bodies[i] for i in order], rng)
+    gt = [p for p in placed if p.gt]
+    # GT instances first, in placement order (gt ids), then the distractors.
+    return gt + [p for p in placed if not p.gt]
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
+    """T_w2c (4, 4) of an OpenCV camera (x right, y down, z forward) at ``eye`` looking at ``target``
+    with world z up, rolled by ``roll`` radians about its axis. Args: eye, target (3,) mm."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    if np.linalg.norm(x) < 1e-9:  # looking straight down
+        x = np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll), np.sin(roll)
+    x, y = c * x + s * y, -s * x + c * y
+    R = np.stack([x, y, z])
+    return make_T(R, -R @ np.asarray(eye, float))
+
+
+def _random_camera(placements: list[Placement], cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:
+    centres = np.array([p.T_m2w[:3, 3] for p in placements if p.gt] or [[0.0, 0.0, 0.0]])
+    target = centres.mean(0) + np.r_[rng.normal(0, 40, 2), 20.0]
+    d = rng.uniform(*cfg.distance_mm)
+    e = np.deg2rad(rng.uniform(*cfg.elevation_deg))
+    a = rng.uniform(0, 2 * np.pi)
+    eye = target + d * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+    return look_at(eye, target, rng.normal(0, np.deg2rad(5)))
+
+
+def _table_frame(gts: list[io.GtPose], meshes: dict[int, Mesh]) -> np.ndarray:
+    """T_w2c of the supporting plane of real GT poses: the largest convex-hull facet of all posed model
+    points on the far side from the camera becomes the table z = 0 (world z toward the camera)."""
+    pts = np.vstack([transform_points(g.T_m2c, meshes[g.obj_id].vertices[:: max(1, len(meshes[g.obj_id].vertices) // 1500)])
+                     for g in gts])
+    hull = ConvexHull(pts)
+    view = pts.mean(0) / np.linalg.norm(pts.mean(0))
+    tri = pts[hull.simplices]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    far = hull.equations[:, :3] @ view > 0.5
+    if not far.any():
+        far[:] = True
+    best = np.flatnonzero(far)[np.argmax(area[far])]
+    n, off = hull.equations[best, :3], hull.equations[best, 3]  # n . x + off = 0, n outward (away from camera)
+    z_w = -n
+    origin = pts.mean(0) - (n @ pts.mean(0) + off + 0.5) * n  # 0.5 mm below the support, no z-fighting
+    x_w = np.cross([0.0, 1.0, 0.0], z_w)
+    x_w /= np.linalg.norm(x_w)
+    R_w2c = np.stack([x_w, np.cross(z_w, x_w), z_w], axis=1)  # columns: world axes in the camera frame
+    return invert(make_T(R_w2c, origin))
+
+
+def _distractor_shapes(rng: np.random.Generator) -> dict[object, Mesh]:
+    """Random boxes and cylinders (mm) with one random colour each."""
+    out = {}
+    for i in range(_N_DISTRACTOR_SHAPES):
+        if i % 2 == 0:
+            tm = trimesh.creation.box(rng.uniform([20, 20, 20], [140, 120, 180]))
+        else:
+            tm = trimesh.creation.cylinder(radius=rng.uniform(12, 50), height=rng.uniform(30, 200), sections=40)
+        out[("distractor", i)] = Mesh(np.array(tm.vertices), np.array(tm.faces, dtype=np.int64),
+                                      np.array(tm.vertex_normals), np.tile(rng.uniform(0.05, 0.95, 3), (len(tm.vertices), 1)))
+    return out
+
+
+# -------------------------------------------------------------------------------------- GT records
+def _ray_norms(K: np.ndarray, w: int, h: int) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    return np.sqrt(((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2 + 1.0).astype(np.float32)
+
+
+def visib_mask(depth_test: np.ndarray, depth_gt: np.ndarray, K: np.ndarray, delta: float = VISIB_DELTA_MM) -> np.ndarray:
+    """bop_toolkit's visible mask (``visib_mode='bop19'``): where the object's own rendering ``depth_gt``
+    exists and is not more than ``delta`` mm (as distance along the ray) behind the measured depth, or
+    the measurement is missing. Args: depth_test, depth_gt (H, W) mm, 0 = none; K (3, 3).
+    Returns: (H, W) bool."""
+    norms = _ray_norms(K, depth_test.shape[1], depth_test.shape[0])
+    d_test, d_gt = depth_test * norms, depth_gt * norms
+    return (d_gt > 0) & ((d_gt - d_test <= delta) | (d_test == 0))
+
+
+def _bbox(mask: np.ndarray, du: int = 0, dv: int = 0) -> tuple[int, int, int, int]:
+    """bop_toolkit's calc_2d_bbox: (x, y, w, h) with w = x_max - x_min; (-1, -1, -1, -1) when empty."""
+    v, u = np.nonzero(mask)
+    if len(u) == 0:
+        return (-1, -1, -1, -1)
+    return (int(u.min() - du), int(v.min() - dv), int(u.max() - u.min()), int(v.max() - v.min()))
+
+
+def gt_info(mask: np.ndarray, mask_visib: np.ndarray, depth: np.ndarray, full: np.ndarray | None = None,
+            offset: tuple[int, int] = (0, 0)) -> io.GtInfo:
+    """scene_gt_info entry, as bop_toolkit's calc_gt_info computes it. Args: mask (H, W) silhouette in
+    the image; mask_visib (H, W); depth (H, W) measured mm; full: the silhouette on a larger canvas
+    (counting the part outside the image) whose image origin is at ``offset`` (u, v), or None when the
+    silhouette lies inside the image."""
+    full_mask, (du, dv) = (mask, (0, 0)) if full is None else (full, offset)
+    px_all = int(full_mask.sum())
+    px_visib = int(mask_visib.sum())
+    return io.GtInfo(_bbox(full_mask, du, dv), _bbox(mask_visib), px_all, int((depth[mask] > 0).sum()), px_visib,
+                     px_visib / px_all if px_all else 0.0)
+
+
+# ---------------------------------------------------------------------------------------- generator
+class _Generator:
+    def __init__(self, models_dir: Path, cfg: SynthConfig):
+        self.cfg = cfg
+        self.models_dir = models_dir
+        if not models_dir.is_dir():
+            raise ConfigError(f"synth: models folder {models_dir} not found")
+        available = sorted(int(p.stem.split("_")[1]) for p in models_dir.glob("obj_*.ply") if p.stem.split("_")[1].isdigit())
+        if not available:
+            raise ConfigError(f"synth: no BOP models (obj_XXXXXX.ply) in {models_dir}")
+        self.obj_ids = list(cfg.objects) if cfg.objects else available
+        unknown = sorted(set(self.obj_ids) - set(available))
+        if unknown:
+            raise ConfigError(f"synth: unknown object id(s) {unknown} in --objects; {models_dir} has {available}")
+        self.camera = io.load_camera(cfg.camera) if cfg.camera else LM_CAMERA
+        check_K(self.camera.K, (self.camera.height, self.camera.width), where=str(cfg.camera or "LineMOD camera"))
+        self.meshes = {o: io.load_model(models_dir / f"obj_{o:06d}.ply") for o in self.obj_ids}
+        info_path = models_dir / "models_info.json"
+        known = io.load_models_info(info_path) if info_path.exists() else {}
+        self.infos = {o: known.get(o) or compute_model_info(m) for o, m in self.meshes.items()}
+        self.bodies = {o: _Body(m) for o, m in self.meshes.items()}
+        shapes = _distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
+        self.distractor_bodies = {k: _Body(m) for k, m in shapes.items()}
+        self.renderer = Renderer({**self.meshes, **shapes})
+        self.noise = DepthNoise.preset(cfg.noise)
+        self.layout_gt = None
+        if cfg.layout == "lmo-gt":
+            gts = io.load_scene_gt(cfg.layout_file)
+            self.layout_gt = {im: [g for g in lst if g.obj_id in self.meshes] for im, lst in sorted(gts.items())}
+            self.layout_gt = {im: lst for im, lst in self.layout_gt.items() if lst}
+            if not self.layout_gt:
+                raise ConfigError(f"synth: {cfg.layout_file} has no pose of the objects {self.obj_ids}")
+
+    # ---------------------------------------------------------------------------------- one image
+    def _views(self, scene_id: int):
+        """Yield (im_id, T_w2c, placements, rng) for each image of a scene."""
+        cfg = self.cfg
+        layout_rng = np.random.default_rng([cfg.seed, scene_id])
+        placements = None
+        if self.layout_gt is None:
+            placements = random_layout(self.bodies, self.obj_ids, cfg.instances, self.distractor_bodies,
+                                       cfg.distractors, layout_rng)
+        frames = sorted(self.layout_gt) if self.layout_gt is not None else None
+        for im_id in range(cfg.images):
+            rng = np.random.default_rng([cfg.seed, scene_id, 1 + im_id])
+            if frames is None:
+                yield im_id, _random_camera(placements, cfg, rng), placements, rng
+                continue
+            gts = self.layout_gt[frames[rng.integers(len(frames))]]
+            T_w2c = _table_frame(gts, self.meshes)
+            T_c2w = invert(T_w2c)
+            objs = [Placement(g.obj_id, compose(T_c2w, g.T_m2c), True) for g in gts]
+            taken = []
+            for p in objs:
+                pts = transform_points(p.T_m2w, self.meshes[p.key].vertices)
+                c = (pts[:, :2].min(0) + pts[:, :2].max(0)) / 2
+                taken.append((c, float(np.linalg.norm(pts[:, :2] - c, axis=1).max())))
+            keys = list(self.distractor_bodies)
+            extra = [(keys[i], self.distractor_bodies[keys[i]], False) for i in rng.integers(0, len(keys), cfg.distractors)]
+            yield im_id, T_w2c, objs + _place(extra, rng, taken), rng
+
+    def _table(self, T_w2c: np.ndarray, half: np.ndarray, texture: np.ndarray):
+        """Analytic table: depth (H, W) mm (0 off the table), texture colour (H, W, 3), normal (3,)."""
+        cam, K = self.camera, self.camera.K
+        u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+        d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)
+        R, t = T_w2c[:3, :3], T_w2c[:3, 3]
+        eye = -R.T @ t
+        d_w = d @ R  # ray directions in the world, z-component of the camera ray = 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = -eye[2] / d_w[..., 2]
+        p = eye + s[..., None] * d_w
+        on = (s > 0) & np.all(np.abs(p[..., :2]) <= half, axis=-1)
+        depth = np.where(on, s, 0.0).astype(np.float32)
+        n = texture.shape[0]
+        tu = np.clip(((p[..., 0] + half[0]) / (2 * half[0]) * (n - 1)), 0, n - 1)
+        tv = np.clip(((p[..., 1] + half[1]) / (2 * half[1]) * (n - 1)), 0, n - 1)
+        tu, tv = np.nan_to_num(tu).astype(np.int64), np.nan_to_num(tv).astype(np.int64)
+        return depth, texture[tv, tu], R @ np.array([0.0, 0.0, 1.0])
+
+    def render_image(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
+                     rng: np.random.Generator):
+        """Returns: rgb (H, W, 3) uint8, depth (H, W) float32 mm as written (noisy, quantised to
+        depth_scale), the Rendering, and the GT placements' indices in it."""
+        cam = self.camera
+        insts = [(p.key, compose(T_w2c, p.T_m2w)) for p in placements]
+        r = self.renderer.render(cam.K, cam.width, cam.height, insts)
+        t_depth, t_colour, t_normal = self._table(T_w2c, *table)
+        obj = r.depth > 0
+        on_table = (t_depth > 0) & (~obj | (t_depth < r.depth))
+        depth = np.where(on_table, t_depth, r.depth)
+        normals = np.where(on_table[..., None], t_normal.astype(np.float32), r.normals)
+        albedo = np.where(on_table[..., None], t_colour, np.where(obj[..., None], r.colors, background))
+        light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
+        light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
+        has_surface = (depth > 0)[..., None]
+        rgb = np.where(has_surface, appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5)), background)
+        rgb = appearance.finish_rgb(rgb, rng)
+        noisy = apply_depth_noise(depth, normals, cam.K, self.noise, rng)
+        q = np.round(noisy / self.cfg.depth_scale)
+        if q.max(initial=0) > 65535:
+            raise ConfigError(f"synth: depth {noisy.max():.0f} mm exceeds the uint16 range at depth_scale {self.cfg.depth_scale}")
+        written = q.astype(np.uint16).astype(np.float32) * np.float32(self.cfg.depth_scale)
+        return rgb, written, r
+
+    def write_scene(self, scene_dir: Path, scene_id: int, progress) -> list[dict[str, int]]:
+        cfg, cam = self.cfg, self.camera
+        scene_rng = np.random.default_rng([cfg.seed, scene_id, 0])
+        texture = appearance.table_texture(512, scene_rng)
+        half = scene_rng.uniform(*cfg.table_mm, 2)
+        background = appearance.background_image((cam.height, cam.width), scene_rng)
+        cams, gts, infos, targets = {}, {}, {}, []
+        big_K = cam.K + np.array([[0, 0, cam.width], [0, 0, cam.height], [0, 0, 0]])
+        for im_id, T_w2c, placements, rng in self._views(scene_id):
+            rgb, depth, r = self.render_image(T_w2c, placements, (half, texture), background, rng)
+            io.save_rgb(scene_dir / "rgb" / f"{im_id:06d}.png", rgb)
+            io.save_depth(scene_dir / "depth" / f"{im_id:06d}.png", depth, cfg.depth_scale)
+            cams[im_id] = io.SceneCamera(cam.K, cfg.depth_scale, T_w2c[:3, :3], T_w2c[:3, 3])
+            gts[im_id], infos[im_id] = [], []
+            counts: dict[int, int] = {}
+            for i, p in enumerate(placements):
+                if not p.gt:
+                    continue
+                mask = r.masks[i]
+                T_m2c = compose(T_w2c, p.T_m2w)
+                full = None
+                if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
+                    full = self.renderer.silhouette(p.key, T_m2c, big_K, 3 * cam.width, 3 * cam.height)
+                if full is not None and not full.any() or full is None and not mask.any():
+                    continue  # outside the image
+                visib = visib_mask(depth, r.depths[i], cam.K)
+                gt_id = len(gts[im_id])
+                io.save_mask(scene_dir / "mask" / f"{im_id:06d}_{gt_id:06d}.png", mask)
+                io.save_mask(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png", visib)
+                gts[im_id].append(io.GtPose(int(p.key), T_m2c[:3, :3], T_m2c[:3, 3]))
+                info = gt_info(mask, visib, depth, full, (cam.width, cam.height))
+                infos[im_id].append(info)
+                if info.visib_fract >= TARGET_MIN_VISIB:
+                    counts[int(p.key)] = counts.get(int(p.key), 0) + 1
+            targets += [{"scene_id": scene_id, "im_id": im_id, "obj_id": o, "inst_count": n} for o, n in sorted(counts.items())]
+            progress.update(1)
+        io.save_scene_camera(scene_dir / "scene_camera.json", cams)
+        io.save_scene_gt(scene_dir / "scene_gt.json", gts)
+        io.save_scene_gt_info(scene_dir / "scene_gt_info.json", infos)
+        io.save_json(scene_dir / _SCENE_TARGETS, targets)  # collected into test_targets_bop19.json
+        return targets
+
+    def write_models(self, out: Path) -> None:
+        for o in self.obj_ids:
+            shutil.copyfile(self.models_dir / f"obj_{o:06d}.ply", out / f"obj_{o:06d}.ply")
+        io.save_models_info(out / "models_info.json", self.infos)
+
+
+def _config_json(cfg: SynthConfig, models_dir: Path) -> dict:
+    d = dataclasses.asdict(cfg)
+    d.pop("overwrite")
+    d["models_dir"] = str(models_dir.resolve())
+    return json.loads(json.dumps(d))
+
+
+def generate_dataset(models_dir: str | Path, out_dir: str | Path, config: SynthConfig = SynthConfig()) -> Path:
+    """Write a synthetic BOP dataset.
+
+    Args: models_dir: BOP models folder (obj_XXXXXX.ply, optional models_info.json); out_dir: the
+    dataset folder to create (refused when it exists and is not empty, unless config.overwrite);
+    config: what to make. Returns: out_dir.
+    Layout written: camera.json, models/, test/SCENE/{rgb, depth, mask, mask_visib, scene_camera.json,
+    scene_gt.json, scene_gt_info.json}, test_targets_bop19.json, synth_config.json.
+    Raises: ConfigError for bad arguments, BopFormatError for unreadable models or camera.
+    """
+    config.check()
+    models_dir, out = Path(models_dir), Path(out_dir)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not config.overwrite:
+        raise ConfigError(f"synth: output {out} exists and is not empty; pass --overwrite to replace it")
+    gen = _Generator(models_dir, config)
+    work = out.parent / f".{out.name}.partial"
+    record = _config_json(config, models_dir)
+    if work.exists():
+        try:
+            same = json.loads((work / "synth_config.json").read_text()) == record
+        except (OSError, json.JSONDecodeError):
+            same = False
+        if not same:
+            shutil.rmtree(work)
+    (work / "models").mkdir(parents=True, exist_ok=True)
+    io.save_json(work / "synth_config.json", record)
+    io.save_camera(work / "camera.json", dataclasses.replace(gen.camera, depth_scale=config.depth_scale))
+    gen.write_models(work / "models")
+    targets = []
+    with tqdm(total=config.scenes * config.images, desc="synth", unit="img") as progress:
+        for scene_id in range(config.scenes):
+            final = work / "test" / f"{scene_id:06d}"
+            if not final.exists():
+                tmp = work / "test" / f".{scene_id:06d}.tmp"
+                if tmp.exists():
+                    shutil.rmtree(tmp)
+                gen.write_scene(tmp, scene_id, progress)
+                tmp.rename(final)
+            else:
+                progress.update(config.images)
+            targets += io.load_test_targets(final / _SCENE_TARGETS)
+    for scene_id in range(config.scenes):
+        (work / "test" / f"{scene_id:06d}" / _SCENE_TARGETS).unlink()
+    io.save_test_targets(work / "test_targets_bop19.json", targets)
+    if out.exists():
+        trash = out.parent / f".{out.name}.old"
+        shutil.rmtree(trash, ignore_errors=True)
+        out.rename(trash)
+        work.rename(out)
+        shutil.rmtree(trash)
+    else:
+        work.rename(out)
+    return out
