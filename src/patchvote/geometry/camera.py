@@ -2,11 +2,13 @@
 pixel (u, v) = (column, row); a pixel's centre is at integer coordinates, as in BOP and OpenCV."""
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from patchvote.errors import PatchvoteError
 
-__all__ = ["check_K", "depth_to_cloud", "project", "mask_to_cloud"]
+__all__ = ["check_K", "depth_to_cloud", "project", "mask_to_cloud", "pixel_rays"]
 
 
 def check_K(K: np.ndarray, image_shape: tuple[int, int] | None = None, where: str = "K") -> np.ndarray:
@@ -59,3 +61,20 @@ def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Args: points (N, 3) mm camera frame, z > 0; K (3, 3). Returns: (N, 2) float pixel (u, v)."""
     p = np.asarray(points, dtype=np.float64) @ np.asarray(K, dtype=np.float64).T
     return p[:, :2] / p[:, 2:3]
+
+
+@lru_cache(maxsize=8)
+def _pixel_rays(k: tuple[float, ...], width: int, height: int) -> np.ndarray:
+    fx, cx, fy, cy = k[0], k[2], k[4], k[5]
+    rays = np.ones((height, width, 3), dtype=np.float32)
+    rays[..., 0] = ((np.arange(width) - cx) / fx)[None, :]
+    rays[..., 1] = ((np.arange(height) - cy) / fy)[:, None]
+    rays.flags.writeable = False
+    return rays
+
+
+def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The viewing ray of every pixel, ``K^-1 (u, v, 1)``, so that a point at depth z on it is
+    ``z * ray``. Args: K (3, 3) (no skew); image size px. Returns: (H, W, 3) float32, read-only,
+    cached for the last few cameras."""
+    return _pixel_rays(tuple(float(x) for x in np.asarray(K, dtype=np.float64).ravel()), int(width), int(height))

@@ -59,6 +59,6 @@ def finish_rgb(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Camera-like finish: per-channel gain, brightness, a slight blur and pixel noise.
     Args: img (H, W, 3) float in [0, 1]. Returns: (H, W, 3) uint8."""
     gain = rng.uniform(0.9, 1.1, 3) * rng.uniform(0.8, 1.2)
-    out = cv2.GaussianBlur((img * gain).astype(np.float32), (0, 0), rng.uniform(0.3, 0.8))
-    out = out * 255 + rng.normal(0.0, rng.uniform(1.0, 4.0), out.shape)
+    out = cv2.GaussianBlur((img * gain.astype(np.float32)).astype(np.float32), (0, 0), rng.uniform(0.3, 0.8))
+    out = out * 255 + rng.standard_normal(out.shape, dtype=np.float32) * np.float32(rng.uniform(1.0, 4.0))
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)

@@ -24,9 +24,10 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+from scipy import special
 
 from patchvote.errors import ConfigError
-from patchvote.geometry.camera import check_K
+from patchvote.geometry.camera import check_K, pixel_rays
 
 __all__ = ["DepthNoise", "apply_depth_noise", "PRESETS"]
 
@@ -64,8 +65,8 @@ class DepthNoise:
 
     def sigma(self, z_mm: np.ndarray, theta_rad: np.ndarray | float = 0.0) -> np.ndarray:
         """Axial standard deviation, mm. Args: z_mm (...) depth; theta_rad (...) normal-to-ray angle."""
-        theta = np.minimum(np.asarray(theta_rad, dtype=np.float64), np.deg2rad(_THETA_CAP_DEG))
-        return (self.sigma0_mm + self.sigma2_per_mm * (np.asarray(z_mm, dtype=np.float64) - self.z0_mm) ** 2
+        theta = np.minimum(theta_rad, np.deg2rad(_THETA_CAP_DEG))
+        return (self.sigma0_mm + self.sigma2_per_mm * (np.asarray(z_mm) - self.z0_mm) ** 2
                 + self.sigma_angle_mm * theta**2 / (np.pi / 2 - theta) ** 2)
 
 
@@ -76,10 +77,15 @@ PRESETS = {
 }
 
 
-def _ray_directions(K: np.ndarray, h: int, w: int) -> np.ndarray:
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
-    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+def _rounded_normal(shape: tuple[int, ...], sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """int32 samples of round(N(0, sigma)), truncated at 4 sigma, from one uniform draw each."""
+    u = rng.random(shape, dtype=np.float32)
+    out = np.zeros(shape, dtype=np.int32)
+    for k in range(1, int(np.ceil(4 * sigma + 0.5)) + 1):
+        p = np.float32(0.5 * special.erfc((k - 0.5) / (sigma * np.sqrt(2))))  # P(N(0, sigma) > k - 1/2)
+        out += u > 1 - p
+        out -= u < p
+    return out
 
 
 def _projector_shadow(z: np.ndarray, fx: float, baseline_mm: float) -> np.ndarray:
@@ -88,7 +94,8 @@ def _projector_shadow(z: np.ndarray, fx: float, baseline_mm: float) -> np.ndarra
     shadow when a pixel to its right maps to the same or a smaller projector column (it is nearer)."""
     h, w = z.shape
     valid = z > 0
-    p = np.arange(w, dtype=np.float64)[None, :] - np.where(valid, fx * baseline_mm / np.where(valid, z, 1.0), 0.0)
+    fb = np.float32(fx * baseline_mm)
+    p = np.arange(w, dtype=np.float32)[None, :] - np.where(valid, fb / np.where(valid, z, np.float32(1.0)), np.float32(0.0))
     # Minimum projector column over the pixels strictly to the right of each pixel.
     right_min = np.minimum.accumulate(p[:, ::-1], axis=1)[:, ::-1]
     right_min = np.concatenate([right_min[:, 1:], np.full((h, 1), np.inf)], axis=1)
@@ -128,40 +135,44 @@ def apply_depth_noise(depth: np.ndarray, normals: np.ndarray, K: np.ndarray, noi
     if np.shape(normals) != (h, w, 3):
         raise ConfigError(f"normals: expected shape {(h, w, 3)}, got {np.shape(normals)}")
     K = check_K(K)
-    z = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float64)
+    z = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     if noise == PRESETS["none"]:
-        return z.astype(np.float32)
-    n = np.asarray(normals, dtype=np.float64)
+        return z
+    n = np.asarray(normals, dtype=np.float32)
+    rays = pixel_rays(K, w, h)
+    ray_len = np.sqrt(rays[..., 0] ** 2 + rays[..., 1] ** 2 + 1.0)
+    dot = n[..., 0] * rays[..., 0] + n[..., 1] * rays[..., 1] + n[..., 2]
+    n_len = np.sqrt(n[..., 0] ** 2 + n[..., 1] ** 2 + n[..., 2] ** 2)
+    theta = np.arccos(np.clip(np.abs(dot) / np.maximum(n_len * ray_len, 1e-12), 0.0, 1.0))
 
     if noise.lateral_px > 0:
-        dv, du = np.rint(rng.normal(0.0, noise.lateral_px, size=(2, h, w))).astype(np.int64)
-        vv = np.clip(np.arange(h)[:, None] + dv, 0, h - 1)
-        uu = np.clip(np.arange(w)[None, :] + du, 0, w - 1)
-        z, n = z[vv, uu], n[vv, uu]
+        shift = _rounded_normal((2, h, w), noise.lateral_px, rng)
+        vv = np.clip(np.arange(h, dtype=np.int32)[:, None] + shift[0], 0, h - 1)
+        uu = np.clip(np.arange(w, dtype=np.int32)[None, :] + shift[1], 0, w - 1)
+        idx = vv * w + uu
+        z, theta = z.ravel()[idx], theta.ravel()[idx]
     valid = z > 0
 
-    rays = _ray_directions(K, h, w)
-    cos = np.abs((n * rays).sum(-1)) / np.maximum(np.linalg.norm(n, axis=-1), 1e-12)
-    theta = np.arccos(np.clip(cos, 0.0, 1.0))
-    sigma = noise.sigma(z, theta)
+    sigma = noise.sigma(z, theta).astype(np.float32)
     if np.any(sigma > 0):
-        z = np.where(valid, z + rng.normal(0.0, 1.0, size=(h, w)) * sigma, 0.0)
+        z = np.where(valid, z + rng.standard_normal((h, w), dtype=np.float32) * sigma, np.float32(0.0))
         valid &= z > 0
     if noise.disparity_step_px > 0 and noise.baseline_mm > 0:
-        fb = K[0, 0] * noise.baseline_mm
-        disparity = np.round(fb / np.where(valid, z, 1.0) / noise.disparity_step_px) * noise.disparity_step_px
-        z = np.where(valid & (disparity > 0), fb / np.maximum(disparity, 1e-12), 0.0)
+        fb = np.float32(K[0, 0] * noise.baseline_mm)
+        step = np.float32(noise.disparity_step_px)
+        disparity = np.round(fb / np.where(valid, z, np.float32(1.0)) / step) * step
+        z = np.where(valid & (disparity > 0), fb / np.maximum(disparity, np.float32(1e-12)), np.float32(0.0))
 
     drop = z <= 0
     if noise.projector_shadow and noise.baseline_mm > 0:
         drop |= _projector_shadow(z, K[0, 0], noise.baseline_mm)
     if noise.edge_drop > 0:
-        drop |= _depth_edges(z, noise.edge_mm) & (rng.random((h, w)) < noise.edge_drop)
+        drop |= _depth_edges(z, noise.edge_mm) & (rng.random((h, w), dtype=np.float32) < noise.edge_drop)
     if noise.grazing_max_deg > 0:
         start, stop = np.deg2rad(noise.grazing_start_deg), np.deg2rad(noise.grazing_max_deg)
         p = np.clip((theta - start) / max(stop - start, 1e-9), 0.0, 1.0)
-        drop |= rng.random((h, w)) < p
+        drop |= rng.random((h, w), dtype=np.float32) < p
     if noise.dropout > 0:
-        drop |= rng.random((h, w)) < noise.dropout
+        drop |= rng.random((h, w), dtype=np.float32) < noise.dropout
     drop |= (z < noise.min_range_mm) | (z > noise.max_range_mm)
     return np.where(drop, 0.0, z).astype(np.float32)

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from patchvote.bop import io
 from patchvote.errors import ConfigError
-from patchvote.geometry.camera import check_K
+from patchvote.geometry.camera import check_K, pixel_rays
 from patchvote.geometry.mesh import Mesh
 from patchvote.geometry.se3 import compose, invert, make_T, transform_points
 from patchvote.synth import appearance
@@ -227,17 +227,13 @@ def _distractor_shapes(rng: np.random.Generator) -> dict[object, Mesh]:
 
 
 # -------------------------------------------------------------------------------------- GT records
-def _ray_norms(K: np.ndarray, w: int, h: int) -> np.ndarray:
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
-    return np.sqrt(((u - K[0, 2]) / K[0, 0]) ** 2 + ((v - K[1, 2]) / K[1, 1]) ** 2 + 1.0).astype(np.float32)
-
-
 def visib_mask(depth_test: np.ndarray, depth_gt: np.ndarray, K: np.ndarray, delta: float = VISIB_DELTA_MM) -> np.ndarray:
     """bop_toolkit's visible mask (``visib_mode='bop19'``): where the object's own rendering ``depth_gt``
     exists and is not more than ``delta`` mm (as distance along the ray) behind the measured depth, or
     the measurement is missing. Args: depth_test, depth_gt (H, W) mm, 0 = none; K (3, 3).
     Returns: (H, W) bool."""
-    norms = _ray_norms(K, depth_test.shape[1], depth_test.shape[0])
+    rays = pixel_rays(K, depth_test.shape[1], depth_test.shape[0])
+    norms = np.sqrt(rays[..., 0] ** 2 + rays[..., 1] ** 2 + 1.0)
     d_test, d_gt = depth_test * norms, depth_gt * norms
     return (d_gt > 0) & ((d_gt - d_test <= delta) | (d_test == 0))
 
@@ -326,21 +322,21 @@ class _Generator:
 
     def _table(self, T_w2c: np.ndarray, half: np.ndarray, texture: np.ndarray):
         """Analytic table: depth (H, W) mm (0 off the table), texture colour (H, W, 3), normal (3,)."""
-        cam, K = self.camera, self.camera.K
-        u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
-        d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)
+        cam = self.camera
+        d = pixel_rays(cam.K, cam.width, cam.height)
         R, t = T_w2c[:3, :3], T_w2c[:3, 3]
         eye = -R.T @ t
-        d_w = d @ R  # ray directions in the world, z-component of the camera ray = 1
+        # Ray r = eye + s * R^T d (s = camera depth, d_z = 1) meets z = 0 at s = -eye_z / (R^T d)_z.
+        dz = d @ R[:, 2].astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = -eye[2] / d_w[..., 2]
-        p = eye + s[..., None] * d_w
-        on = (s > 0) & np.all(np.abs(p[..., :2]) <= half, axis=-1)
+            s = (-eye[2] / dz).astype(np.float32)
+        px = eye[0] + s * (d @ R[:, 0].astype(np.float32))
+        py = eye[1] + s * (d @ R[:, 1].astype(np.float32))
+        on = (s > 0) & (np.abs(px) <= half[0]) & (np.abs(py) <= half[1])
         depth = np.where(on, s, 0.0).astype(np.float32)
         n = texture.shape[0]
-        tu = np.clip(((p[..., 0] + half[0]) / (2 * half[0]) * (n - 1)), 0, n - 1)
-        tv = np.clip(((p[..., 1] + half[1]) / (2 * half[1]) * (n - 1)), 0, n - 1)
-        tu, tv = np.nan_to_num(tu).astype(np.int64), np.nan_to_num(tv).astype(np.int64)
+        tu = np.where(on, (px + half[0]) / (2 * half[0]) * (n - 1), 0).astype(np.int64)
+        tv = np.where(on, (py + half[1]) / (2 * half[1]) * (n - 1), 0).astype(np.int64)
         return depth, texture[tv, tu], R @ np.array([0.0, 0.0, 1.0])
 
     def render_image(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
