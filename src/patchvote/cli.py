@@ -159,3 +159,44 @@ def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the demo end to end (no external data needed)")
     p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     p.set_defaults(run=_run_demo)
+
+
+@command
+def _evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="score a results CSV: ADD(-S), F1, BOP19 AR (VSD, MSSD, MSPD)",
+                       description="Score pose estimates (a BOP results CSV) against a BOP dataset's ground truth. "
+                                   "Prints a table per object and writes every number to a JSON file.")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, models[_eval]/, SPLIT/)")
+    p.add_argument("--results", required=True, help="results CSV (scene_id,im_id,obj_id,score,R,t,time)")
+    p.add_argument("--split", default=None, help="dataset split (default: from the CSV name METHOD_DATASET-SPLIT.csv, else 'test')")
+    p.add_argument("--out", default=None, help="JSON output (default: NAME_eval.json beside the CSV)")
+    p.add_argument("--metrics", default="add,f1,bop", help="comma-separated subset of add,f1,bop (default: all)")
+    p.set_defaults(run=_run_evaluate)
+
+
+def _run_evaluate(args) -> int:
+    from pathlib import Path
+
+    from patchvote import metrics
+    from patchvote.bop.dataset import BopDataset
+    from patchvote.bop.io import save_json
+    from patchvote.bop.results import parse_result_name, read_results
+    from patchvote.errors import ConfigError
+
+    results = Path(args.results)
+    chosen = tuple(m.strip() for m in args.metrics.split(",") if m.strip())
+    if not chosen or set(chosen) - set(metrics.METRICS):
+        raise ConfigError(f"--metrics: expected a comma-separated subset of {','.join(metrics.METRICS)}, got '{args.metrics}'")
+    split = args.split
+    if split is None:
+        try:
+            split = parse_result_name(results)["split"]
+        except PatchvoteError:
+            split = "test"
+    rows = read_results(results, check_name=False)
+    result = metrics.evaluate(BopDataset(args.dataset, split), rows, chosen, results_path=results)
+    out = Path(args.out) if args.out else results.with_name(f"{results.stem}_eval.json")
+    save_json(out, result)
+    print(metrics.format_table(result))
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,521 @@
+"""Pose errors and scores of 6D object pose estimation, as the BOP toolkit defines them.
+
+Symbols as in the papers: an estimated pose (R_e (3, 3), t_e (3,) mm) and a ground-truth pose (R_g, t_g),
+both model to camera; ``pts`` (N, 3) mm model points in the model frame; ``d`` the object diameter, mm;
+K (3, 3) intrinsics; ``syms`` (S, 4, 4) symmetry transformations T_m2m of the model, identity first.
+
+- ADD, ADD-S (``adi``): Hinterstoisser et al., ACCV 2012. ADD(-S) takes ADD-S for the objects that
+  models_info.json marks symmetric (discrete or continuous symmetries), ADD otherwise.
+- VSD: Hodan et al., ECCVW 2016 / ECCV 2018, "step" cost, BOP19 visibility (missing depth = visible).
+- MSSD, MSPD and the average recall AR: BOP Challenge 2019.
+
+One deliberate difference from bop_toolkit: the depth images VSD compares are rendered by ray casting
+(Open3D, :class:`patchvote.synth.render.Renderer`) through each pixel centre, where bop_toolkit
+rasterises with OpenGL. Inside a silhouette both give the depth of the surface hit by that pixel's ray;
+along the silhouette a boundary pixel can be covered by one renderer and not by the other.
+
+Dataset-level scores (:func:`evaluate`) follow bop_toolkit's ``eval_calc_errors`` / ``eval_calc_scores``
+(localization task, ``n_top = -1``): per target (scene, image, object, inst_count) the ``inst_count``
+best-scored estimates are matched greedily, by descending score, to the ground truths of that object
+that are *valid* (the object is a target of the image and its visib_fract >= 0.1); a match needs an error
+below the threshold, each ground truth is matched at most once, and the match is made anew at every
+threshold. Invalid ground truths neither count nor penalise.
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from patchvote.bop import io
+from patchvote.bop.dataset import BopDataset
+from patchvote.bop.results import ResultRow
+from patchvote.errors import BopFormatError, ConfigError
+from patchvote.geometry.rotations import axis_angle_to_matrix
+from patchvote.geometry.se3 import make_T, transform_points
+from patchvote.synth.render import Renderer
+
+__all__ = [
+    "add", "adi", "add_or_adi", "mssd", "mspd", "vsd", "vsd_from_distances",
+    "symmetry_transformations", "depth_to_distance", "visibility_masks",
+    "match_greedy", "precision_recall_f1", "auc",
+    "EvalSettings", "METRICS", "evaluate", "format_table",
+]
+
+METRICS = ("add", "f1", "bop")
+_BOP19_THS = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))  # 0.05, 0.10, ..., 0.50
+
+
+# --------------------------------------------------------------------------------------- pose errors
+def _posed(R: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return transform_points(make_T(R, t), np.asarray(pts, dtype=np.float64))
+
+
+def add(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray) -> float:
+    """ADD: mean distance between the model points moved by the two poses. Returns mm."""
+    return float(np.linalg.norm(_posed(R_e, t_e, pts) - _posed(R_g, t_g, pts), axis=1).mean())
+
+
+def adi(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray) -> float:
+    """ADD-S: mean over the points in the ground-truth pose of the distance to the nearest point in the
+    estimated pose (KD-tree). Returns mm."""
+    dist, _ = cKDTree(_posed(R_e, t_e, pts)).query(_posed(R_g, t_g, pts), k=1)
+    return float(dist.mean())
+
+
+def add_or_adi(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray,
+               symmetric: bool) -> float:
+    """ADD(-S): ADD-S for a symmetric object, ADD otherwise. Returns mm."""
+    return (adi if symmetric else add)(R_e, t_e, R_g, t_g, pts)
+
+
+def symmetry_transformations(info: io.ModelInfo, max_sym_disc_step: float = 0.01) -> np.ndarray:
+    """The model's symmetries as bop_toolkit's ``get_symmetry_transformations``: the identity and the
+    discrete symmetries, each composed with every step of each continuous symmetry discretised into
+    ceil(pi / max_sym_disc_step) rotations about its axis (through its offset).
+
+    Args: info: models_info entry; max_sym_disc_step: the largest fraction of the diameter that the
+    point farthest from the axis travels between consecutive steps. Returns: (S, 4, 4) T_m2m, identity first.
+    """
+    discrete = [np.eye(4)] + [np.asarray(s, dtype=np.float64) for s in info.symmetries_discrete]
+    continuous = []
+    for axis, offset in info.symmetries_continuous:
+        n = int(np.ceil(np.pi / max_sym_disc_step))
+        axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+        for R in axis_angle_to_matrix(np.arange(n)[:, None] * (2 * np.pi / n) * axis):
+            continuous.append(make_T(R, offset - R @ offset))
+    if not continuous:
+        return np.stack(discrete)
+    return np.stack([c @ s for s in discrete for c in continuous])
+
+
+def _symmetric_gt_points(R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray, syms: np.ndarray) -> np.ndarray:
+    """(S, N, 3): the model points in the ground-truth pose composed with each symmetry."""
+    return transform_points(make_T(R_g, t_g) @ np.asarray(syms, dtype=np.float64), np.asarray(pts, dtype=np.float64))
+
+
+def mssd(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray,
+         syms: np.ndarray) -> float:
+    """MSSD: min over the symmetries of the max over the model points of the 3D distance. Returns mm."""
+    diff = _posed(R_e, t_e, pts)[None] - _symmetric_gt_points(R_g, t_g, pts, syms)
+    return float(np.linalg.norm(diff, axis=-1).max(axis=1).min())
+
+
+def mspd(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, K: np.ndarray, pts: np.ndarray,
+         syms: np.ndarray) -> float:
+    """MSPD: min over the symmetries of the max over the model points of the distance between their
+    projections. Points must lie in front of the camera. Returns px."""
+    K = np.asarray(K, dtype=np.float64)
+    p_e = _posed(R_e, t_e, pts) @ K.T
+    p_g = _symmetric_gt_points(R_g, t_g, pts, syms) @ K.T
+    diff = p_e[None, :, :2] / p_e[None, :, 2:] - p_g[..., :2] / p_g[..., 2:]
+    return float(np.linalg.norm(diff, axis=-1).max(axis=1).min())
+
+
+def depth_to_distance(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Depth image (H, W) mm, 0 = none -> distance image (H, W) float64 mm: the distance of each pixel's
+    3D point from the camera centre, 0 where the depth is 0."""
+    h, w = depth.shape
+    x = (np.arange(w) - K[0, 2]) / K[0, 0]
+    y = (np.arange(h) - K[1, 2]) / K[1, 1]
+    return np.asarray(depth, dtype=np.float64) * np.sqrt(x[None, :] ** 2 + y[:, None] ** 2 + 1.0)
+
+
+def _visible(dist_test: np.ndarray, dist_model: np.ndarray, delta: float) -> np.ndarray:
+    # BOP19 mode: visible where the model is at most delta behind the scene, or the scene has no depth.
+    diff = dist_model.astype(np.float32) - dist_test.astype(np.float32)
+    return ((diff <= delta) | (dist_test == 0)) & (dist_model > 0)
+
+
+def visibility_masks(dist_test: np.ndarray, dist_gt: np.ndarray, dist_est: np.ndarray,
+                     delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Visible surface masks (H, W) bool of the model in the ground-truth and the estimated pose, from
+    distance images mm (bop_toolkit ``visib_mode='bop19'``). The estimate's mask also holds the pixels
+    of the ground truth's visible mask that it covers (Hodan et al. 2016, eq. 14)."""
+    visib_gt = _visible(dist_test, dist_gt, delta)
+    visib_est = _visible(dist_test, dist_est, delta) | (visib_gt & (dist_est > 0))
+    return visib_gt, visib_est
+
+
+def vsd_from_distances(dist_test: np.ndarray, dist_gt: np.ndarray, dist_est: np.ndarray, delta: float,
+                       taus: tuple[float, ...], diameter: float) -> np.ndarray:
+    """VSD from distance images (H, W) mm of the scene and of the model rendered alone in the
+    ground-truth and the estimated pose. taus: misalignment tolerances as fractions of ``diameter`` mm.
+    Returns: (len(taus),) errors in [0, 1]; all 1 when neither pose shows a visible pixel."""
+    visib_gt, visib_est = visibility_masks(dist_test, dist_gt, dist_est, delta)
+    inter, union = visib_gt & visib_est, visib_gt | visib_est
+    n_union = int(union.sum())
+    if n_union == 0:
+        return np.ones(len(taus))
+    n_complement = n_union - int(inter.sum())
+    dists = np.abs(dist_gt[inter] - dist_est[inter]) / diameter
+    return np.array([(int((dists >= tau).sum()) + n_complement) / n_union for tau in taus])
+
+
+def vsd(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, depth_test: np.ndarray,
+        K: np.ndarray, renderer: Renderer, obj_id: int, diameter: float, delta: float = 15.0,
+        taus: tuple[float, ...] = _BOP19_THS) -> np.ndarray:
+    """VSD (Visible Surface Discrepancy), step cost, tolerances relative to the diameter (BOP19).
+
+    Args: depth_test (H, W) mm scene depth, 0 = missing; renderer holding the model under ``obj_id``;
+    diameter mm; delta mm visibility tolerance; taus fractions of the diameter.
+    Returns: (len(taus),) errors in [0, 1].
+    """
+    h, w = depth_test.shape
+    dist_test = depth_to_distance(depth_test, K)
+    dist_gt, dist_est = (depth_to_distance(renderer.render(K, w, h, [(obj_id, make_T(R, t))]).depth, K)
+                         for R, t in ((R_g, t_g), (R_e, t_e)))
+    return vsd_from_distances(dist_test, dist_gt, dist_est, delta, taus, diameter)
+
+
+def _sphere_projections_overlap(radius: float, t_e: np.ndarray, t_g: np.ndarray) -> bool:
+    """bop_toolkit's test whether the projections of the bounding spheres of the two poses overlap
+    (approximated); VSD is 1 where they do not."""
+    if t_e[2] == 0 or t_g[2] == 0:
+        return False
+    return bool(np.linalg.norm(t_e[:2] / t_e[2] - t_g[:2] / t_g[2]) < radius * (1 / t_e[2] + 1 / t_g[2]))
+
+
+# ------------------------------------------------------------------------------- matching and scores
+def match_greedy(errors: np.ndarray, scores: np.ndarray, threshold: float,
+                 gt_valid: np.ndarray | None = None) -> np.ndarray:
+    """Match estimates to ground truths (bop_toolkit ``match_poses``): in the order of decreasing score
+    (ties: input order), each estimate takes the not yet matched valid ground truth with the lowest
+    error, provided that error is below ``threshold``.
+
+    Args: errors (E, G); scores (E,); gt_valid (G,) bool or None (all valid).
+    Returns: (E,) int, the matched ground-truth index per estimate, -1 for none.
+    """
+    errors = np.asarray(errors, dtype=np.float64).reshape(len(scores), -1)
+    free = np.ones(errors.shape[1], dtype=bool) if gt_valid is None else np.array(gt_valid, dtype=bool)
+    match = np.full(len(scores), -1)
+    for e in np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable"):
+        cand = np.where(free & (errors[e] < threshold), errors[e], np.inf)
+        if np.isfinite(cand).any():
+            match[e] = int(np.argmin(cand))
+            free[match[e]] = False
+    return match
+
+
+def precision_recall_f1(tp: int, fp: int, fn: int) -> dict[str, float]:
+    """Precision tp/(tp+fp), recall tp/(tp+fn) and F1, their harmonic mean; 0 where undefined."""
+    p = tp / (tp + fp) if tp + fp else 0.0
+    r = tp / (tp + fn) if tp + fn else 0.0
+    return {"precision": p, "recall": r, "f1": 2 * p * r / (p + r) if p + r else 0.0}
+
+
+def auc(errors: np.ndarray, max_threshold: float) -> float:
+    """Area under the accuracy-vs-threshold curve for thresholds in [0, max_threshold], normalised to
+    [0, 1]: accuracy(t) is the fraction of errors below t; computed exactly as the mean of
+    max(0, 1 - error / max_threshold). Args: errors (M,) (inf for a miss). Returns: 0 when M = 0."""
+    errors = np.asarray(errors, dtype=np.float64)
+    return float(np.clip(1.0 - errors / max_threshold, 0.0, 1.0).mean()) if errors.size else 0.0
+
+
+# ------------------------------------------------------------------------------ dataset evaluation
+@dataclass(frozen=True)
+class EvalSettings:
+    """The evaluation's thresholds, BOP19 defaults. Fractions of the object diameter d unless noted.
+
+    add_th: ADD(-S) correct below add_th·d (also the F1 criterion); its AUC spans [0, add_th·d].
+    vsd_delta mm; vsd_taus, vsd_ths, mssd_ths: ·d (VSD thresholds are on its [0, 1] value);
+    mspd_ths: px for a 640 px wide image (errors are scaled by 640 / width); visib_gt_min: ground truths
+    less visible than this are ignored; max_sym_disc_step: see :func:`symmetry_transformations`.
+    """
+
+    add_th: float = 0.1
+    vsd_delta: float = 15.0
+    vsd_taus: tuple[float, ...] = _BOP19_THS
+    vsd_ths: tuple[float, ...] = _BOP19_THS
+    mssd_ths: tuple[float, ...] = _BOP19_THS
+    mspd_ths: tuple[float, ...] = tuple(float(x) for x in np.arange(5, 51, 5))
+    visib_gt_min: float = 0.1
+    max_sym_disc_step: float = 0.01
+
+
+@dataclass
+class _Tally:
+    """Running counts of one object."""
+
+    n_gt: int = 0
+    add_errors: list = field(default_factory=list)
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    ignored: int = 0
+    vsd_tp: np.ndarray | None = None
+    mssd_tp: np.ndarray | None = None
+    mspd_tp: np.ndarray | None = None
+
+
+def _check_rows(dataset: BopDataset, rows: list[ResultRow], obj_ids: set[int], where: Path) -> dict:
+    """Group the rows by (scene, image, object), after checking every id against the dataset."""
+    scenes = set(dataset.scene_ids())
+    images: dict[int, set[int]] = {}
+    grouped: dict[tuple[int, int, int], list[ResultRow]] = defaultdict(list)
+    for i, r in enumerate(rows):
+        ids = f"scene {r.scene_id}, image {r.im_id}, object {r.obj_id}"
+        if r.obj_id not in obj_ids:
+            raise BopFormatError(where, f"{ids}: object {r.obj_id} is not in the dataset (objects: "
+                                        f"{sorted(obj_ids)})", f"row {i + 1}")
+        if r.scene_id not in scenes:
+            raise BopFormatError(where, f"{ids}: scene {r.scene_id} is not in split '{dataset.split}' "
+                                        f"(scenes: {sorted(scenes)})", f"row {i + 1}")
+        if r.scene_id not in images:
+            images[r.scene_id] = set(dataset.scene_camera(r.scene_id))
+        if r.im_id not in images[r.scene_id]:
+            raise BopFormatError(where, f"{ids}: image {r.im_id} is not in scene {r.scene_id} of split "
+                                        f"'{dataset.split}'", f"row {i + 1}")
+        grouped[(r.scene_id, r.im_id, r.obj_id)].append(r)
+    return grouped
+
+
+def _targets(dataset: BopDataset, visib_gt_min: float) -> tuple[list[dict[str, int]], str]:
+    """test_targets_bop19.json, or, without it, every object with a ground truth at least
+    visib_gt_min visible in each image of the split (inst_count = their number)."""
+    path = dataset.root / "test_targets_bop19.json"
+    if path.exists():
+        return dataset.test_targets(), path.name
+    targets = []
+    for scene_id in dataset.scene_ids():
+        gts, infos = dataset.scene_gt(scene_id), dataset.scene_gt_info(scene_id)
+        for im_id in sorted(gts):
+            counts: dict[int, int] = defaultdict(int)
+            for g, info in zip(gts[im_id], infos.get(im_id, [])):
+                counts[g.obj_id] += info.visib_fract >= visib_gt_min
+            targets += [{"scene_id": scene_id, "im_id": im_id, "obj_id": o, "inst_count": n}
+                        for o, n in sorted(counts.items()) if n > 0]
+    return targets, f"derived from scene_gt_info.json (visib_fract >= {visib_gt_min})"
+
+
+def _time_per_image(rows: list[ResultRow]) -> float:
+    """bop19_average_time_per_image: the mean over images of the image's time; -1 if any is missing."""
+    times = {(r.scene_id, r.im_id): r.time for r in rows}
+    if not times or min(times.values()) < 0:
+        return -1.0
+    return float(np.mean(list(times.values())))
+
+
+def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...] = METRICS,
+             settings: EvalSettings = EvalSettings(), models_dir: str | None = None,
+             results_path: str | Path | None = None, progress: bool = True) -> dict:
+    """Score pose estimates against a BOP dataset's ground truth.
+
+    Args:
+        dataset: the dataset and split; its scenes need scene_gt.json and scene_gt_info.json, and depth
+            images for VSD.
+        rows: the estimates (a results CSV, :func:`patchvote.bop.results.read_results`).
+        metrics: any of "add" (ADD(-S) accuracy at add_th·d and its AUC), "f1" (precision, recall and
+            F1 of all estimates, matched under ADD(-S) < add_th·d; estimates matched to an ignored ground
+            truth are left out), "bop" (BOP19 AR_VSD, AR_MSSD, AR_MSPD and AR, their mean).
+        models_dir: the models to score with; default ``models_eval`` when the dataset has it (as BOP
+            does), else ``models``. Their vertices are the points of ADD, MSSD and MSPD.
+        results_path: named in the errors about bad rows.
+    Returns:
+        A JSON-able dict: ``objects`` (per object id), ``mean`` (mean over the objects that have valid
+        ground truths) and ``all`` (pooled over every ground truth; its AR is bop_toolkit's
+        ``bop19_average_recall``), with the counts and settings used. Fractions in [0, 1].
+    Raises:
+        ConfigError for an unknown metric; BopFormatError for rows naming unknown objects, scenes or
+        images, or for missing ground-truth files or depth images.
+    """
+    from tqdm import tqdm
+
+    unknown = set(metrics) - set(METRICS)
+    if unknown or not metrics:
+        raise ConfigError(f"metrics: expected some of {', '.join(METRICS)}, got {', '.join(metrics) or 'none'}")
+    models_dir = models_dir or ("models_eval" if (dataset.root / "models_eval").is_dir() else dataset.models_dir.name)
+    models = BopDataset(dataset.root, dataset.split, models_dir=models_dir)
+    infos = models.models_info
+    grouped = _check_rows(dataset, rows, set(infos), Path(results_path or "results"))
+    targets, targets_source = _targets(dataset, settings.visib_gt_min)
+    by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
+    for t in targets:
+        if t["obj_id"] not in infos:
+            raise BopFormatError(dataset.root / "test_targets_bop19.json", f"object {t['obj_id']} is not in "
+                                 f"{models_dir}/models_info.json", f"scene {t['scene_id']} image {t['im_id']}")
+        by_image[(t["scene_id"], t["im_id"])][t["obj_id"]] = t["inst_count"]
+
+    obj_ids = sorted({o for objs in by_image.values() for o in objs}
+                     | {o for (s, i, o) in grouped if (s, i) in by_image})
+    meshes = {o: models.model(o) for o in obj_ids}
+    pts = {o: m.vertices for o, m in meshes.items()}
+    syms = {o: symmetry_transformations(infos[o], settings.max_sym_disc_step) for o in obj_ids} if "bop" in metrics else {}
+    renderer = Renderer(meshes) if "bop" in metrics else None
+    width = dataset.camera.width if "bop" in metrics else 0
+    tallies = {o: _Tally() for o in obj_ids}
+    n_eval = 0
+
+    scene_files: dict[int, tuple] = {}
+    for scene_id, im_id in tqdm(sorted(by_image), desc="evaluate", unit="image", disable=not progress):
+        if scene_id not in scene_files:
+            gt_path = dataset.scene_dir(scene_id) / "scene_gt_info.json"
+            if not gt_path.exists():
+                raise BopFormatError(gt_path, "missing; evaluation needs each ground truth's visib_fract")
+            scene_files = {scene_id: (dataset.scene_camera(scene_id), dataset.scene_gt(scene_id),
+                                      dataset.scene_gt_info(scene_id))}
+        cams, gts, gt_infos = scene_files[scene_id]
+        if im_id not in cams or im_id not in gts or im_id not in gt_infos:
+            raise BopFormatError(dataset.scene_dir(scene_id), f"image {im_id} is a target but lacks a camera, "
+                                 "ground truth or ground-truth info entry")
+        frame = dataset.frame(scene_id, im_id, cams[im_id], gts[im_id], gt_infos[im_id], load_rgb=False, load_masks=False)
+        if "bop" in metrics and frame.depth is None:
+            raise BopFormatError(dataset.scene_dir(scene_id) / "depth" / f"{im_id:06d}.png", "depth image needed for VSD not found")
+        inst_counts = by_image[(scene_id, im_id)]
+        dist_test = depth_to_distance(frame.depth, frame.K) if "bop" in metrics else None
+        dist_gt_cache: dict[int, np.ndarray] = {}
+
+        def distance_render(obj_id: int, T: np.ndarray) -> np.ndarray:
+            h, w = frame.depth.shape
+            return depth_to_distance(renderer.render(frame.K, w, h, [(obj_id, T)]).depth, frame.K)
+
+        for obj_id in sorted(set(inst_counts) | {o for (s, i, o) in grouped if (s, i) == (scene_id, im_id)}):
+            tally, info, P = tallies[obj_id], infos[obj_id], pts[obj_id]
+            d = info.diameter
+            insts = [x for x in frame.instances if x.obj_id == obj_id]
+            valid = np.array([obj_id in inst_counts and x.info.visib_fract >= settings.visib_gt_min for x in insts], dtype=bool)
+            ests = sorted(grouped.get((scene_id, im_id, obj_id), []), key=lambda r: -r.score)
+            scores = np.array([r.score for r in ests])
+            n_top = inst_counts.get(obj_id, 0)
+            top = ests[:n_top]
+            n_eval += len(top)
+            tally.n_gt += int(valid.sum())
+            if "add" in metrics or "f1" in metrics:
+                # ADD(-S) / d; bop_toolkit's "ad" shortcut: infinite when the bounding spheres do not overlap.
+                e_add = np.array([[add_or_adi(r.R, r.t, x.T_m2c[:3, :3], x.T_m2c[:3, 3], P, info.symmetric) / d
+                                   if np.linalg.norm(r.t - x.T_m2c[:3, 3]) < d else np.inf for x in insts]
+                                  for r in ests]).reshape(len(ests), len(insts))
+            if "add" in metrics and valid.any():
+                m = match_greedy(e_add[:n_top], scores[:n_top], settings.add_th, valid)
+                err = np.full(len(insts), np.inf)
+                err[m[m >= 0]] = e_add[:n_top][m >= 0, m[m >= 0]]
+                tally.add_errors += err[valid].tolist()
+            if "f1" in metrics:
+                m = match_greedy(e_add, scores, settings.add_th)
+                hit = m[m >= 0]
+                tally.tp += int(valid[hit].sum())
+                tally.ignored += int((~valid[hit]).sum())
+                tally.fp += int((m < 0).sum())
+                tally.fn += int(valid.sum() - valid[hit].sum())
+            if "bop" in metrics and valid.any():
+                e_vsd = np.ones((len(top), len(insts), len(settings.vsd_taus)))
+                e_mssd = np.full((len(top), len(insts)), np.inf)
+                e_mspd = np.zeros((len(top), len(insts)))
+                for a, r in enumerate(top):
+                    dist_est = None
+                    for b, x in enumerate(insts):
+                        R_g, t_g = x.T_m2c[:3, :3], x.T_m2c[:3, 3]
+                        if _sphere_projections_overlap(0.5 * d, r.t, t_g):
+                            if dist_est is None:
+                                dist_est = distance_render(obj_id, r.T_m2c)
+                            if x.gt_id not in dist_gt_cache:
+                                dist_gt_cache[x.gt_id] = distance_render(obj_id, x.T_m2c)
+                            e_vsd[a, b] = vsd_from_distances(dist_test, dist_gt_cache[x.gt_id], dist_est,
+                                                             settings.vsd_delta, settings.vsd_taus, d)
+                        if np.linalg.norm(r.t - t_g) < d:
+                            e_mssd[a, b] = mssd(r.R, r.t, R_g, t_g, P, syms[obj_id]) / d
+                        e_mspd[a, b] = mspd(r.R, r.t, R_g, t_g, frame.K, P, syms[obj_id]) * 640.0 / width
+                s = scores[:n_top]
+
+                def n_matched(errors: np.ndarray, ths: tuple[float, ...]) -> np.ndarray:
+                    return np.array([(match_greedy(errors, s, th, valid) >= 0).sum() for th in ths])
+
+                tally.vsd_tp = (0 if tally.vsd_tp is None else tally.vsd_tp) + np.stack(
+                    [n_matched(e_vsd[..., k], settings.vsd_ths) for k in range(len(settings.vsd_taus))])
+                tally.mssd_tp = (0 if tally.mssd_tp is None else tally.mssd_tp) + n_matched(e_mssd, settings.mssd_ths)
+                tally.mspd_tp = (0 if tally.mspd_tp is None else tally.mspd_tp) + n_matched(e_mspd, settings.mspd_ths)
+
+    out = {
+        "dataset": str(dataset.root), "split": dataset.split, "models": models_dir, "targets": targets_source,
+        "metrics": [m for m in METRICS if m in metrics], "settings": asdict(settings),
+        "counts": {"estimates": len(rows), "estimates_evaluated": n_eval, "images": len(by_image),
+                   "targets": len(targets), "gt_valid": sum(t.n_gt for t in tallies.values())},
+        "multi_instance": any(t["inst_count"] > 1 for t in targets),
+        "time_per_image_s": _time_per_image(rows),
+        "objects": {str(o): _scores(tallies[o], metrics, settings, infos[o]) for o in obj_ids},
+    }
+    out["mean"] = _mean(out["objects"])
+    out["all"] = _scores(_pooled(tallies.values(), settings), metrics, settings, None)
+    return out
+
+
+def _pooled(tallies, settings: EvalSettings) -> _Tally:
+    total = _Tally()
+    for t in tallies:
+        total.n_gt += t.n_gt
+        total.add_errors += t.add_errors
+        total.tp, total.fp, total.fn, total.ignored = total.tp + t.tp, total.fp + t.fp, total.fn + t.fn, total.ignored + t.ignored
+        for k in ("vsd_tp", "mssd_tp", "mspd_tp"):
+            if getattr(t, k) is not None:
+                setattr(total, k, getattr(t, k) + (0 if getattr(total, k) is None else getattr(total, k)))
+    return total
+
+
+def _scores(t: _Tally, metrics: tuple[str, ...], settings: EvalSettings, info: io.ModelInfo | None) -> dict:
+    """One object's (or the pooled) numbers. ADD errors are kept relative to the diameter."""
+    out: dict = {"n_gt": t.n_gt}
+    if info is not None:
+        out.update(diameter=info.diameter, symmetric=info.symmetric)
+    if "add" in metrics:
+        errors = np.array(t.add_errors)
+        out["add"] = None if t.n_gt == 0 else {
+            **({"error": "ADD-S" if info.symmetric else "ADD"} if info is not None else {}),
+            "accuracy": float((errors < settings.add_th).mean()), "auc": auc(errors, settings.add_th)}
+    if "f1" in metrics:
+        out["f1"] = None if t.tp + t.fp + t.fn == 0 else {
+            "tp": t.tp, "fp": t.fp, "fn": t.fn, "ignored": t.ignored, **precision_recall_f1(t.tp, t.fp, t.fn)}
+    if "bop" in metrics:
+        if t.n_gt == 0:
+            out["bop"] = None
+        else:
+            rec = {k: getattr(t, f"{k}_tp") / t.n_gt for k in ("vsd", "mssd", "mspd")}
+            ar = {f"ar_{k}": float(v.mean()) for k, v in rec.items()}
+            out["bop"] = {**ar, "ar": float(np.mean(list(ar.values()))),
+                          **{f"recall_{k}": v.tolist() for k, v in rec.items()}}
+    return out
+
+
+def _mean(objects: dict) -> dict:
+    """Mean over the objects that have the number (objects without valid ground truth are left out)."""
+    out: dict = {}
+    for metric, keys in (("add", ("accuracy", "auc")), ("f1", ("precision", "recall", "f1")),
+                         ("bop", ("ar_vsd", "ar_mssd", "ar_mspd", "ar"))):
+        blocks = [o[metric] for o in objects.values() if o.get(metric)]
+        if any(metric in o for o in objects.values()):
+            out[metric] = {k: float(np.mean([b[k] for b in blocks])) for k in keys} if blocks else None
+    return out
+
+
+def format_table(result: dict) -> str:
+    """The per-object table of an :func:`evaluate` result, in percent: ADD(-S) accuracy at add_th·d and
+    AUC, F1 (when some target has several instances), AR_VSD, AR_MSSD, AR_MSPD and AR."""
+    metrics = result["metrics"]
+    th = result["settings"]["add_th"]
+    cols: list[tuple[str, str, str]] = [("add", "accuracy", f"ADD(-S)@{th:g}d"), ("add", "auc", "AUC")]
+    if result["multi_instance"] or set(metrics) == {"f1"}:
+        cols.append(("f1", "f1", "F1"))
+    cols += [("bop", "ar_vsd", "AR_VSD"), ("bop", "ar_mssd", "AR_MSSD"), ("bop", "ar_mspd", "AR_MSPD"), ("bop", "ar", "AR")]
+    cols = [c for c in cols if c[0] in metrics]
+    head = ["object", "n_gt", "error"] + [c[2] for c in cols]
+
+    def cells(name: str, block: dict) -> list[str]:
+        err = (block.get("add") or {}).get("error", "")
+        row = [name, str(block["n_gt"]) if "n_gt" in block else "", err]
+        for metric, key, _ in cols:
+            v = (block.get(metric) or {}).get(key)
+            row.append("-" if v is None else f"{100 * v:.1f}")
+        return row
+
+    lines = [cells(o, b) for o, b in result["objects"].items()]
+    lines += [cells("mean", result["mean"]), cells("all", result["all"])]
+    widths = [max(len(r[i]) for r in [head] + lines) for i in range(len(head))]
+    fmt = lambda r: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    rule = "-" * len(fmt(head))
+    body = [fmt(head), rule] + [fmt(r) for r in lines[:-2]] + [rule] + [fmt(r) for r in lines[-2:]]
+    note = (f"{result['split']} of {result['dataset']}: {result['counts']['gt_valid']} ground truths "
+            f"(visib_fract >= {result['settings']['visib_gt_min']:g}), {result['counts']['estimates']} estimates; "
+            "percent; 'mean' over objects, 'all' over instances (BOP's AR)")
+    return "\n".join(body + [note])
