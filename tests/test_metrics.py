@@ -323,7 +323,7 @@ def test_evaluate_one_miss_and_the_top_n_rule(tiny):
     rows = gt_rows() + [ResultRow(1, 1, 2, 5.0, I3, np.array([0.0, 0, 900]), 1.25)]
     res = metrics.evaluate(BopDataset(tiny), rows, metrics=("bop",), progress=False)
     assert res["objects"]["2"]["bop"]["ar"] == pytest.approx(2 / 3)
-    assert "add" not in res["objects"]["2"] and res["counts"]["estimates_evaluated"] == 5
+    assert "add" not in res["objects"]["2"] and res["counts"]["estimates_top_n"] == 5
 
 
 def test_evaluate_rejects_bad_rows(tiny):

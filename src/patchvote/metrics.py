@@ -24,7 +24,7 @@ threshold. Invalid ground truths neither count nor penalise.
 from __future__ import annotations
 
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -238,17 +238,31 @@ class EvalSettings:
 
 @dataclass
 class _Tally:
-    """Running counts of one object."""
+    """Running counts of one object (or of all): valid ground truths; ADD(-S)/d of each valid ground
+    truth's match (inf for none); F1 counts; true positives per VSD (tau, threshold), MSSD and MSPD
+    threshold."""
 
-    n_gt: int = 0
-    add_errors: list = field(default_factory=list)
-    tp: int = 0
-    fp: int = 0
-    fn: int = 0
-    ignored: int = 0
-    vsd_tp: np.ndarray | None = None
-    mssd_tp: np.ndarray | None = None
-    mspd_tp: np.ndarray | None = None
+    n_gt: int
+    add_errors: list
+    tp: int
+    fp: int
+    fn: int
+    ignored: int
+    vsd_tp: np.ndarray
+    mssd_tp: np.ndarray
+    mspd_tp: np.ndarray
+
+    @classmethod
+    def empty(cls, s: EvalSettings) -> "_Tally":
+        return cls(0, [], 0, 0, 0, 0, np.zeros((len(s.vsd_taus), len(s.vsd_ths)), dtype=int),
+                   np.zeros(len(s.mssd_ths), dtype=int), np.zeros(len(s.mspd_ths), dtype=int))
+
+    def __iadd__(self, o: "_Tally") -> "_Tally":
+        self.n_gt += o.n_gt
+        self.add_errors += o.add_errors
+        self.tp, self.fp, self.fn, self.ignored = self.tp + o.tp, self.fp + o.fp, self.fn + o.fn, self.ignored + o.ignored
+        self.vsd_tp, self.mssd_tp, self.mspd_tp = self.vsd_tp + o.vsd_tp, self.mssd_tp + o.mssd_tp, self.mspd_tp + o.mspd_tp
+        return self
 
 
 def _check_rows(dataset: BopDataset, rows: list[ResultRow], obj_ids: set[int], where: Path) -> dict:
@@ -299,6 +313,87 @@ def _time_per_image(rows: list[ResultRow]) -> float:
     return float(np.mean(list(times.values())))
 
 
+class _DistanceRenders:
+    """The distance images (H, W) mm of one frame: the scene's, and of each object rendered alone at a
+    pose, each pose rendered once."""
+
+    def __init__(self, renderer: Renderer, depth: np.ndarray, K: np.ndarray):
+        self.renderer, self.K, self.shape = renderer, K, depth.shape
+        self.scene = depth_to_distance(depth, K)
+        self._cache: dict[tuple[int, bytes], np.ndarray] = {}
+
+    def __call__(self, obj_id: int, T_m2c: np.ndarray) -> np.ndarray:
+        key = (obj_id, T_m2c.tobytes())
+        if key not in self._cache:
+            h, w = self.shape
+            self._cache[key] = depth_to_distance(self.renderer.render(self.K, w, h, [(obj_id, T_m2c)]).depth, self.K)
+        return self._cache[key]
+
+
+def _ad_errors(ests: list[ResultRow], insts: list, info: io.ModelInfo, pts: np.ndarray) -> np.ndarray:
+    """(E, G) ADD(-S) / d; infinite where the bounding spheres do not overlap (bop_toolkit's "ad")."""
+    d = info.diameter
+    e = [[add_or_adi(r.R, r.t, x.T_m2c[:3, :3], x.T_m2c[:3, 3], pts, info.symmetric) / d
+          if np.linalg.norm(r.t - x.T_m2c[:3, 3]) < d else np.inf for x in insts] for r in ests]
+    return np.array(e, dtype=np.float64).reshape(len(ests), len(insts))
+
+
+def _bop_errors(top: list[ResultRow], insts: list, obj_id: int, info: io.ModelInfo, pts: np.ndarray,
+                syms: np.ndarray, renders: _DistanceRenders, width: int, s: EvalSettings):
+    """(E, G, n_tau) VSD, (E, G) MSSD / d and (E, G) MSPD x 640 / width of the top estimates, with
+    bop_toolkit's shortcuts: VSD 1 where the bounding spheres' projections do not overlap, MSSD inf
+    where the spheres do not."""
+    d = info.diameter
+    e_vsd = np.ones((len(top), len(insts), len(s.vsd_taus)))
+    e_mssd = np.full((len(top), len(insts)), np.inf)
+    e_mspd = np.zeros((len(top), len(insts)))
+    for a, r in enumerate(top):
+        for b, x in enumerate(insts):
+            R_g, t_g = x.T_m2c[:3, :3], x.T_m2c[:3, 3]
+            if _sphere_projections_overlap(0.5 * d, r.t, t_g):
+                e_vsd[a, b] = vsd_from_distances(renders.scene, renders(obj_id, x.T_m2c), renders(obj_id, r.T_m2c),
+                                                 s.vsd_delta, s.vsd_taus, d)
+            if np.linalg.norm(r.t - t_g) < d:
+                e_mssd[a, b] = mssd(r.R, r.t, R_g, t_g, pts, syms) / d
+            e_mspd[a, b] = mspd(r.R, r.t, R_g, t_g, renders.K, pts, syms) * 640.0 / width
+    return e_vsd, e_mssd, e_mspd
+
+
+def _n_matched(errors: np.ndarray, scores: np.ndarray, ths: tuple[float, ...], valid: np.ndarray) -> np.ndarray:
+    """(len(ths),) true positives: valid ground truths matched at each threshold."""
+    return np.array([int((match_greedy(errors, scores, th, valid) >= 0).sum()) for th in ths])
+
+
+def _tally_image_object(ests: list[ResultRow], insts: list, inst_count: int, obj_id: int, info: io.ModelInfo,
+                        pts: np.ndarray, syms: np.ndarray | None, renders: _DistanceRenders | None, width: int,
+                        metrics: tuple[str, ...], s: EvalSettings) -> _Tally:
+    """The counts of one object in one image. ests: its estimates sorted by decreasing score; insts: its
+    ground-truth Instances; inst_count: its target's (0 if it is not a target)."""
+    t = _Tally.empty(s)
+    valid = np.array([inst_count > 0 and x.info.visib_fract >= s.visib_gt_min for x in insts], dtype=bool)
+    t.n_gt = int(valid.sum())
+    scores = np.array([r.score for r in ests])
+    top, top_scores = ests[:inst_count], scores[:inst_count]
+    if "add" in metrics or "f1" in metrics:
+        e_ad = _ad_errors(ests, insts, info, pts)
+    if "add" in metrics and valid.any():
+        m = match_greedy(e_ad[:inst_count], top_scores, s.add_th, valid)
+        err = np.full(len(insts), np.inf)
+        err[m[m >= 0]] = e_ad[:inst_count][m >= 0, m[m >= 0]]
+        t.add_errors = err[valid].tolist()
+    if "f1" in metrics:  # every estimate; one matched to an ignored ground truth is left out
+        hit = match_greedy(e_ad, scores, s.add_th)
+        hit = hit[hit >= 0]
+        t.tp, t.ignored = int(valid[hit].sum()), int((~valid[hit]).sum())
+        t.fp, t.fn = len(ests) - len(hit), t.n_gt - t.tp
+    if "bop" in metrics and valid.any():
+        e_vsd, e_mssd, e_mspd = _bop_errors(top, insts, obj_id, info, pts, syms, renders, width, s)
+        t.vsd_tp = np.stack([_n_matched(e_vsd[..., k], top_scores, s.vsd_ths, valid) for k in range(len(s.vsd_taus))])
+        t.mssd_tp = _n_matched(e_mssd, top_scores, s.mssd_ths, valid)
+        t.mspd_tp = _n_matched(e_mspd, top_scores, s.mspd_ths, valid)
+    return t
+
+
 def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...] = METRICS,
              settings: EvalSettings = EvalSettings(), models_dir: str | None = None,
              results_path: str | Path | None = None, progress: bool = True) -> dict:
@@ -307,10 +402,12 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
     Args:
         dataset: the dataset and split; its scenes need scene_gt.json and scene_gt_info.json, and depth
             images for VSD.
-        rows: the estimates (a results CSV, :func:`patchvote.bop.results.read_results`).
-        metrics: any of "add" (ADD(-S) accuracy at add_th·d and its AUC), "f1" (precision, recall and
-            F1 of all estimates, matched under ADD(-S) < add_th·d; estimates matched to an ignored ground
-            truth are left out), "bop" (BOP19 AR_VSD, AR_MSSD, AR_MSPD and AR, their mean).
+        rows: the estimates (a results CSV, :func:`patchvote.bop.results.read_results`). Only those of
+            the target images are scored.
+        metrics: any of "add" (ADD(-S) accuracy at add_th·d and its AUC, of the top inst_count estimates),
+            "f1" (precision, recall and F1 of all estimates, matched under ADD(-S) < add_th·d; estimates
+            matched to an ignored ground truth are left out), "bop" (BOP19 AR_VSD, AR_MSSD, AR_MSPD and
+            AR, their mean).
         models_dir: the models to score with; default ``models_eval`` when the dataset has it (as BOP
             does), else ``models``. Their vertices are the points of ADD, MSSD and MSPD.
         results_path: named in the errors about bad rows.
@@ -324,8 +421,7 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
     """
     from tqdm import tqdm
 
-    unknown = set(metrics) - set(METRICS)
-    if unknown or not metrics:
+    if not metrics or set(metrics) - set(METRICS):
         raise ConfigError(f"metrics: expected some of {', '.join(METRICS)}, got {', '.join(metrics) or 'none'}")
     models_dir = models_dir or ("models_eval" if (dataset.root / "models_eval").is_dir() else dataset.models_dir.name)
     models = BopDataset(dataset.root, dataset.split, models_dir=models_dir)
@@ -338,120 +434,59 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
             raise BopFormatError(dataset.root / "test_targets_bop19.json", f"object {t['obj_id']} is not in "
                                  f"{models_dir}/models_info.json", f"scene {t['scene_id']} image {t['im_id']}")
         by_image[(t["scene_id"], t["im_id"])][t["obj_id"]] = t["inst_count"]
+    ests_by_image: dict[tuple[int, int], dict[int, list[ResultRow]]] = defaultdict(dict)
+    for (scene_id, im_id, obj_id), ests in grouped.items():
+        if (scene_id, im_id) in by_image:
+            ests_by_image[(scene_id, im_id)][obj_id] = sorted(ests, key=lambda r: -r.score)  # stable, as BOP
 
-    obj_ids = sorted({o for objs in by_image.values() for o in objs}
-                     | {o for (s, i, o) in grouped if (s, i) in by_image})
+    obj_ids = sorted({o for objs in by_image.values() for o in objs} | {o for e in ests_by_image.values() for o in e})
     meshes = {o: models.model(o) for o in obj_ids}
-    pts = {o: m.vertices for o, m in meshes.items()}
-    syms = {o: symmetry_transformations(infos[o], settings.max_sym_disc_step) for o in obj_ids} if "bop" in metrics else {}
-    renderer = Renderer(meshes) if "bop" in metrics else None
-    width = dataset.camera.width if "bop" in metrics else 0
-    tallies = {o: _Tally() for o in obj_ids}
-    n_eval = 0
+    bop = "bop" in metrics
+    syms = {o: symmetry_transformations(infos[o], settings.max_sym_disc_step) if bop else None for o in obj_ids}
+    renderer = Renderer(meshes) if bop else None
+    width = dataset.camera.width if bop else 0
+    tallies = {o: _Tally.empty(settings) for o in obj_ids}
 
     scene_files: dict[int, tuple] = {}
     for scene_id, im_id in tqdm(sorted(by_image), desc="evaluate", unit="image", disable=not progress):
         if scene_id not in scene_files:
-            gt_path = dataset.scene_dir(scene_id) / "scene_gt_info.json"
-            if not gt_path.exists():
-                raise BopFormatError(gt_path, "missing; evaluation needs each ground truth's visib_fract")
+            if not (dataset.scene_dir(scene_id) / "scene_gt_info.json").exists():
+                raise BopFormatError(dataset.scene_dir(scene_id) / "scene_gt_info.json",
+                                     "missing; evaluation needs each ground truth's visib_fract")
             scene_files = {scene_id: (dataset.scene_camera(scene_id), dataset.scene_gt(scene_id),
                                       dataset.scene_gt_info(scene_id))}
         cams, gts, gt_infos = scene_files[scene_id]
         if im_id not in cams or im_id not in gts or im_id not in gt_infos:
             raise BopFormatError(dataset.scene_dir(scene_id), f"image {im_id} is a target but lacks a camera, "
-                                 "ground truth or ground-truth info entry")
+                                 "ground-truth or ground-truth info entry")
         frame = dataset.frame(scene_id, im_id, cams[im_id], gts[im_id], gt_infos[im_id], load_rgb=False, load_masks=False)
-        if "bop" in metrics and frame.depth is None:
-            raise BopFormatError(dataset.scene_dir(scene_id) / "depth" / f"{im_id:06d}.png", "depth image needed for VSD not found")
-        inst_counts = by_image[(scene_id, im_id)]
-        dist_test = depth_to_distance(frame.depth, frame.K) if "bop" in metrics else None
-        dist_gt_cache: dict[int, np.ndarray] = {}
-
-        def distance_render(obj_id: int, T: np.ndarray) -> np.ndarray:
-            h, w = frame.depth.shape
-            return depth_to_distance(renderer.render(frame.K, w, h, [(obj_id, T)]).depth, frame.K)
-
-        for obj_id in sorted(set(inst_counts) | {o for (s, i, o) in grouped if (s, i) == (scene_id, im_id)}):
-            tally, info, P = tallies[obj_id], infos[obj_id], pts[obj_id]
-            d = info.diameter
+        if bop and frame.depth is None:
+            raise BopFormatError(dataset.scene_dir(scene_id) / "depth" / f"{im_id:06d}.png",
+                                 "depth image needed for VSD not found")
+        renders = _DistanceRenders(renderer, frame.depth, frame.K) if bop else None
+        inst_counts, ests = by_image[(scene_id, im_id)], ests_by_image[(scene_id, im_id)]
+        for obj_id in sorted(set(inst_counts) | set(ests)):
             insts = [x for x in frame.instances if x.obj_id == obj_id]
-            valid = np.array([obj_id in inst_counts and x.info.visib_fract >= settings.visib_gt_min for x in insts], dtype=bool)
-            ests = sorted(grouped.get((scene_id, im_id, obj_id), []), key=lambda r: -r.score)
-            scores = np.array([r.score for r in ests])
-            n_top = inst_counts.get(obj_id, 0)
-            top = ests[:n_top]
-            n_eval += len(top)
-            tally.n_gt += int(valid.sum())
-            if "add" in metrics or "f1" in metrics:
-                # ADD(-S) / d; bop_toolkit's "ad" shortcut: infinite when the bounding spheres do not overlap.
-                e_add = np.array([[add_or_adi(r.R, r.t, x.T_m2c[:3, :3], x.T_m2c[:3, 3], P, info.symmetric) / d
-                                   if np.linalg.norm(r.t - x.T_m2c[:3, 3]) < d else np.inf for x in insts]
-                                  for r in ests]).reshape(len(ests), len(insts))
-            if "add" in metrics and valid.any():
-                m = match_greedy(e_add[:n_top], scores[:n_top], settings.add_th, valid)
-                err = np.full(len(insts), np.inf)
-                err[m[m >= 0]] = e_add[:n_top][m >= 0, m[m >= 0]]
-                tally.add_errors += err[valid].tolist()
-            if "f1" in metrics:
-                m = match_greedy(e_add, scores, settings.add_th)
-                hit = m[m >= 0]
-                tally.tp += int(valid[hit].sum())
-                tally.ignored += int((~valid[hit]).sum())
-                tally.fp += int((m < 0).sum())
-                tally.fn += int(valid.sum() - valid[hit].sum())
-            if "bop" in metrics and valid.any():
-                e_vsd = np.ones((len(top), len(insts), len(settings.vsd_taus)))
-                e_mssd = np.full((len(top), len(insts)), np.inf)
-                e_mspd = np.zeros((len(top), len(insts)))
-                for a, r in enumerate(top):
-                    dist_est = None
-                    for b, x in enumerate(insts):
-                        R_g, t_g = x.T_m2c[:3, :3], x.T_m2c[:3, 3]
-                        if _sphere_projections_overlap(0.5 * d, r.t, t_g):
-                            if dist_est is None:
-                                dist_est = distance_render(obj_id, r.T_m2c)
-                            if x.gt_id not in dist_gt_cache:
-                                dist_gt_cache[x.gt_id] = distance_render(obj_id, x.T_m2c)
-                            e_vsd[a, b] = vsd_from_distances(dist_test, dist_gt_cache[x.gt_id], dist_est,
-                                                             settings.vsd_delta, settings.vsd_taus, d)
-                        if np.linalg.norm(r.t - t_g) < d:
-                            e_mssd[a, b] = mssd(r.R, r.t, R_g, t_g, P, syms[obj_id]) / d
-                        e_mspd[a, b] = mspd(r.R, r.t, R_g, t_g, frame.K, P, syms[obj_id]) * 640.0 / width
-                s = scores[:n_top]
+            tallies[obj_id] += _tally_image_object(ests.get(obj_id, []), insts, inst_counts.get(obj_id, 0), obj_id,
+                                                   infos[obj_id], meshes[obj_id].vertices, syms[obj_id], renders,
+                                                   width, metrics, settings)
 
-                def n_matched(errors: np.ndarray, ths: tuple[float, ...]) -> np.ndarray:
-                    return np.array([(match_greedy(errors, s, th, valid) >= 0).sum() for th in ths])
-
-                tally.vsd_tp = (0 if tally.vsd_tp is None else tally.vsd_tp) + np.stack(
-                    [n_matched(e_vsd[..., k], settings.vsd_ths) for k in range(len(settings.vsd_taus))])
-                tally.mssd_tp = (0 if tally.mssd_tp is None else tally.mssd_tp) + n_matched(e_mssd, settings.mssd_ths)
-                tally.mspd_tp = (0 if tally.mspd_tp is None else tally.mspd_tp) + n_matched(e_mspd, settings.mspd_ths)
-
+    total = _Tally.empty(settings)
+    for t in tallies.values():
+        total += t
+    n_top = sum(min(len(e), by_image[k].get(o, 0)) for k, objs in ests_by_image.items() for o, e in objs.items())
     out = {
         "dataset": str(dataset.root), "split": dataset.split, "models": models_dir, "targets": targets_source,
         "metrics": [m for m in METRICS if m in metrics], "settings": asdict(settings),
-        "counts": {"estimates": len(rows), "estimates_evaluated": n_eval, "images": len(by_image),
-                   "targets": len(targets), "gt_valid": sum(t.n_gt for t in tallies.values())},
+        "counts": {"estimates": len(rows), "estimates_in_target_images": sum(len(e) for o in ests_by_image.values() for e in o.values()),
+                   "estimates_top_n": n_top, "images": len(by_image), "targets": len(targets), "gt_valid": total.n_gt},
         "multi_instance": any(t["inst_count"] > 1 for t in targets),
         "time_per_image_s": _time_per_image(rows),
         "objects": {str(o): _scores(tallies[o], metrics, settings, infos[o]) for o in obj_ids},
     }
     out["mean"] = _mean(out["objects"])
-    out["all"] = _scores(_pooled(tallies.values(), settings), metrics, settings, None)
+    out["all"] = _scores(total, metrics, settings, None)
     return out
-
-
-def _pooled(tallies, settings: EvalSettings) -> _Tally:
-    total = _Tally()
-    for t in tallies:
-        total.n_gt += t.n_gt
-        total.add_errors += t.add_errors
-        total.tp, total.fp, total.fn, total.ignored = total.tp + t.tp, total.fp + t.fp, total.fn + t.fn, total.ignored + t.ignored
-        for k in ("vsd_tp", "mssd_tp", "mspd_tp"):
-            if getattr(t, k) is not None:
-                setattr(total, k, getattr(t, k) + (0 if getattr(total, k) is None else getattr(total, k)))
-    return total
 
 
 def _scores(t: _Tally, metrics: tuple[str, ...], settings: EvalSettings, info: io.ModelInfo | None) -> dict:
@@ -471,7 +506,7 @@ def _scores(t: _Tally, metrics: tuple[str, ...], settings: EvalSettings, info: i
         if t.n_gt == 0:
             out["bop"] = None
         else:
-            rec = {k: getattr(t, f"{k}_tp") / t.n_gt for k in ("vsd", "mssd", "mspd")}
+            rec = {"vsd": t.vsd_tp / t.n_gt, "mssd": t.mssd_tp / t.n_gt, "mspd": t.mspd_tp / t.n_gt}
             ar = {f"ar_{k}": float(v.mean()) for k, v in rec.items()}
             out["bop"] = {**ar, "ar": float(np.mean(list(ar.values()))),
                           **{f"recall_{k}": v.tolist() for k, v in rec.items()}}
