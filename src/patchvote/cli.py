@@ -171,6 +171,7 @@ def _evaluate(sub) -> None:
     p.add_argument("--split", default=None, help="dataset split (default: from the CSV name METHOD_DATASET-SPLIT.csv, else 'test')")
     p.add_argument("--out", default=None, help="JSON output (default: NAME_eval.json beside the CSV)")
     p.add_argument("--metrics", default="add,f1,bop", help="comma-separated subset of add,f1,bop (default: all)")
+    p.add_argument("--models", default=None, help="models folder in the dataset (default: models_eval if present, else models)")
     p.set_defaults(run=_run_evaluate)
 
 
@@ -194,7 +195,7 @@ def _run_evaluate(args) -> int:
         except PatchvoteError:
             split = "test"
     rows = read_results(results, check_name=False)
-    result = metrics.evaluate(BopDataset(args.dataset, split), rows, chosen, results_path=results)
+    result = metrics.evaluate(BopDataset(args.dataset, split), rows, chosen, models_dir=args.models, results_path=results)
     out = Path(args.out) if args.out else results.with_name(f"{results.stem}_eval.json")
     save_json(out, result)
     print(metrics.format_table(result))

@@ -547,7 +547,10 @@ def format_table(result: dict) -> str:
     lines = [cells(o, b) for o, b in result["objects"].items()]
     lines += [cells("mean", result["mean"]), cells("all", result["all"])]
     widths = [max(len(r[i]) for r in [head] + lines) for i in range(len(head))]
-    fmt = lambda r: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+
+    def fmt(r: list[str]) -> str:
+        return "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
+
     rule = "-" * len(fmt(head))
     body = [fmt(head), rule] + [fmt(r) for r in lines[:-2]] + [rule] + [fmt(r) for r in lines[-2:]]
     note = (f"{result['split']} of {result['dataset']}: {result['counts']['gt_valid']} ground truths "
