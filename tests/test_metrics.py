@@ -4,6 +4,7 @@ one instance hidden behind another)."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -381,3 +382,39 @@ def test_real_lmo_symmetric_object_flipped_by_its_symmetry():
     assert metrics.adi(R_e, t_e, R_g, t_g, pts) < 0.02 * info.diameter  # the symmetry is nearly exact
     assert metrics.mssd(R_e, t_e, R_g, t_g, pts, syms) == pytest.approx(0.0, abs=1e-6)
     assert metrics.mspd(R_e, t_e, R_g, t_g, ds.camera.K, pts, syms) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_evaluate_thresholds_relative_to_diameter_and_image_width(tiny):
+    ds = BopDataset(tiny)
+    d1 = ds.models_info[1].diameter
+    # The part in image 0 moved 0.12 d along z: MSSD = 0.12 d exactly, so it fails at 0.05 and 0.10 only.
+    res = metrics.evaluate(ds, gt_rows({(0, 0): [0, 0, 0.12 * d1]}), metrics=("bop",), progress=False)
+    assert res["objects"]["1"]["bop"]["recall_mssd"] == [0.5, 0.5] + [1.0] * 8
+    # 6 mm sideways: MSPD (160 px wide image) is scaled by 640 / 160 before the 5..50 px thresholds.
+    o, R, t = SCENE[0][0]
+    e = metrics.mspd(R, np.array(t) + [6, 0, 0], R, np.array(t), ds.camera.K, ds.model(1).vertices, np.eye(4)[None]) * 4
+    assert 5 < e < 50
+    res = metrics.evaluate(ds, gt_rows({(0, 0): [6, 0, 0]}), metrics=("bop",), progress=False)
+    assert res["objects"]["1"]["bop"]["recall_mspd"] == [0.5 + 0.5 * (e < th) for th in range(5, 51, 5)]
+
+
+def test_evaluate_ignores_row_order_and_derives_missing_targets(tiny, tmp_path):
+    rows = gt_rows({(0, 0): [0, 0, 9], (1, 2): [4, 0, 0]})
+    ref = metrics.evaluate(BopDataset(tiny), rows, progress=False)
+    shuffled = [rows[i] for i in np.random.default_rng(3).permutation(len(rows))]
+    assert metrics.evaluate(BopDataset(tiny), shuffled, progress=False)["objects"] == ref["objects"]
+    copy = tmp_path / "no_targets"
+    shutil.copytree(tiny, copy)
+    (copy / "test_targets_bop19.json").unlink()
+    res = metrics.evaluate(BopDataset(copy), rows, progress=False)
+    assert res["targets"].startswith("derived") and res["objects"] == ref["objects"]
+
+
+def test_evaluate_needs_depth_for_vsd_only(tiny, tmp_path):
+    copy = tmp_path / "no_depth"
+    shutil.copytree(tiny, copy)
+    shutil.rmtree(copy / "test" / "000001" / "depth")
+    with pytest.raises(BopFormatError, match="depth image needed for VSD"):
+        metrics.evaluate(BopDataset(copy), gt_rows(), progress=False)
+    res = metrics.evaluate(BopDataset(copy), gt_rows(), metrics=("add", "f1"), progress=False)
+    assert res["all"]["add"]["accuracy"] == 1.0 and "bop" not in res["all"]
