@@ -20,8 +20,8 @@ from patchvote.errors import BopFormatError, ConfigError
 from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import make_T
 from patchvote.synth.render import Renderer
+from tests.conftest import make_part
 
-LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
 I3, O3 = np.eye(3), np.zeros(3)
 
 
@@ -73,13 +73,13 @@ def test_adds_of_a_symmetric_flip_is_zero_while_add_is_large():
 
 
 # ------------------------------------------------------------------------------------------ MSSD, MSPD
-def test_symmetry_transformations_as_bop_toolkit():
+def test_symmetry_transforms_as_bop_toolkit():
     info = io.ModelInfo(80.0, -np.ones(3) * 40, np.ones(3) * 80, symmetries_discrete=flips()[:1])
-    syms = metrics.symmetry_transformations(info)
+    syms = info.symmetry_transforms()
     assert syms.shape == (2, 4, 4) and np.allclose(syms[0], np.eye(4))
     cyl = io.ModelInfo(80.0, -np.ones(3) * 40, np.ones(3) * 80,
                        symmetries_continuous=((np.array([0, 0, 2.0]), np.array([5.0, 0, 0])),))
-    syms = metrics.symmetry_transformations(cyl, 0.01)
+    syms = cyl.symmetry_transforms(0.01)
     assert len(syms) == int(np.ceil(np.pi / 0.01)) == 315
     assert np.allclose(syms[0], np.eye(4))
     # Each step turns by 2 pi / 315 about the axis through the offset: the offset point stays put.
@@ -87,7 +87,7 @@ def test_symmetry_transformations_as_bop_toolkit():
     assert np.allclose(syms[1, :3, :3], rot([0, 0, 1], 360 / 315))
     both = io.ModelInfo(80.0, -np.ones(3) * 40, np.ones(3) * 80, symmetries_discrete=flips()[:1],
                         symmetries_continuous=cyl.symmetries_continuous)
-    assert len(metrics.symmetry_transformations(both)) == 2 * 315
+    assert len(both.symmetry_transforms()) == 2 * 315
 
 
 def test_mssd_of_a_symmetric_flip_is_zero():
@@ -108,7 +108,7 @@ def test_mssd_of_a_continuous_symmetry_is_below_the_discretisation_step():
     pts = np.concatenate([np.stack([r * np.cos(ang), r * np.sin(ang), np.full(90, z)], 1) for z in (-30, 30)])
     info = io.ModelInfo(100.0, np.array([-r, -r, -30]), np.array([2 * r, 2 * r, 60]),
                         symmetries_continuous=((np.array([0, 0, 1.0]), np.zeros(3)),))
-    syms = metrics.symmetry_transformations(info)
+    syms = info.symmetry_transforms()
     R_e = rot([0, 0, 1], 123.4)
     e = metrics.mssd(R_e, [0, 0, 600], I3, [0, 0, 600], pts, syms)
     assert e <= r * np.pi / 315 + 1e-9  # at most half a step's travel of the farthest point
@@ -215,19 +215,12 @@ def _write_box(path: Path, extents) -> Path:
     return path
 
 
-def _write_l_shape(path: Path) -> Path:
-    a = trimesh.creation.box(extents=(60, 20, 20), transform=trimesh.transformations.translation_matrix((0, -10, 0)))
-    b = trimesh.creation.box(extents=(20, 40, 20), transform=trimesh.transformations.translation_matrix((20, 20, 0)))
-    trimesh.util.concatenate([a, b]).export(path)
-    return path
-
-
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     v, u = np.nonzero(mask)
     return (int(u.min()), int(v.min()), int(u.max() - u.min() + 1), int(v.max() - v.min() + 1)) if len(u) else (-1, -1, -1, -1)
 
 
-# Image 0: an L-shaped part (1) and a box (2). Image 1: the part, two boxes, and a third box hidden
+# Image 0: a non-symmetric part (1) and a box (2). Image 1: the part, two boxes, and a third box hidden
 # right behind the first one (visib_fract 0: it neither counts nor penalises).
 SCENE = {
     0: [(1, rot([1, 0, 0], 20), [-40.0, 0, 500]), (2, rot([0, 1, 1], 40), [40.0, 10, 520])],
@@ -242,7 +235,8 @@ def tiny(tmp_path_factory) -> Path:
     K = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
     w, h = 160, 120
     io.save_camera(root / "camera.json", io.Camera(K, w, h, 0.1))
-    paths = {1: _write_l_shape(root / "l.ply"), 2: _write_box(root / "b.ply", (50, 30, 16))}
+    paths = {1: root / "part.ply", 2: _write_box(root / "b.ply", (50, 30, 16))}
+    make_part().export(paths[1])
     meshes = {o: io.load_model(p) for o, p in paths.items()}
     infos = {}
     for o, m in meshes.items():
@@ -369,14 +363,13 @@ def test_cli_evaluate_bad_results_give_a_clear_error(tiny, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------- real LM-O data
-@pytest.mark.skipif(not LMO.is_dir(), reason="../shared/data/lmo not present")
-def test_real_lmo_symmetric_object_flipped_by_its_symmetry():
-    ds = BopDataset(LMO, models_dir="models_eval")
+def test_real_lmo_symmetric_object_flipped_by_its_symmetry(lmo_dir):
+    ds = BopDataset(lmo_dir, models_dir="models_eval")
     gt = next(i for i in ds.frame(2, 3, load_rgb=False, load_masks=False).instances if i.obj_id == 10)  # eggbox
     info, pts = ds.models_info[10], ds.model(10).vertices
     T_e = gt.T_m2c @ info.symmetries_discrete[0]
     R_e, t_e, R_g, t_g = T_e[:3, :3], T_e[:3, 3], gt.T_m2c[:3, :3], gt.T_m2c[:3, 3]
-    syms = metrics.symmetry_transformations(info)
+    syms = info.symmetry_transforms()
     assert metrics.add(R_g, t_g, R_g, t_g, pts) == 0.0
     assert metrics.add(R_e, t_e, R_g, t_g, pts) > 0.5 * info.diameter
     assert metrics.adi(R_e, t_e, R_g, t_g, pts) < 0.02 * info.diameter  # the symmetry is nearly exact

@@ -162,7 +162,7 @@ def _add_demo(sub) -> None:
 
 
 @command
-def _evaluate(sub) -> None:
+def _add_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="score a results CSV: ADD(-S), F1, BOP19 AR (VSD, MSSD, MSPD)",
                        description="Score pose estimates (a BOP results CSV) against a BOP dataset's ground truth. "
                                    "Prints a table per object and writes every number to a JSON file.")

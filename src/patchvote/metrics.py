@@ -2,7 +2,8 @@
 
 Symbols as in the papers: an estimated pose (R_e (3, 3), t_e (3,) mm) and a ground-truth pose (R_g, t_g),
 both model to camera; ``pts`` (N, 3) mm model points in the model frame; ``d`` the object diameter, mm;
-K (3, 3) intrinsics; ``syms`` (S, 4, 4) symmetry transformations T_m2m of the model, identity first.
+K (3, 3) intrinsics; ``syms`` (S, 4, 4) symmetry transformations T_m2m of the model, identity first
+(:meth:`patchvote.bop.io.ModelInfo.symmetry_transforms`, as bop_toolkit's ``get_symmetry_transformations``).
 
 - ADD, ADD-S (``adi``): Hinterstoisser et al., ACCV 2012. ADD(-S) takes ADD-S for the objects that
   models_info.json marks symmetric (discrete or continuous symmetries), ADD otherwise.
@@ -34,13 +35,12 @@ from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.results import ResultRow
 from patchvote.errors import BopFormatError, ConfigError
-from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import make_T, transform_points
 from patchvote.synth.render import Renderer
 
 __all__ = [
     "add", "adi", "add_or_adi", "mssd", "mspd", "vsd", "vsd_from_distances",
-    "symmetry_transformations", "depth_to_distance", "visibility_masks",
+    "depth_to_distance", "visibility_masks",
     "match_greedy", "precision_recall_f1", "auc",
     "EvalSettings", "METRICS", "evaluate", "format_table",
 ]
@@ -70,26 +70,6 @@ def add_or_adi(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarra
                symmetric: bool) -> float:
     """ADD(-S): ADD-S for a symmetric object, ADD otherwise. Returns mm."""
     return (adi if symmetric else add)(R_e, t_e, R_g, t_g, pts)
-
-
-def symmetry_transformations(info: io.ModelInfo, max_sym_disc_step: float = 0.01) -> np.ndarray:
-    """The model's symmetries as bop_toolkit's ``get_symmetry_transformations``: the identity and the
-    discrete symmetries, each composed with every step of each continuous symmetry discretised into
-    ceil(pi / max_sym_disc_step) rotations about its axis (through its offset).
-
-    Args: info: models_info entry; max_sym_disc_step: the largest fraction of the diameter that the
-    point farthest from the axis travels between consecutive steps. Returns: (S, 4, 4) T_m2m, identity first.
-    """
-    discrete = [np.eye(4)] + [np.asarray(s, dtype=np.float64) for s in info.symmetries_discrete]
-    continuous = []
-    for axis, offset in info.symmetries_continuous:
-        n = int(np.ceil(np.pi / max_sym_disc_step))
-        axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-        for R in axis_angle_to_matrix(np.arange(n)[:, None] * (2 * np.pi / n) * axis):
-            continuous.append(make_T(R, offset - R @ offset))
-    if not continuous:
-        return np.stack(discrete)
-    return np.stack([c @ s for s in discrete for c in continuous])
 
 
 def _symmetric_gt_points(R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray, syms: np.ndarray) -> np.ndarray:
@@ -223,7 +203,8 @@ class EvalSettings:
     add_th: ADD(-S) correct below add_th·d (also the F1 criterion); its AUC spans [0, add_th·d].
     vsd_delta mm; vsd_taus, vsd_ths, mssd_ths: ·d (VSD thresholds are on its [0, 1] value);
     mspd_ths: px for a 640 px wide image (errors are scaled by 640 / width); visib_gt_min: ground truths
-    less visible than this are ignored; max_sym_disc_step: see :func:`symmetry_transformations`.
+    less visible than this are ignored; max_sym_disc_step: the discretisation of continuous symmetries
+    (see :meth:`patchvote.bop.io.ModelInfo.symmetry_transforms`).
     """
 
     add_th: float = 0.1
@@ -442,7 +423,7 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
     obj_ids = sorted({o for objs in by_image.values() for o in objs} | {o for e in ests_by_image.values() for o in e})
     meshes = {o: models.model(o) for o in obj_ids}
     bop = "bop" in metrics
-    syms = {o: symmetry_transformations(infos[o], settings.max_sym_disc_step) if bop else None for o in obj_ids}
+    syms = {o: infos[o].symmetry_transforms(settings.max_sym_disc_step) if bop else None for o in obj_ids}
     renderer = Renderer(meshes) if bop else None
     width = dataset.camera.width if bop else 0
     tallies = {o: _Tally.empty(settings) for o in obj_ids}
