@@ -300,14 +300,15 @@ class _DistanceRenders:
 
     def __init__(self, renderer: Renderer, depth: np.ndarray, K: np.ndarray):
         self.renderer, self.K, self.shape = renderer, K, depth.shape
-        self.scene = depth_to_distance(depth, K)
+        self._per_mm_depth = depth_to_distance(np.ones(depth.shape), K)  # distance = depth x this
+        self.scene = depth * self._per_mm_depth
         self._cache: dict[tuple[int, bytes], np.ndarray] = {}
 
     def __call__(self, obj_id: int, T_m2c: np.ndarray) -> np.ndarray:
         key = (obj_id, T_m2c.tobytes())
         if key not in self._cache:
             h, w = self.shape
-            self._cache[key] = depth_to_distance(self.renderer.render(self.K, w, h, [(obj_id, T_m2c)]).depth, self.K)
+            self._cache[key] = self.renderer.render(self.K, w, h, [(obj_id, T_m2c)]).depth * self._per_mm_depth
         return self._cache[key]
 
 
