@@ -201,3 +201,97 @@ def _run_evaluate(args) -> int:
     print(metrics.format_table(result))
     print(f"wrote {out}")
     return 0
+
+
+# --------------------------------------------------------------------------------------------- estimate
+@command
+def _add_estimate(sub) -> None:
+    p = sub.add_parser("estimate", help="estimate poses over a BOP dataset into a BOP results CSV",
+                       description="Estimate the 6D poses of a BOP dataset's targets. Appends image by image to "
+                                   "RESULTS.csv (METHOD_DATASET-SPLIT.csv); a re-run skips the images already done.")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder")
+    p.add_argument("--checkpoints", help="3DPVNet checkpoints folder (obj_XXXXXX/ subfolders); for --method 3dpvnet")
+    p.add_argument("--method", choices=["3dpvnet", "ppf", "fpfh"], default="3dpvnet")
+    p.add_argument("--out", required=True, help="results CSV, named METHOD_DATASET-SPLIT.csv")
+    p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, or maskrcnn:CKPT")
+    p.add_argument("--targets", help="BOP test targets JSON (default: the dataset's test_targets_bop19.json)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--objects", type=_int_list, help="restrict to these object ids")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes on this machine")
+    p.add_argument("--ray-address", help="run on a Ray cluster at this address ('local' starts one here)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_run_estimate)
+
+
+def _run_estimate(args) -> int:
+    from pathlib import Path
+
+    from patchvote.errors import ConfigError
+    from patchvote.runner import MethodSpec, estimate_dataset
+
+    if args.method == "3dpvnet":
+        if not args.checkpoints:
+            raise ConfigError("--checkpoints is required for --method 3dpvnet")
+        source = args.checkpoints
+    else:
+        source = str(Path(args.dataset) / "models")
+    if args.workers < 1:
+        raise ConfigError(f"--workers: expected at least 1, got {args.workers}")
+    spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None)
+    s = estimate_dataset(args.dataset, spec, args.masks, args.out, args.split, args.targets, args.workers,
+                         args.ray_address, progress=not args.quiet)
+    print(f"{args.out}: {s.images} images estimated ({s.skipped_images} already done), {s.estimates} poses, "
+          f"{len(s.skips)} targets without a pose, {s.seconds:.1f} s")
+    reasons: dict[str, int] = {}
+    for _, _, sk in s.skips:
+        reasons[sk.reason] = reasons.get(sk.reason, 0) + 1
+    for reason, n in sorted(reasons.items(), key=lambda x: -x[1])[:5]:
+        print(f"  {n} x {reason}")
+    return 0
+
+
+@command
+def _add_estimate_frame(sub) -> None:
+    p = sub.add_parser("estimate-frame", help="estimate poses in one RGB-D frame of your own camera",
+                       description="One frame: depth PNG (x depth_scale = mm), camera JSON (BOP camera.json or "
+                                   "scene_camera entry with cam_K), one mask PNG per object. Prints poses as JSON.")
+    p.add_argument("--depth", required=True, help="16-bit depth PNG")
+    p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, depth_scale)")
+    p.add_argument("--mask", action="append", required=True, metavar="OBJ_ID:MASK.png",
+                   help="an object's mask, e.g. 1:mask_1.png (repeatable)")
+    p.add_argument("--checkpoints", required=True)
+    p.add_argument("--rgb", help="RGB image (only checked for size)")
+    p.add_argument("--instances", type=int, default=1, help="instances to look for per mask")
+    p.add_argument("--out", help="also write the poses to this JSON file")
+    p.set_defaults(run=_run_estimate_frame)
+
+
+def _run_estimate_frame(args) -> int:
+    import json
+
+    from patchvote.bop import io
+    from patchvote.errors import ConfigError
+    from patchvote.estimate import Estimator, Target
+
+    cam = io.load_camera(args.camera)
+    depth = io.load_depth(args.depth, cam.depth_scale, (cam.height, cam.width))
+    if args.rgb:
+        rgb = io.load_rgb(args.rgb)
+        if rgb.shape[:2] != depth.shape:
+            raise ConfigError(f"--rgb {args.rgb}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the depth image's")
+    targets = []
+    for item in args.mask:
+        obj, _, path = item.partition(":")
+        if not obj.isdigit() or not path:
+            raise ConfigError(f"--mask: expected OBJ_ID:MASK.png, got '{item}'")
+        targets.append(Target(int(obj), mask=io.load_mask(path, depth.shape), max_instances=args.instances))
+    estimator = Estimator.load(args.checkpoints, sorted({t.obj_id for t in targets}))
+    estimates = estimator.estimate(depth, cam.K, targets)
+    out = {"poses": [{"obj_id": e.obj_id, "score": e.score, "votes": e.votes, "cam_R_m2c": e.R.reshape(-1).tolist(),
+                      "cam_t_m2c": e.t.tolist(), "timings_s": e.timings} for e in estimates],
+           "skipped": [{"obj_id": s.obj_id, "reason": s.reason} for s in estimator.skips]}
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        io.save_json(args.out, out)
+    return 0

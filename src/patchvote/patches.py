@@ -1,8 +1,11 @@
 """PU module (Patch Unification) and patch neighbourhoods.
 
 *Patch Normalization* fixes a patch to n points by random up/down-sampling; *Patch Standardization*
-builds its LPCF (``geometry.lrf``), giving ``T_g2l``. The network input of a patch is its n points in
-its own LPCF, divided by r, so the network never sees the frame g (camera or model) it came from.
+builds its LPCF (``geometry.lrf``), giving ``T_g2l``. The frame is computed from all the points of the
+r-ball (up to ``PCA_POINTS``), not from the n resampled ones: on noisy partial views that makes the
+frames of nearby patches agree to a median 8 degrees instead of 43 (docs/DECISIONS.md). The network
+input of a patch is its n points in its own LPCF, divided by r, so the network never sees the frame g
+(camera or model) it came from.
 Each patch's k neighbours are the k nearest other patch centres of the same cloud, with the WNFF
 weights ``omega_i = 1 - dist(c_i, c_0) / D``.
 """
@@ -17,7 +20,10 @@ from patchvote.config import PatchConfig
 from patchvote.geometry.lrf import local_frames
 from patchvote.geometry.sampling import farthest_point_sampling
 
-__all__ = ["Patches", "cut_patches", "normalize_patch"]
+__all__ = ["Patches", "cut_patches", "normalize_patch", "PCA_POINTS"]
+
+# At most this many points of a ball enter its PCA frame (a random subset beyond).
+PCA_POINTS = 256
 
 
 @dataclass(frozen=True)
@@ -69,20 +75,24 @@ def cut_patches(points: np.ndarray, diameter: float, cfg: PatchConfig, rng: np.r
     k, n = cfg.neighbours, cfg.points
     centre_idx = farthest_point_sampling(points, min(m, len(points)), start=int(rng.integers(len(points))))
     balls = cKDTree(points).query_ball_point(points[centre_idx], r)
-    keep = [i for i, b in enumerate(balls) if len(b) >= cfg.min_points]
-    sel = np.stack([normalize_patch(np.asarray(balls[i]), n, rng) for i in keep]) if keep else np.zeros((0, n), int)
-    pts = points[sel]  # (m, n, 3)
-    if normals is not None:
-        ref = normals[sel].sum(axis=1)
+    keep = [np.asarray(b) for b in balls if len(b) >= cfg.min_points]
+    sel = np.stack([normalize_patch(b, n, rng) for b in keep]) if keep else np.zeros((0, n), int)
+    pca = np.zeros((len(keep), PCA_POINTS), dtype=np.int64)
+    weights = np.zeros((len(keep), PCA_POINTS))
+    for i, b in enumerate(keep):
+        b = rng.choice(b, PCA_POINTS, replace=False) if len(b) > PCA_POINTS else b
+        pca[i, : len(b)], weights[i, : len(b)] = b, 1.0
+    ref = np.einsum("mn,mni->mi", weights, normals[pca] if normals is not None else -points[pca])
+    if len(keep):
+        T, degenerate = local_frames(points[pca], ref, weights)
     else:
-        ref = -pts.mean(axis=1)
-    T, degenerate = local_frames(pts, ref) if len(pts) else (np.zeros((0, 4, 4)), np.zeros(0, bool))
+        T, degenerate = np.zeros((0, 4, 4)), np.zeros(0, bool)
     ok = ~degenerate
-    pts, T = pts[ok], T[ok]
+    sel, T = sel[ok], T[ok]
     dropped = m - int(ok.sum())
     R, t = T[:, :3, :3], T[:, :3, 3]
-    inputs = (np.einsum("mij,mnj->mni", R, pts) + t[:, None]) / r
-    centres = pts.mean(axis=1)
+    inputs = (np.einsum("mij,mnj->mni", R, points[sel]) + t[:, None]) / r
+    centres = -np.einsum("mji,mj->mi", R, t)  # the LPCF origins (ball centroids) in g
     neighbours, omega, geometry = _neighbourhoods(centres, T, diameter, r, k)
     return Patches(inputs.astype(np.float32), T, centres, neighbours, omega, geometry, dropped)
 

@@ -18,12 +18,14 @@ __all__ = ["local_frames", "DEGENERATE_RATIO"]
 DEGENERATE_RATIO = 1.05
 
 
-def local_frames(patches: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def local_frames(patches: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """PCA frames of a batch of patches.
 
     Args:
         patches: (M, n, 3) points of each patch, mm, in frame g.
         normals: (M, 3) reference normal of each patch (need not be unit), frame g.
+        weights: (M, n) point weights (0 for padding, so that patches of different sizes share one
+            array); None: all points count equally.
     Returns:
         T_g2l: (M, 4, 4) float64, frame g to each patch's LPCF.
         degenerate: (M,) bool, patches whose frame is ill-defined (near-equal eigenvalues, a
@@ -32,15 +34,16 @@ def local_frames(patches: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, 
     patches = np.asarray(patches, dtype=np.float64)
     if patches.ndim != 3 or patches.shape[-1] != 3:
         raise ValueError(f"local_frames: expected patches of shape (M, n, 3), got {patches.shape}")
-    centroid = patches.mean(axis=1)
+    w = np.ones(patches.shape[:2]) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum(axis=1, keepdims=True)
+    centroid = np.einsum("mn,mni->mi", w, patches)
     X = patches - centroid[:, None]
-    cov = np.einsum("mni,mnj->mij", X, X) / patches.shape[1]
+    cov = np.einsum("mn,mni,mnj->mij", w, X, X)
     evals, evecs = np.linalg.eigh(cov)  # ascending
     e1, e3 = evecs[:, :, 2], evecs[:, :, 0]
     facing = np.einsum("mi,mi->m", e3, normals)
     e3 = e3 * np.where(facing < 0, -1.0, 1.0)[:, None]
-    skew = np.einsum("mni,mi->mn", X, e1) ** 3
-    third = skew.mean(axis=1)
+    third = np.einsum("mn,mn->m", w, np.einsum("mni,mi->mn", X, e1) ** 3)
     e1 = e1 * np.where(third < 0, -1.0, 1.0)[:, None]
     e2 = np.cross(e3, e1)
     R = np.stack([e1, e2, e3], axis=1)

@@ -1,0 +1,201 @@
+"""Estimation over a BOP dataset: which objects to find in which image, their masks, the estimator,
+and the results CSV. Resumable (images already in the CSV are skipped) and parallel over frames, on
+worker processes or on a Ray cluster."""
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+from tqdm import tqdm
+
+from patchvote.bop.dataset import BopDataset
+from patchvote.bop.io import load_test_targets
+from patchvote.bop.results import ResultRow, ResultsAppender
+from patchvote.errors import ConfigError, PatchvoteError
+from patchvote.estimate import PoseEstimator, Skip, Target
+
+__all__ = ["MethodSpec", "build_estimator", "image_targets", "estimate_frame", "estimate_dataset", "RunSummary"]
+
+log = logging.getLogger(__name__)
+METHODS = ("3dpvnet", "ppf", "fpfh")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """How to build an estimator in any process. method: '3dpvnet' | 'ppf' | 'fpfh'; source: the
+    checkpoints folder (3dpvnet) or the BOP models folder (baselines); obj_ids: None for all."""
+
+    method: str
+    source: str
+    obj_ids: tuple[int, ...] | None = None
+
+
+def build_estimator(spec: MethodSpec) -> PoseEstimator:
+    ids = list(spec.obj_ids) if spec.obj_ids is not None else None
+    if spec.method == "3dpvnet":
+        from patchvote.estimate import Estimator
+
+        return Estimator.load(spec.source, ids)
+    if spec.method == "ppf":
+        from patchvote.baselines.ppf import PPFEstimator
+
+        return PPFEstimator.from_models(spec.source, ids)
+    if spec.method == "fpfh":
+        from patchvote.baselines.fpfh import FPFHEstimator
+
+        return FPFHEstimator.from_models(spec.source, ids)
+    raise ConfigError(f"--method: expected one of {', '.join(METHODS)}, got '{spec.method}'")
+
+
+def image_targets(dataset: BopDataset, targets_file: str | Path | None = None) -> dict[tuple[int, int], dict[int, int]]:
+    """(scene_id, im_id) -> {obj_id: instance count}: from ``targets_file``, else the dataset's
+    test_targets_bop19.json, else every annotated instance of the split."""
+    path = Path(targets_file) if targets_file else dataset.root / "test_targets_bop19.json"
+    out: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
+    if targets_file or path.exists():
+        for t in load_test_targets(path):
+            out[(t["scene_id"], t["im_id"])][t["obj_id"]] = t["inst_count"]
+        return dict(out)
+    for scene_id in dataset.scene_ids():
+        for im_id, gts in dataset.scene_gt(scene_id).items():
+            for g in gts:
+                out[(scene_id, im_id)][g.obj_id] = out[(scene_id, im_id)].get(g.obj_id, 0) + 1
+    return dict(out)
+
+
+def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_id: int, im_id: int,
+                   wanted: dict[int, int]) -> tuple[list[ResultRow], list[Skip]]:
+    """Find the wanted objects in one image. Returns: its result rows (one shared time, seconds, for
+    the whole image: masks and estimation) and the targets skipped, with reasons."""
+    start = time.perf_counter()
+    try:
+        frame = dataset.frame(scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
+        if frame.depth is None:
+            raise PatchvoteError(f"scene {scene_id} image {im_id}: no depth image")
+        detections = masks.masks(frame, set(wanted))
+    except PatchvoteError as e:
+        return [], [Skip(o, str(e)) for o in wanted]
+    by_obj = defaultdict(list)
+    for d in detections:
+        by_obj[d.obj_id].append(d)
+    targets, skips = [], []
+    for obj_id, count in wanted.items():
+        dets = by_obj.get(obj_id, [])
+        if not dets:
+            skips.append(Skip(obj_id, "no mask/detection"))
+        # one detection for several instances: a segment that may hold all of them
+        each = count if len(dets) == 1 else 1
+        targets += [Target(obj_id, mask=d.mask, max_instances=each) for d in dets[: max(count * 2, 1)]]
+    estimates = estimator.estimate(frame.depth, frame.K, targets)
+    skips += estimator.skips
+    best = defaultdict(list)
+    for e in sorted(estimates, key=lambda e: -e.score):
+        if len(best[e.obj_id]) < wanted[e.obj_id]:
+            best[e.obj_id].append(e)
+    seconds = time.perf_counter() - start
+    rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for o in best for e in best[o]]
+    return rows, skips
+
+
+# ------------------------------------------------------------------------------------ parallel workers
+_state: dict = {}
+
+
+def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str) -> None:
+    from patchvote.segment.sources import open_mask_source
+
+    import torch
+
+    torch.set_num_threads(1)
+    dataset = BopDataset(root, split)
+    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset), estimator=build_estimator(spec))
+
+
+def _work(job: tuple[int, int, dict[int, int]]):
+    scene_id, im_id, wanted = job
+    rows, skips = estimate_frame(_state["dataset"], _state["masks"], _state["estimator"], scene_id, im_id, wanted)
+    return scene_id, im_id, rows, skips
+
+
+class _RayWorker:
+    def __init__(self, *args):
+        _init_worker(*args)
+
+    def work(self, job):
+        return _work(job)
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """images: processed in this run; skipped_images: already in the CSV; estimates: rows written
+    in this run; skips: targets without a pose, with reasons; seconds: wall time."""
+
+    images: int
+    skipped_images: int
+    estimates: int
+    skips: list[tuple[int, int, Skip]]
+    seconds: float
+
+
+def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_csv: str | Path, split: str = "test",
+                     targets_file: str | Path | None = None, workers: int = 1, ray_address: str | None = None,
+                     progress: bool = True) -> RunSummary:
+    """Estimate the poses of every target of a dataset split into a BOP results CSV, appending image
+    by image; images already in the CSV are skipped, so a killed run continues where it stopped.
+
+    Args: root: BOP dataset folder; spec: the method; masks_spec: 'gt' | SEGM.json | 'maskrcnn:CKPT';
+    out_csv: METHOD_DATASET-SPLIT.csv; workers: processes on this machine; ray_address: a Ray cluster
+    ('local' starts one here), overriding workers.
+    """
+    from patchvote.segment.sources import open_mask_source
+
+    start = time.perf_counter()
+    dataset = BopDataset(root, split)
+    open_mask_source(masks_spec, dataset)  # refuse a bad --masks before any work
+    appender = ResultsAppender(out_csv)
+    targets = image_targets(dataset, targets_file)
+    known = {(s, i) for s in dataset.scene_ids() for i in dataset.scene_camera(s)}
+    missing = sorted(set(targets) - known)
+    if missing:
+        raise ConfigError(f"targets name images that are not in {dataset.root / split}: e.g. scene {missing[0][0]} image {missing[0][1]}")
+    jobs = [(s, i, targets[(s, i)]) for (s, i) in sorted(targets) if (s, i) not in appender.done]
+    init = (str(dataset.root), split, spec, masks_spec)
+    skips: list[tuple[int, int, Skip]] = []
+    n_rows = 0
+    bar = tqdm(total=len(jobs), desc=f"estimate {spec.method}", unit="image", disable=not progress)
+    for scene_id, im_id, rows, sk in _run(jobs, init, workers, ray_address):
+        appender.append(scene_id, im_id, rows)
+        n_rows += len(rows)
+        skips += [(scene_id, im_id, s) for s in sk]
+        for s in sk:
+            log.info("scene %d image %d object %d: no pose: %s", scene_id, im_id, s.obj_id, s.reason)
+        bar.update(1)
+    bar.close()
+    return RunSummary(len(jobs), len(targets) - len(jobs), n_rows, skips, time.perf_counter() - start)
+
+
+def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
+    if not jobs:
+        return
+    if ray_address:
+        import ray
+        from ray.util import ActorPool
+
+        ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
+                 include_dashboard=False, log_to_driver=False)
+        n = max(1, workers)
+        pool = ActorPool([ray.remote(num_cpus=1)(_RayWorker).remote(*init) for _ in range(n)])
+        yield from pool.map_unordered(lambda actor, job: actor.work.remote(job), jobs)
+        return
+    if workers <= 1:
+        _init_worker(*init)
+        for job in jobs:
+            yield _work(job)
+        return
+    with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init) as pool:
+        yield from pool.imap_unordered(_work, jobs)

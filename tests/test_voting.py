@@ -1,0 +1,67 @@
+"""Vote aggregation: the vote formula, K-means in pose space with merging, chordal mean."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from patchvote.geometry.rotations import rotation_angle
+from patchvote.geometry.se3 import invert, make_T
+from patchvote.voting import ClusterConfig, chordal_mean, cluster_votes, votes
+
+D = 150.0
+
+
+def _noisy(T: np.ndarray, n: int, rng, deg: float = 3.0, mm: float = 3.0) -> np.ndarray:
+    R = Rotation.from_rotvec(rng.normal(size=(n, 3)) * np.radians(deg)).as_matrix() @ T[:3, :3]
+    return make_T(R, T[:3, 3] + rng.normal(size=(n, 3)) * mm)
+
+
+def _random(n: int, rng) -> np.ndarray:
+    R = Rotation.random(n, random_state=rng).as_matrix()
+    return make_T(R, rng.uniform([-200, -200, 500], [200, 200, 1200], size=(n, 3)))
+
+
+def test_vote_formula_inverts_the_patch_chain():
+    rng = np.random.default_rng(0)
+    T_m2c = _random(1, rng)[0]
+    T_g2l = _random(5, rng)
+    T_l2o = invert(T_m2c)[None] @ invert(T_g2l)  # the ground truth a perfect network predicts
+    np.testing.assert_allclose(votes(T_g2l, T_l2o), np.broadcast_to(T_m2c, (5, 4, 4)), atol=1e-9)
+
+
+def test_chordal_mean_of_symmetric_spread_is_the_centre():
+    rng = np.random.default_rng(1)
+    R0 = Rotation.random(random_state=rng).as_matrix()
+    a = Rotation.from_rotvec([[0.3, 0, 0], [-0.3, 0, 0], [0, 0.2, 0], [0, -0.2, 0]]).as_matrix() @ R0
+    np.testing.assert_allclose(chordal_mean(a), R0, atol=1e-9)
+
+
+def test_clusters_find_one_instance_among_outliers():
+    rng = np.random.default_rng(2)
+    truth = _random(1, rng)[0]
+    P = np.concatenate([_noisy(truth, 15, rng), _random(60, rng)])
+    clusters = cluster_votes(P, D, ClusterConfig(), np.random.default_rng(0))
+    best = clusters[0]
+    assert best.support >= 12
+    assert np.degrees(rotation_angle(best.T_m2c[:3, :3].T @ truth[:3, :3])) < 3
+    assert np.linalg.norm(best.T_m2c[:3, 3] - truth[:3, 3]) < 3
+
+
+def test_two_instances_give_two_clusters_and_duplicates_merge():
+    rng = np.random.default_rng(3)
+    a, b = _random(2, rng)
+    P = np.concatenate([_noisy(a, 20, rng), _noisy(b, 14, rng), _random(30, rng)])
+    clusters = cluster_votes(P, D, ClusterConfig(K=32), np.random.default_rng(0))
+    top = clusters[:2]
+    found = [min(np.linalg.norm(c.T_m2c[:3, 3] - x[:3, 3]) for c in top) for x in (a, b)]
+    assert max(found) < 5
+    # no third cluster lies on either instance: the seeds that fell there were merged
+    for c in clusters[2:]:
+        assert min(np.linalg.norm(c.T_m2c[:3, 3] - x[:3, 3]) for x in (a, b)) > 0.1 * D or c.support < 5
+
+
+def test_min_votes_drops_small_clusters_and_empty_input():
+    rng = np.random.default_rng(4)
+    assert cluster_votes(np.zeros((0, 4, 4)), D, ClusterConfig(), rng) == []
+    clusters = cluster_votes(_random(20, rng), D, ClusterConfig(min_votes=3), rng)
+    assert all(c.support >= 3 for c in clusters)
