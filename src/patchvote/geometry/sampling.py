@@ -16,7 +16,8 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
 def farthest_point_sampling(points: np.ndarray, m: int, start: int = 0) -> np.ndarray:
     """Indices of ``m`` points chosen greedily, each the farthest from those already chosen.
 
-    Args: points (N, 3); m <= N; start: index of the first point. Returns: (m,) int64 indices, distinct.
+    Args: points (N, 3); m <= N; start: index of the first point. Returns: (m,) int64 indices, distinct,
+    in ascending order (Open3D keeps the cloud's order, not the order of selection).
     """
     n = len(points)
     if m >= n:
