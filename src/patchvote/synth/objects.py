@@ -54,12 +54,15 @@ def _prism(polygon: np.ndarray, kernel: np.ndarray, height: float) -> trimesh.Tr
 
 
 def _stepped_shaft() -> trimesh.Trimesh:
-    # (r, z) profile: journal, collar, long step with a milled key flat, end chamfer.
-    profile = [(0, 0), (12, 0), (12, 35), (20, 35), (20, 55), (15, 55), (15, 75), (15, 120), (15, 127), (12, 130), (0, 130)]
+    # (r, z) profile: journal, collar, long step with a milled key flat, end chamfer; a second flat on
+    # the journal, at 90 degrees to the key flat.
+    profile = [(0, 0), (12, 0), (12, 5), (12, 30), (12, 35), (20, 35), (20, 55), (15, 55), (15, 75), (15, 120),
+               (15, 127), (12, 130), (0, 130)]
     m = trimesh.creation.revolve(np.array(profile, float), sections=72)
     v = m.vertices.copy()
     r = np.linalg.norm(v[:, :2], axis=1)
-    _flatten(v, (v[:, 2] >= 75 - 1e-6) & (v[:, 2] <= 120 + 1e-6) & (r < 15.5), [0, 1, 0], 9.0)
+    _flatten(v, (v[:, 2] >= 75 - 1e-6) & (v[:, 2] <= 120 + 1e-6) & (r < 15.5), [0, 1, 0], 8.0)
+    _flatten(v, (v[:, 2] >= 5 - 1e-6) & (v[:, 2] <= 30 + 1e-6) & (r < 12.5), [1, 0, 0], 7.0)
     return trimesh.Trimesh(v, m.faces, process=True)
 
 

@@ -279,7 +279,7 @@ class _Generator:
         info_path = models_dir / "models_info.json"
         known = io.load_models_info(info_path) if info_path.exists() else {}
         self.infos = {o: known.get(o) or compute_model_info(m) for o, m in self.meshes.items()}
-        self.bodies = {o: _Body(m) for o, m in self.meshes.items()}
+        self.bodies = {o: _Body(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
         shapes = _distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
         self.distractor_bodies = {k: _Body(m) for k, m in shapes.items()}
         self.renderer = Renderer({**self.meshes, **shapes})
