@@ -192,25 +192,27 @@ def _random_camera(placements: list[Placement], cfg: SynthConfig, rng: np.random
 
 
 def _table_frame(gts: list[io.GtPose], meshes: dict[int, Mesh]) -> np.ndarray:
-    """T_w2c of the supporting plane of real GT poses: the largest convex-hull facet of all posed model
-    points on the far side from the camera becomes the table z = 0 (world z toward the camera)."""
-    pts = np.vstack([transform_points(g.T_m2c, meshes[g.obj_id].vertices[:: max(1, len(meshes[g.obj_id].vertices) // 1500)])
-                     for g in gts])
-    hull = ConvexHull(pts)
-    view = pts.mean(0) / np.linalg.norm(pts.mean(0))
-    tri = pts[hull.simplices]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    far = hull.equations[:, :3] @ view > 0.5
-    if not far.any():
-        far[:] = True
-    best = np.flatnonzero(far)[np.argmax(area[far])]
-    n, off = hull.equations[best, :3], hull.equations[best, 3]  # n . x + off = 0, n outward (away from camera)
-    z_w = -n
-    origin = pts.mean(0) - (n @ pts.mean(0) + off + 0.5) * n  # 0.5 mm below the support, no z-fighting
-    x_w = np.cross([0.0, 1.0, 0.0], z_w)
+    """T_w2c of the table under real GT poses: a plane fitted to the objects' lowest points (iterated
+    from the mean model z-axis when the objects agree on it, as LineMOD's models do, else from the
+    direction to the camera), lowered to the lowest point so that nothing penetrates it."""
+    pts = [transform_points(g.T_m2c, meshes[g.obj_id].vertices) for g in gts]
+    centroid = np.vstack(pts).mean(0)
+    toward_camera = -centroid / np.linalg.norm(centroid)
+    z_axes = np.array([g.R[:, 2] for g in gts])
+    up = z_axes.mean(0)
+    if np.linalg.norm(up) < 1e-6 or np.min(z_axes @ (up / np.linalg.norm(up))) < 0.9:
+        up = toward_camera
+    up = up / np.linalg.norm(up) * np.sign(up @ toward_camera or 1.0)
+    for _ in range(4 if len(gts) >= 3 else 0):
+        low = np.array([p[np.argmin(p @ up)] for p in pts])
+        normal = np.linalg.svd(low - low.mean(0))[2][2]
+        up = normal * np.sign(normal @ up)
+    height = min(float((p @ up).min()) for p in pts) - 0.5  # 0.5 mm below: no z-fighting
+    origin = centroid - (centroid @ up - height) * up
+    x_w = np.cross([0.0, 1.0, 0.0], up)
     x_w /= np.linalg.norm(x_w)
-    R_w2c = np.stack([x_w, np.cross(z_w, x_w), z_w], axis=1)  # columns: world axes in the camera frame
-    return invert(make_T(R_w2c, origin))
+    R_w2c = np.stack([x_w, np.cross(up, x_w), up], axis=1)  # columns: world axes in the camera frame
+    return make_T(R_w2c, origin)
 
 
 def _distractor_shapes(rng: np.random.Generator) -> dict[object, Mesh]:
