@@ -8,6 +8,7 @@ file writing. Prints the figures of each stage.
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -43,6 +44,7 @@ def main() -> None:
         # warm-up
         gen.render_image(views[0][1], views[0][2], (half, texture), background, views[0][3])
         t_render = t_visib = 0.0
+        cpu = time.process_time()
         for _, T_w2c, placements, rng in views:
             t = time.perf_counter()
             rgb, depth, r = gen.render_image(T_w2c, placements, (half, texture), background, rng)
@@ -52,11 +54,13 @@ def main() -> None:
                 if p.gt:
                     visib_mask(depth, r.depths[i], gen.camera.K)
             t_visib += time.perf_counter() - t
+        cpu = time.process_time() - cpu
         n = len(views)
         print(f"{what}: {n_inst} GT objects + {cfg.distractors} distractors, 640x480, {n} frames; setup {setup:.2f} s")
         print(f"render (depth, masks, normals, colours, table, rgb, noise): {1000 * t_render / n:.1f} ms/frame")
         print(f"visible masks: {1000 * t_visib / n:.1f} ms/frame")
-        print(f"frames/s: {n / (t_render + t_visib):.1f}")
+        print(f"frames/s: {n / (t_render + t_visib):.1f} (wall clock); CPU time {1000 * cpu / n:.1f} ms/frame "
+              f"(all threads), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import ConvexHull, QhullError
 
+from patchvote.geometry.camera import pixel_rays
 from patchvote.geometry.mesh import Mesh
 from patchvote.geometry.se3 import transform_points
 
@@ -39,8 +41,12 @@ class _MeshScene:
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
                                  o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-        lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
-        self.corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        # The convex hull's vertices bound the silhouette tightly (far fewer rays than the box's corners).
+        try:
+            self.corners = mesh.vertices[ConvexHull(mesh.vertices).vertices]
+        except QhullError:  # flat or degenerate mesh
+            lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+            self.corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         self.face_normals = mesh.face_normals
         self.colors = mesh.vertex_colors
 
@@ -66,11 +72,11 @@ class Renderer:
         u0, v0, u1, v1 = self._window(s, T, K, width, height)
         if u1 <= u0 or v1 <= v0:
             return None
-        uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
-        d_cam = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu, dtype=float)], -1)
+        d_cam = pixel_rays(K, width, height)[v0:v1, u0:u1]
         R, t = T[:3, :3], T[:3, 3]
-        origin = -R.T @ t
-        rays = np.concatenate([np.broadcast_to(origin, d_cam.shape), d_cam @ R], axis=-1).astype(np.float32)
+        rays = np.empty(d_cam.shape[:2] + (6,), dtype=np.float32)
+        rays[..., :3] = -R.T @ t
+        rays[..., 3:] = d_cam @ R.astype(np.float32)
         return (u0, v0, u1, v1), s.scene.cast_rays(o3d.core.Tensor(rays)), d_cam
 
     def silhouette(self, key: object, T_m2c: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -21,6 +21,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
@@ -325,21 +326,21 @@ class _Generator:
     def _table(self, T_w2c: np.ndarray, half: np.ndarray, texture: np.ndarray):
         """Analytic table: depth (H, W) mm (0 off the table), texture colour (H, W, 3), normal (3,)."""
         cam = self.camera
-        d = pixel_rays(cam.K, cam.width, cam.height)
         R, t = T_w2c[:3, :3], T_w2c[:3, 3]
         eye = -R.T @ t
-        # Ray r = eye + s * R^T d (s = camera depth, d_z = 1) meets z = 0 at s = -eye_z / (R^T d)_z.
-        dz = d @ R[:, 2].astype(np.float32)
+        # Ray eye + s * R^T d (s = camera depth, as d_z = 1) meets z = 0 at s = -eye_z / (R^T d)_z.
+        d_w = pixel_rays(cam.K, cam.width, cam.height) @ R.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = (-eye[2] / dz).astype(np.float32)
-        px = eye[0] + s * (d @ R[:, 0].astype(np.float32))
-        py = eye[1] + s * (d @ R[:, 1].astype(np.float32))
+            s = (-eye[2] / d_w[..., 2]).astype(np.float32)
+        px = eye[0] + s * d_w[..., 0]
+        py = eye[1] + s * d_w[..., 1]
         on = (s > 0) & (np.abs(px) <= half[0]) & (np.abs(py) <= half[1])
-        depth = np.where(on, s, 0.0).astype(np.float32)
+        depth = np.where(on, s, np.float32(0.0))
         n = texture.shape[0]
-        tu = np.where(on, (px + half[0]) / (2 * half[0]) * (n - 1), 0).astype(np.int64)
-        tv = np.where(on, (py + half[1]) / (2 * half[1]) * (n - 1), 0).astype(np.int64)
-        return depth, texture[tv, tu], R @ np.array([0.0, 0.0, 1.0])
+        tu = np.where(on, (px + half[0]) * np.float32((n - 1) / (2 * half[0])), np.float32(0.0))
+        tv = np.where(on, (py + half[1]) * np.float32((n - 1) / (2 * half[1])), np.float32(0.0))
+        colour = cv2.remap(texture, tu.astype(np.float32), tv.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return depth, colour, R @ np.array([0.0, 0.0, 1.0])
 
     def render_image(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
                      rng: np.random.Generator):
