@@ -96,14 +96,17 @@ class Renderer:
         visible = np.full((height, width), -1, dtype=np.int32)
         normals = np.zeros((height, width, 3), dtype=np.float32)
         colors = np.zeros((height, width, 3), dtype=np.float32)
-        masks, depths = [], []
-        for i, (key, T) in enumerate(instances):
+        # Nearest first, so that fewer hits are shaded and then overwritten by a nearer instance.
+        order = sorted(range(len(instances)), key=lambda j: float(np.asarray(instances[j][1])[2, 3]))
+        masks: list = [None] * len(instances)
+        depths: list = [None] * len(instances)
+        for i in order:
+            key, T = instances[i]
             s = self._scenes[key]
             T = np.asarray(T, dtype=np.float64)
             mask = np.zeros((height, width), dtype=bool)
             own = np.zeros((height, width), dtype=np.float32)
-            masks.append(mask)
-            depths.append(own)
+            masks[i], depths[i] = mask, own
             cast = self._cast(s, T, K, width, height)
             if cast is None:
                 continue

@@ -345,7 +345,8 @@ class _Generator:
     def render_image(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
                      rng: np.random.Generator):
         """Returns: rgb (H, W, 3) uint8, depth (H, W) float32 mm as written (noisy, quantised to
-        depth_scale), the Rendering, and the GT placements' indices in it."""
+        depth_scale), and the Rendering of the placements (its normals and colours then include the
+        table)."""
         cam = self.camera
         insts = [(p.key, compose(T_w2c, p.T_m2w)) for p in placements]
         r = self.renderer.render(cam.K, cam.width, cam.height, insts)
@@ -353,12 +354,14 @@ class _Generator:
         obj = r.depth > 0
         on_table = (t_depth > 0) & (~obj | (t_depth < r.depth))
         depth = np.where(on_table, t_depth, r.depth)
-        normals = np.where(on_table[..., None], t_normal.astype(np.float32), r.normals)
-        albedo = np.where(on_table[..., None], t_colour, np.where(obj[..., None], r.colors, background))
+        normals = r.normals  # the Rendering's own buffers, updated in place
+        normals[on_table] = t_normal.astype(np.float32)
+        albedo = r.colors
+        albedo[on_table] = t_colour[on_table]
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
-        has_surface = (depth > 0)[..., None]
-        rgb = np.where(has_surface, appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5)), background)
+        rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5))
+        np.copyto(rgb, background, where=(depth == 0)[..., None])
         rgb = appearance.finish_rgb(rgb, rng)
         noisy = apply_depth_noise(depth, normals, cam.K, self.noise, rng)
         q = np.round(noisy / self.cfg.depth_scale)
