@@ -56,9 +56,11 @@ def shade(albedo: np.ndarray, normals: np.ndarray, light: np.ndarray, ambient: f
 
 
 def finish_rgb(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Camera-like finish: per-channel gain, brightness, a slight blur and pixel noise.
+    """Camera-like finish: per-channel gain, brightness, a slight blur and uniform pixel noise.
     Args: img (H, W, 3) float in [0, 1]. Returns: (H, W, 3) uint8."""
     gain = rng.uniform(0.9, 1.1, 3) * rng.uniform(0.8, 1.2)
     out = cv2.GaussianBlur((img * gain.astype(np.float32)).astype(np.float32), (0, 0), rng.uniform(0.3, 0.8))
-    out = out * 255 + rng.standard_normal(out.shape, dtype=np.float32) * np.float32(rng.uniform(1.0, 4.0))
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    # Zero-mean uniform pixel noise of standard deviation 1-4 grey levels (cheaper than Gaussian).
+    spread = np.float32(rng.uniform(1.0, 4.0) * np.sqrt(12.0))
+    out = out * np.float32(255) + (rng.random(out.shape, dtype=np.float32) - np.float32(0.5)) * spread
+    return np.clip(out + np.float32(0.5), 0, 255).astype(np.uint8)
