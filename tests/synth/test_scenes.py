@@ -68,6 +68,12 @@ def test_exact_depth_and_masks_match_a_re_rendering(exact, models):
             alone = renderer.render(frame.K, 320, 240, [(inst.obj_id, inst.T_m2c)])
             visible = inst.mask_visib
             assert np.array_equal(inst.mask, alone.depth > 0)
+            # bop_toolkit's bop19 rule on distances along the ray, recomputed over the whole image.
+            u, v = np.meshgrid(np.arange(320), np.arange(240))
+            norm = np.sqrt(((u - frame.K[0, 2]) / frame.K[0, 0]) ** 2 + ((v - frame.K[1, 2]) / frame.K[1, 1]) ** 2 + 1)
+            d_test, d_gt = frame.depth * norm, alone.depth * norm
+            expected = (d_gt > 0) & ((d_gt - d_test <= 15.0) | (d_test == 0))
+            assert (visible != expected).sum() <= 2  # float32 vs float64 at the 15 mm boundary
             assert np.array_equal(visible, visib_mask(frame.depth, alone.depth, frame.K))
             if visible.sum() > 20:
                 dz = np.abs(frame.depth[visible] - alone.depth[visible])

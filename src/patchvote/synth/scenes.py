@@ -235,10 +235,16 @@ def visib_mask(depth_test: np.ndarray, depth_gt: np.ndarray, K: np.ndarray, delt
     exists and is not more than ``delta`` mm (as distance along the ray) behind the measured depth, or
     the measurement is missing. Args: depth_test, depth_gt (H, W) mm, 0 = none; K (3, 3).
     Returns: (H, W) bool."""
-    rays = pixel_rays(K, depth_test.shape[1], depth_test.shape[0])
+    out = np.zeros(depth_gt.shape, dtype=bool)
+    rows, cols = np.flatnonzero((depth_gt > 0).any(1)), np.flatnonzero((depth_gt > 0).any(0))
+    if len(rows) == 0:
+        return out
+    win = np.s_[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]  # the silhouette's box only
+    rays = pixel_rays(K, depth_test.shape[1], depth_test.shape[0])[win]
     norms = np.sqrt(rays[..., 0] ** 2 + rays[..., 1] ** 2 + 1.0)
-    d_test, d_gt = depth_test * norms, depth_gt * norms
-    return (d_gt > 0) & ((d_gt - d_test <= delta) | (d_test == 0))
+    d_test, d_gt = depth_test[win] * norms, depth_gt[win] * norms
+    out[win] = (d_gt > 0) & ((d_gt - d_test <= delta) | (d_test == 0))
+    return out
 
 
 def _bbox(mask: np.ndarray, du: int = 0, dv: int = 0) -> tuple[int, int, int, int]:
