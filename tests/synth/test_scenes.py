@@ -103,8 +103,8 @@ def test_gt_info_counts_the_truncated_part():
 
 
 def test_placements_rest_on_the_table_without_overlap(models):
-    bodies = {o: scenes._Body(io.load_model(models / f"obj_{o:06d}.ply")) for o in (1, 2, 3, 4)}
-    distractors = {("d", i): scenes._Body(m) for i, m in enumerate(scenes._distractor_shapes(np.random.default_rng(0)).values())}
+    bodies = {o: scenes.RestingBody(io.load_model(models / f"obj_{o:06d}.ply")) for o in (1, 2, 3, 4)}
+    distractors = {("d", i): scenes.RestingBody(m) for i, m in enumerate(scenes._distractor_shapes(np.random.default_rng(0)).values())}
     placed = scenes.random_layout(bodies, [1, 2, 3, 4], 3, distractors, 5, np.random.default_rng(1))
     assert len(placed) == 17 and [p.gt for p in placed] == [True] * 12 + [False] * 5
     discs = []

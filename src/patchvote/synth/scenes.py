@@ -37,7 +37,7 @@ from patchvote.synth.noise import DepthNoise, apply_depth_noise
 from patchvote.synth.objects import compute_model_info
 from patchvote.synth.render import Renderer
 
-__all__ = ["SynthConfig", "generate_dataset", "LM_CAMERA", "Placement", "random_layout", "look_at",
+__all__ = ["SynthConfig", "generate_dataset", "LM_CAMERA", "Placement", "RestingBody", "random_layout", "look_at",
            "visib_mask", "gt_info"]
 
 # LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
@@ -107,9 +107,10 @@ class Placement:
 
 
 # ------------------------------------------------------------------------------------------ layout
-class _Body:
-    """A mesh's resting poses on the plane z = 0 (trimesh's stable poses, centred on the footprint),
-    their probabilities, and each pose's footprint radius (mm)."""
+class RestingBody:
+    """A mesh's resting poses on the table. ``poses``: list of (4, 4) T_m2w resting on z = 0 with the
+    footprint centred on the origin (trimesh's stable poses); ``prob``: (P,) their probabilities;
+    ``radii``: each pose's footprint radius, mm (farthest point from the vertical axis)."""
 
     def __init__(self, mesh: Mesh):
         tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
@@ -125,11 +126,9 @@ class _Body:
             p = transform_points(T, hull)
             self.poses.append(T)
             self.radii.append(float(np.linalg.norm(p[:, :2], axis=1).max()))
-        self.prob = np.asarray(prob, dtype=np.float64) / np.sum(prob)
-        self.height = [float(transform_points(T, hull)[:, 2].max()) for T in self.poses]
 
 
-def _place(bodies: list[tuple[object, _Body, bool]], rng: np.random.Generator,
+def _place(bodies: list[tuple[object, RestingBody, bool]], rng: np.random.Generator,
            taken: list[tuple[np.ndarray, float]] | None = None) -> list[Placement]:
     """Drop bodies on the table at random positions and yaws, their footprint discs apart by >= 2 mm.
     ``taken``: discs (centre (2,), radius) already occupied. The area grows when it gets crowded."""
@@ -145,6 +144,8 @@ def _place(bodies: list[tuple[object, _Body, bool]], rng: np.random.Generator,
             c = rng.uniform(-area, area, 2)
             if all(np.linalg.norm(c - c2) >= r + r2 + 2.0 for c2, r2 in taken):
                 break
+        else:
+            raise ConfigError(f"synth: found no free place on the table for {key} among {len(taken)} bodies")
         yaw = rng.uniform(0, 2 * np.pi)
         Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
         out.append(Placement(key, make_T(Rz, [c[0], c[1], 0.0]) @ body.poses[k], gt))
@@ -152,8 +153,8 @@ def _place(bodies: list[tuple[object, _Body, bool]], rng: np.random.Generator,
     return out
 
 
-def random_layout(objects: dict[int, "_Body"], obj_ids: list[int], instances: int,
-                  distractors: dict[object, "_Body"], n_distractors: int, rng: np.random.Generator) -> list[Placement]:
+def random_layout(objects: dict[int, "RestingBody"], obj_ids: list[int], instances: int,
+                  distractors: dict[object, "RestingBody"], n_distractors: int, rng: np.random.Generator) -> list[Placement]:
     """A cluttered table: each of ``obj_ids`` ``instances`` times, plus ``n_distractors`` shapes drawn
     from ``distractors``, in random order so that distractors stand among the objects."""
     bodies = [(o, objects[o], True) for o in obj_ids for _ in range(instances)]
@@ -288,9 +289,9 @@ class _Generator:
         info_path = models_dir / "models_info.json"
         known = io.load_models_info(info_path) if info_path.exists() else {}
         self.infos = {o: known.get(o) or compute_model_info(m) for o, m in self.meshes.items()}
-        self.bodies = {o: _Body(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
+        self.bodies = {o: RestingBody(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
         shapes = _distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
-        self.distractor_bodies = {k: _Body(m) for k, m in shapes.items()}
+        self.distractor_bodies = {k: RestingBody(m) for k, m in shapes.items()}
         self.renderer = Renderer({**self.meshes, **shapes})
         self.noise = DepthNoise.preset(cfg.noise)
         self.layout_gt = None
