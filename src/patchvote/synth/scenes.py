@@ -126,6 +126,7 @@ class RestingBody:
             p = transform_points(T, hull)
             self.poses.append(T)
             self.radii.append(float(np.linalg.norm(p[:, :2], axis=1).max()))
+        self.prob = np.asarray(prob, dtype=np.float64) / np.sum(prob)
 
 
 def _place(bodies: list[tuple[object, RestingBody, bool]], rng: np.random.Generator,
