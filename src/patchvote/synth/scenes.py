@@ -337,17 +337,22 @@ class _Generator:
         R, t = T_w2c[:3, :3], T_w2c[:3, 3]
         eye = -R.T @ t
         # Ray eye + s * R^T d (s = camera depth, as d_z = 1) meets z = 0 at s = -eye_z / (R^T d)_z.
-        d_w = pixel_rays(cam.K, cam.width, cam.height) @ R.astype(np.float32)
+        # d = (x_u, y_v, 1), so each world component of R^T d is separable in u and v.
+        K = cam.K
+        x = ((np.arange(cam.width) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
+        y = ((np.arange(cam.height) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
+        Rf = R.astype(np.float32)
+        dx, dy, dz = (Rf[0, k] * x + Rf[1, k] * y + Rf[2, k] for k in range(3))
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = (-eye[2] / d_w[..., 2]).astype(np.float32)
-        px = eye[0] + s * d_w[..., 0]
-        py = eye[1] + s * d_w[..., 1]
+            s = np.float32(-eye[2]) / dz
+        px = np.float32(eye[0]) + s * dx
+        py = np.float32(eye[1]) + s * dy
         on = (s > 0) & (np.abs(px) <= half[0]) & (np.abs(py) <= half[1])
         depth = np.where(on, s, np.float32(0.0))
         n = texture.shape[0]
-        tu = np.where(on, (px + half[0]) * np.float32((n - 1) / (2 * half[0])), np.float32(0.0))
-        tv = np.where(on, (py + half[1]) * np.float32((n - 1) / (2 * half[1])), np.float32(0.0))
-        colour = cv2.remap(texture, tu.astype(np.float32), tv.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        tu = np.where(on, (px + np.float32(half[0])) * np.float32((n - 1) / (2 * half[0])), np.float32(0.0))
+        tv = np.where(on, (py + np.float32(half[1])) * np.float32((n - 1) / (2 * half[1])), np.float32(0.0))
+        colour = cv2.remap(texture, tu, tv, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
         return depth, colour, R @ np.array([0.0, 0.0, 1.0])
 
     def render_image(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
@@ -362,10 +367,9 @@ class _Generator:
         obj = r.depth > 0
         on_table = (t_depth > 0) & (~obj | (t_depth < r.depth))
         depth = np.where(on_table, t_depth, r.depth)
-        normals = r.normals  # the Rendering's own buffers, updated in place
-        normals[on_table] = t_normal.astype(np.float32)
-        albedo = r.colors
-        albedo[on_table] = t_colour[on_table]
+        normals, albedo = r.normals, r.colors  # the Rendering's own buffers, updated in place
+        np.copyto(normals, t_normal.astype(np.float32), where=on_table[..., None])
+        np.copyto(albedo, t_colour, where=on_table[..., None])
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
         rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5))
