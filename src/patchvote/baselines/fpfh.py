@@ -1,0 +1,146 @@
+"""The FPFH baseline, the usual point-cloud pipeline: FPFH features (Rusu et al. 2009) of the
+voxel-sampled model and scene, RANSAC global registration on feature matches (Open3D), then the
+project's ICP. Several instances: after each one, its inlier scene points are removed and the search
+repeats on the rest.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from patchvote.baselines.instances import ObjectModel, fit_models
+from patchvote.errors import ConfigError, EstimationError
+from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
+from patchvote.geometry.sampling import estimate_normals
+from patchvote.geometry.se3 import transform_points
+from patchvote.refine import refine_icp
+
+__all__ = ["FPFHConfig", "FPFHEstimator"]
+
+reg = o3d.pipelines.registration
+
+
+@dataclass(frozen=True)
+class FPFHConfig:
+    """Parameters of the FPFH baseline. Lengths relative to the object diameter d.
+
+    voxel: down-sampling size / d of model and scene; normal_radius, feature_radius: scene normal and
+    FPFH radii, in voxels; feature_max_nn: neighbours per FPFH histogram; distance_threshold: RANSAC
+    inlier distance, in voxels; edge_length: RANSAC edge-length checker similarity; max_iterations,
+    confidence: RANSAC stopping; inlier_distance: scene points closer than this / d to a found
+    instance are removed before looking for the next; min_points: fewer remaining sampled scene
+    points end the search; dense_points, seed: the model's surface sampling; the seed also seeds
+    Open3D's RANSAC.
+    """
+
+    voxel: float = 0.05
+    normal_radius: float = 2.0
+    feature_radius: float = 5.0
+    feature_max_nn: int = 100
+    distance_threshold: float = 1.5
+    edge_length: float = 0.9
+    max_iterations: int = 100000
+    confidence: float = 0.999
+    inlier_distance: float = 0.05
+    min_points: int = 20
+    dense_points: int = 20000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("voxel", "normal_radius", "feature_radius", "distance_threshold", "inlier_distance"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"FPFHConfig.{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("edge_length", "confidence"):
+            if not 0 < getattr(self, name) < 1:
+                raise ConfigError(f"FPFHConfig.{name}: expected in (0, 1), got {getattr(self, name)}")
+        for name in ("feature_max_nn", "max_iterations", "min_points", "dense_points"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"FPFHConfig.{name}: expected >= 1, got {getattr(self, name)}")
+
+
+def fpfh_cloud(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int) -> tuple[o3d.geometry.PointCloud, np.ndarray]:
+    """Open3D cloud of (N, 3) mm points with (N, 3) normals, and its FPFH features (N, 33)."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    feature = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
+    return pcd, np.asarray(feature.data).T.copy()
+
+
+def model_features(model: ObjectModel, config: FPFHConfig) -> tuple[o3d.geometry.PointCloud, np.ndarray]:
+    """The voxel-sampled model (with its exact, outward normals) and its FPFH features."""
+    voxel = config.voxel * model.diameter
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    pcd.normals = o3d.utility.Vector3dVector(model.normals)
+    pcd = pcd.voxel_down_sample(voxel)
+    normals = np.asarray(pcd.normals)
+    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return fpfh_cloud(np.asarray(pcd.points), normals, config.feature_radius * voxel, config.feature_max_nn)
+
+
+def _feature(data: np.ndarray) -> reg.Feature:
+    f = reg.Feature()
+    f.data = np.ascontiguousarray(data.T, dtype=np.float64)
+    return f
+
+
+class FPFHEstimator(PoseEstimator):
+    """FPFH + RANSAC + ICP. ``models``: obj_id -> (ObjectModel, (sampled model cloud, its FPFH
+    (M, 33))); build with ``from_models``."""
+
+    method = "fpfh"
+
+    def __init__(self, models: dict[int, tuple[ObjectModel, tuple[o3d.geometry.PointCloud, np.ndarray]]], config: FPFHConfig):
+        super().__init__()
+        self.models = models
+        self.config = config
+        self.obj_ids = frozenset(models)
+
+    @classmethod
+    def from_models(cls, models_dir: str | Path, obj_ids: list[int] | None = None, config: FPFHConfig = FPFHConfig()) -> FPFHEstimator:
+        """Compute the model features of each object of a BOP models folder (models_info.json + PLYs)."""
+        models = fit_models(models_dir, obj_ids, config.dense_points, config.seed,
+                            lambda m: model_features(m, config), "FPFH model features")
+        return cls(models, config)
+
+    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
+        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, in the order found;
+        score = ICP fitness on the scene points not yet taken by an earlier instance."""
+        (model, (model_pcd, model_fpfh)), cfg = self.models[obj_id], self.config
+        voxel = cfg.voxel * model.diameter
+        start = time.perf_counter()
+        points = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)).voxel_down_sample(voxel).points)
+        if len(points) < cfg.min_points:
+            raise EstimationError(f"only {len(points)} scene points after sampling at {cfg.voxel} x diameter; "
+                                  f"at least {cfg.min_points} needed")
+        scene_pcd, scene_fpfh = fpfh_cloud(points, estimate_normals(points, cfg.normal_radius * voxel),
+                                           cfg.feature_radius * voxel, cfg.feature_max_nn)
+        features = time.perf_counter() - start
+        source_feature = _feature(model_fpfh)
+        checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length),
+                    reg.CorrespondenceCheckerBasedOnDistance(cfg.distance_threshold * voxel)]
+        criteria = reg.RANSACConvergenceCriteria(cfg.max_iterations, cfg.confidence)
+        keep = np.ones(len(points), dtype=bool)      # sampled scene points not yet explained
+        rest = np.asarray(cloud, dtype=np.float64)   # full-resolution points not yet explained
+        out: list[PoseEstimate] = []
+        while len(out) < max_instances and keep.sum() >= cfg.min_points and len(rest) >= cfg.min_points:
+            start = time.perf_counter()
+            o3d.utility.random.seed(cfg.seed)
+            target = scene_pcd.select_by_index(np.flatnonzero(keep))
+            ransac = reg.registration_ransac_based_on_feature_matching(
+                model_pcd, target, source_feature, _feature(scene_fpfh[keep]), False, cfg.distance_threshold * voxel,
+                reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria)
+            mid = time.perf_counter()
+            icp = refine_icp(model.icp, rest, np.asarray(ransac.transformation, dtype=np.float64))
+            end = time.perf_counter()
+            timings = {"features": features if not out else 0.0, "ransac": mid - start, "icp": end - mid}
+            out.append(PoseEstimate(obj_id, icp.T_m2c, float(np.clip(icp.fitness, 0.0, 1.0)), 0, timings))
+            tree = cKDTree(transform_points(icp.T_m2c, model.points))
+            taken = cfg.inlier_distance * model.diameter
+            keep &= tree.query(points, distance_upper_bound=taken)[0] > taken
+            rest = rest[tree.query(rest, distance_upper_bound=taken)[0] > taken]
+        return out

@@ -1,0 +1,87 @@
+"""What both baselines share: the per-object model built once from a BOP models folder, and the
+selection of distinct instances among refined hypotheses."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, TypeVar
+
+import numpy as np
+from tqdm import tqdm
+
+from patchvote.bop.io import ModelInfo, load_model, load_models_info
+from patchvote.errors import BopFormatError
+from patchvote.geometry.mesh import Mesh, sample_surface
+from patchvote.geometry.se3 import transform_points
+from patchvote.refine import IcpResult, ModelCloud
+
+__all__ = ["ObjectModel", "object_model", "fit_models", "distinct_instances"]
+
+F = TypeVar("F")
+
+
+@dataclass(frozen=True)
+class ObjectModel:
+    """One object as the baselines use it: obj_id; info (models_info.json entry); points (N, 3) mm and
+    normals (N, 3) unit, a dense surface sampling in the model frame; icp: the same as a ModelCloud;
+    centre (3,) mm: centroid of the sampling, model frame."""
+
+    obj_id: int
+    info: ModelInfo
+    points: np.ndarray
+    normals: np.ndarray
+    icp: ModelCloud
+    centre: np.ndarray
+
+    @property
+    def diameter(self) -> float:
+        return self.info.diameter
+
+
+def object_model(obj_id: int, mesh: Mesh, info: ModelInfo, dense_points: int, seed: int) -> ObjectModel:
+    """Sample ``dense_points`` points of the mesh surface (seeded) into an ObjectModel."""
+    points, normals = sample_surface(mesh, dense_points, np.random.default_rng(seed))
+    return ObjectModel(obj_id, info, points, normals, ModelCloud(points, normals, info.diameter), points.mean(axis=0))
+
+
+def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: int, seed: int,
+               fit: Callable[[ObjectModel], F], desc: str) -> dict[int, tuple[ObjectModel, F]]:
+    """Build the ObjectModel of each object of a BOP models folder and fit a method to it, once.
+
+    Args: models_dir: folder with models_info.json and obj_XXXXXX.ply; obj_ids: objects to prepare
+    (None = all in models_info.json); dense_points, seed: the surface sampling; fit: method-specific
+    preparation of one model (e.g. PPF training); desc: progress bar label.
+    Returns: obj_id -> (ObjectModel, fit's result). Raises BopFormatError for unknown ids or files.
+    """
+    models_dir = Path(models_dir)
+    infos = load_models_info(models_dir / "models_info.json")
+    ids = sorted(infos) if obj_ids is None else [int(i) for i in obj_ids]
+    missing = [i for i in ids if i not in infos]
+    if missing:
+        raise BopFormatError(models_dir / "models_info.json", f"no entry for object id(s) {missing}; it has {sorted(infos)}")
+    out = {}
+    for obj_id in tqdm(ids, desc=desc, unit="obj"):
+        mesh = load_model(models_dir / f"obj_{obj_id:06d}.ply")
+        model = object_model(obj_id, mesh, infos[obj_id], dense_points, seed)
+        out[obj_id] = (model, fit(model))
+    return out
+
+
+def distinct_instances(model: ObjectModel, results: list[IcpResult], max_instances: int, min_separation: float) -> list[IcpResult]:
+    """The best refined hypotheses of distinct instances, best (highest ICP fitness) first.
+
+    Two hypotheses are one instance when their object centres lie closer than ``min_separation``
+    times the diameter (rigid instances cannot interpenetrate; this also merges the symmetric
+    equivalents of one instance). Args: model; results: refined hypotheses; max_instances.
+    Returns: at most ``max_instances`` IcpResults.
+    """
+    kept: list[IcpResult] = []
+    centres: list[np.ndarray] = []
+    for r in sorted(results, key=lambda r: -r.fitness):
+        c = transform_points(r.T_m2c, model.centre[None])[0]
+        if all(np.linalg.norm(c - k) >= min_separation * model.diameter for k in centres):
+            kept.append(r)
+            centres.append(c)
+            if len(kept) == max_instances:
+                break
+    return kept

@@ -1,0 +1,111 @@
+"""The PPF baseline: OpenCV's point-pair-feature detector (Drost et al. 2010, ``cv2.ppf_match_3d``),
+its best hypotheses refined with the project's ICP (``patchvote.refine``; OpenCV's own ICP diverges on
+partial views) and scored by the ICP fitness.
+
+The detector is trained on the model subsampled (farthest points) to a few hundred points with their
+normals: its training time grows steeply with the model size (about 3 s at 700 points).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from patchvote.baselines.instances import ObjectModel, distinct_instances, fit_models
+from patchvote.errors import ConfigError, EstimationError
+from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
+from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
+from patchvote.refine import refine_icp
+
+__all__ = ["PPFConfig", "PPFEstimator"]
+
+
+@dataclass(frozen=True)
+class PPFConfig:
+    """Parameters of the PPF baseline. Lengths relative to the object diameter d.
+
+    model_points: farthest-point subsample of the dense model used for training; sampling_step:
+    OpenCV ``relativeSamplingStep`` (model sampling distance / d); distance_step:
+    ``relativeDistanceStep`` (PPF distance quantisation / d); num_angles: PPF angle bins;
+    scene_voxel: scene sampling distance / d (``relativeSceneDistance``); keypoint_fraction: share of
+    the sampled scene points used as reference points (``relativeSceneSampleStep``); normal_radius:
+    scene normal estimation radius / d; hypotheses: detector hypotheses refined per sought instance;
+    min_separation: object centres closer than this / d are one instance; dense_points, seed: the
+    model's surface sampling (for ICP and the training subsample).
+    """
+
+    model_points: int = 500
+    sampling_step: float = 0.05
+    distance_step: float = 0.05
+    num_angles: int = 30
+    scene_voxel: float = 0.04
+    keypoint_fraction: float = 0.2
+    normal_radius: float = 0.05
+    hypotheses: int = 5
+    min_separation: float = 0.3
+    dense_points: int = 20000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("sampling_step", "distance_step", "scene_voxel", "normal_radius", "min_separation"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"PPFConfig.{name}: expected > 0, got {getattr(self, name)}")
+        if not 0 < self.keypoint_fraction <= 1:
+            raise ConfigError(f"PPFConfig.keypoint_fraction: expected in (0, 1], got {self.keypoint_fraction}")
+        for name in ("model_points", "num_angles", "hypotheses", "dense_points"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"PPFConfig.{name}: expected >= 1, got {getattr(self, name)}")
+
+
+def train_detector(model: ObjectModel, config: PPFConfig) -> cv2.ppf_match_3d.PPF3DDetector:
+    """A PPF3DDetector trained on ``config.model_points`` farthest points of the model with normals."""
+    idx = farthest_point_sampling(model.points, config.model_points)
+    detector = cv2.ppf_match_3d.PPF3DDetector(config.sampling_step, config.distance_step, config.num_angles)
+    detector.trainModel(np.hstack([model.points[idx], model.normals[idx]]).astype(np.float32))
+    return detector
+
+
+class PPFEstimator(PoseEstimator):
+    """PPF + ICP. ``models``: obj_id -> (ObjectModel, trained detector); build with ``from_models``."""
+
+    method = "ppf"
+
+    def __init__(self, models: dict[int, tuple[ObjectModel, cv2.ppf_match_3d.PPF3DDetector]], config: PPFConfig):
+        super().__init__()
+        self.models = models
+        self.config = config
+        self.obj_ids = frozenset(models)
+
+    @classmethod
+    def from_models(cls, models_dir: str | Path, obj_ids: list[int] | None = None, config: PPFConfig = PPFConfig()) -> PPFEstimator:
+        """Train one detector per object of a BOP models folder (models_info.json + PLYs)."""
+        models = fit_models(models_dir, obj_ids, config.dense_points, config.seed,
+                            lambda m: train_detector(m, config), "PPF training")
+        return cls(models, config)
+
+    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
+        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame; score = ICP fitness."""
+        model, detector = self.models[obj_id]
+        cfg, d = self.config, model.diameter
+        start = time.perf_counter()
+        scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)).voxel_down_sample(cfg.scene_voxel * d)
+        points = np.asarray(scene.points)
+        if len(points) < 10:
+            raise EstimationError(f"only {len(points)} scene points after sampling at {cfg.scene_voxel} x diameter; at least 10 needed")
+        normals = estimate_normals(points, cfg.normal_radius * d)
+        # The scene is already sampled; OpenCV samples it again at the same distance (a no-op in effect).
+        poses = detector.match(np.hstack([points, normals]).astype(np.float32), cfg.keypoint_fraction, cfg.scene_voxel)
+        detect = time.perf_counter() - start
+        if not poses:
+            raise EstimationError("the PPF detector returned no hypothesis")
+        start = time.perf_counter()
+        refined = [refine_icp(model.icp, cloud, np.asarray(p.pose, dtype=np.float64))
+                   for p in poses[: cfg.hypotheses * max_instances]]
+        best = distinct_instances(model, refined, max_instances, cfg.min_separation)
+        icp = time.perf_counter() - start
+        return [PoseEstimate(obj_id, r.T_m2c, float(np.clip(r.fitness, 0.0, 1.0)), 0, {"detect": detect, "icp": icp})
+                for r in best]
