@@ -1,10 +1,11 @@
 """The FPFH baseline, the usual point-cloud pipeline: FPFH features (Rusu et al. 2009) of the
-voxel-sampled model and scene, RANSAC global registration on feature matches (Open3D), then the
-project's ICP. Several instances: after each one, its inlier scene points are removed and the search
+voxel-sampled model and scene, RANSAC global registration on feature matches (Open3D; the scene
+registered to the model, so the RANSAC fitness counts scene points explained), then the project's ICP. Several instances: after each one, its inlier scene points are removed and the search
 repeats on the rest.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +18,7 @@ from patchvote.baselines.instances import ObjectModel, fit_models
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals
-from patchvote.geometry.se3 import transform_points
+from patchvote.geometry.se3 import invert, transform_points
 from patchvote.refine import refine_icp
 
 __all__ = ["FPFHConfig", "FPFHEstimator"]
@@ -31,11 +32,13 @@ class FPFHConfig:
 
     voxel: down-sampling size / d of model and scene; normal_radius, feature_radius: scene normal and
     FPFH radii, in voxels; feature_max_nn: neighbours per FPFH histogram; distance_threshold: RANSAC
-    inlier distance, in voxels; edge_length: RANSAC edge-length checker similarity; max_iterations,
+    inlier distance, in voxels; edge_length: RANSAC edge-length checker similarity; mutual_filter:
+    keep only mutually nearest feature matches; restarts: RANSAC runs per instance (seeds seed,
+    seed + 1, ...), the one with the best ICP fitness kept; deterministic: run RANSAC on one thread,
+    where Open3D's seeded RANSAC is reproducible (across threads it is not); max_iterations,
     confidence: RANSAC stopping; inlier_distance: scene points closer than this / d to a found
     instance are removed before looking for the next; min_points: fewer remaining sampled scene
-    points end the search; dense_points, seed: the model's surface sampling; the seed also seeds
-    Open3D's RANSAC.
+    points end the search; dense_points, seed: the model's surface sampling and the RANSAC seed.
     """
 
     voxel: float = 0.05
@@ -44,6 +47,9 @@ class FPFHConfig:
     feature_max_nn: int = 100
     distance_threshold: float = 1.5
     edge_length: float = 0.9
+    mutual_filter: bool = False
+    restarts: int = 3
+    deterministic: bool = True
     max_iterations: int = 100000
     confidence: float = 0.999
     inlier_distance: float = 0.05
@@ -58,7 +64,7 @@ class FPFHConfig:
         for name in ("edge_length", "confidence"):
             if not 0 < getattr(self, name) < 1:
                 raise ConfigError(f"FPFHConfig.{name}: expected in (0, 1), got {getattr(self, name)}")
-        for name in ("feature_max_nn", "max_iterations", "min_points", "dense_points"):
+        for name in ("feature_max_nn", "max_iterations", "restarts", "min_points", "dense_points"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"FPFHConfig.{name}: expected >= 1, got {getattr(self, name)}")
 
@@ -80,6 +86,17 @@ def model_features(model: ObjectModel, config: FPFHConfig) -> tuple[o3d.geometry
     normals = np.asarray(pcd.normals)
     normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     return fpfh_cloud(np.asarray(pcd.points), normals, config.feature_radius * voxel, config.feature_max_nn)
+
+
+@contextlib.contextmanager
+def _threads(n: int):
+    """Limit Open3D to ``n`` threads (0 = its default) inside the block; restore the limit after."""
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(n)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(before)
 
 
 def _feature(data: np.ndarray) -> reg.Feature:
@@ -108,8 +125,9 @@ class FPFHEstimator(PoseEstimator):
         return cls(models, config)
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
-        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, in the order found;
-        score = ICP fitness on the scene points not yet taken by an earlier instance."""
+        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; score: share
+        of the cloud's points within the final ICP distance of the instance (its ICP fitness on the
+        points left by earlier instances, times their share of the cloud)."""
         (model, (model_pcd, model_fpfh)), cfg = self.models[obj_id], self.config
         voxel = cfg.voxel * model.diameter
         start = time.perf_counter()
@@ -120,7 +138,7 @@ class FPFHEstimator(PoseEstimator):
         scene_pcd, scene_fpfh = fpfh_cloud(points, estimate_normals(points, cfg.normal_radius * voxel),
                                            cfg.feature_radius * voxel, cfg.feature_max_nn)
         features = time.perf_counter() - start
-        source_feature = _feature(model_fpfh)
+        model_feature = _feature(model_fpfh)
         checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.edge_length),
                     reg.CorrespondenceCheckerBasedOnDistance(cfg.distance_threshold * voxel)]
         criteria = reg.RANSACConvergenceCriteria(cfg.max_iterations, cfg.confidence)
@@ -129,18 +147,24 @@ class FPFHEstimator(PoseEstimator):
         out: list[PoseEstimate] = []
         while len(out) < max_instances and keep.sum() >= cfg.min_points and len(rest) >= cfg.min_points:
             start = time.perf_counter()
-            o3d.utility.random.seed(cfg.seed)
-            target = scene_pcd.select_by_index(np.flatnonzero(keep))
-            ransac = reg.registration_ransac_based_on_feature_matching(
-                model_pcd, target, source_feature, _feature(scene_fpfh[keep]), False, cfg.distance_threshold * voxel,
-                reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria)
+            scene = scene_pcd.select_by_index(np.flatnonzero(keep))
+            scene_feature = _feature(scene_fpfh[keep])
+            coarse = []
+            with _threads(1 if cfg.deterministic else 0):
+                for restart in range(cfg.restarts):
+                    o3d.utility.random.seed(cfg.seed + restart)
+                    ransac = reg.registration_ransac_based_on_feature_matching(
+                        scene, model_pcd, scene_feature, model_feature, cfg.mutual_filter, cfg.distance_threshold * voxel,
+                        reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria)
+                    coarse.append(invert(np.asarray(ransac.transformation, dtype=np.float64)))
             mid = time.perf_counter()
-            icp = refine_icp(model.icp, rest, np.asarray(ransac.transformation, dtype=np.float64))
+            icp = max((refine_icp(model.icp, rest, T) for T in coarse), key=lambda r: r.fitness)
             end = time.perf_counter()
             timings = {"features": features if not out else 0.0, "ransac": mid - start, "icp": end - mid}
-            out.append(PoseEstimate(obj_id, icp.T_m2c, float(np.clip(icp.fitness, 0.0, 1.0)), 0, timings))
+            share = icp.fitness * len(rest) / len(cloud)  # ICP fitness as a share of the whole object cloud
+            out.append(PoseEstimate(obj_id, icp.T_m2c, float(np.clip(share, 0.0, 1.0)), 0, timings))
             tree = cKDTree(transform_points(icp.T_m2c, model.points))
             taken = cfg.inlier_distance * model.diameter
             keep &= tree.query(points, distance_upper_bound=taken)[0] > taken
             rest = rest[tree.query(rest, distance_upper_bound=taken)[0] > taken]
-        return out
+        return sorted(out, key=lambda e: -e.score)
