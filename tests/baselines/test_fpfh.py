@@ -68,3 +68,10 @@ def test_bad_config_and_unknown_model_raise(block_models):
         FPFHConfig(edge_length=1.5)
     with pytest.raises(BopFormatError, match=r"object id\(s\) \[3\]"):
         FPFHEstimator.from_models(block_models[0], [3], CONFIG)
+
+
+def test_seeded_ransac_is_reproducible(block):
+    est, mesh, _ = block
+    depth, cloud = render_cloud(mesh, [pose((-70, 40, 10), (20, 20, 1000))])
+    first, second = (est.estimate(depth, K, [Target(BLOCK_ID, cloud=cloud)])[0].T_m2c for _ in range(2))
+    np.testing.assert_array_equal(first, second)
