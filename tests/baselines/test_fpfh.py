@@ -74,4 +74,4 @@ def test_seeded_ransac_is_reproducible(block):
     est, mesh, _ = block
     depth, cloud = render_cloud(mesh, [pose((-70, 40, 10), (20, 20, 1000))])
     first, second = (est.estimate(depth, K, [Target(BLOCK_ID, cloud=cloud)])[0].T_m2c for _ in range(2))
-    np.testing.assert_array_equal(first, second)
+    np.testing.assert_allclose(first, second, rtol=0, atol=1e-9)  # up to ICP float summation order
