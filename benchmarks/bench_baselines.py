@@ -19,26 +19,17 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from patchvote.baselines import FPFHConfig, FPFHEstimator, PPFConfig, PPFEstimator
 from patchvote.bop.io import load_camera, load_model, load_models_info
 from patchvote.estimate import Target
 from patchvote.geometry.mesh import Mesh
-from patchvote.geometry.se3 import make_T, transform_points
+from patchvote.metrics import add_or_adi
+from patchvote.geometry.se3 import make_T
 from patchvote.synth.render import Renderer
 
 LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
-
-
-def add_s(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, symmetric: bool) -> float:
-    """ADD (mean distance of corresponding model points) or, if symmetric, ADD-S (mean distance to
-    the nearest point), mm. points (N, 3) model frame."""
-    est, gt = transform_points(T_est, points), transform_points(T_gt, points)
-    if symmetric:
-        return float(cKDTree(est).query(gt, k=1)[0].mean())
-    return float(np.linalg.norm(est - gt, axis=1).mean())
 
 
 def overrides(config, items: list[str]):
@@ -119,7 +110,8 @@ def main() -> None:
                 poses = est.estimate(depth, cam.K, [Target(o, mask=mask)])
                 times.append(time.perf_counter() - t0)
                 cpu.append(time.process_time() - c0)
-                err = add_s(poses[0].T_m2c, T, eval_points[o], infos[o].symmetric) if poses else np.inf
+                err = (add_or_adi(poses[0].R, poses[0].t, T[:3, :3], T[:3, 3], eval_points[o], infos[o].symmetric)
+                       if poses else np.inf)
                 ok.append(err < 0.1 * infos[o].diameter)
             all_ok += ok
             all_t += times

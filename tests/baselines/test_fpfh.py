@@ -6,7 +6,7 @@ from patchvote.bop.io import load_model
 from patchvote.errors import BopFormatError, ConfigError
 from patchvote.estimate import Target
 
-from conftest import BLOCK_ID, K, add, pose, render_cloud
+from tests.baselines.views import BLOCK_ID, K, add, pose, render_cloud
 
 CONFIG = FPFHConfig()
 
