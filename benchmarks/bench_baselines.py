@@ -25,8 +25,8 @@ from patchvote.baselines import FPFHConfig, FPFHEstimator, PPFConfig, PPFEstimat
 from patchvote.bop.io import load_camera, load_model, load_models_info
 from patchvote.estimate import Target
 from patchvote.geometry.mesh import Mesh
-from patchvote.metrics import add_or_adi
 from patchvote.geometry.se3 import make_T
+from patchvote.metrics import add_or_adi
 from patchvote.synth.render import Renderer
 
 LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
