@@ -43,12 +43,12 @@ class FPFHConfig:
 
     voxel: float = 0.05
     normal_radius: float = 2.0
-    feature_radius: float = 5.0
+    feature_radius: float = 3.5
     feature_max_nn: int = 100
     distance_threshold: float = 1.5
     edge_length: float = 0.9
     mutual_filter: bool = False
-    restarts: int = 3
+    restarts: int = 5
     deterministic: bool = True
     max_iterations: int = 100000
     confidence: float = 0.999
