@@ -26,6 +26,7 @@ def test_block_pose_within_add_01d(block):
     assert add(poses[0].T_m2c, T, mesh) < 0.1 * d
     assert 0.5 < poses[0].score <= 1.0
     assert set(poses[0].timings) == {"detect", "icp", "cloud"}
+    assert poses[0].votes > 0
 
 
 def test_real_lm_model_pose_within_add_01d(lmo_models):

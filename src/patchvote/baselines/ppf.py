@@ -88,7 +88,9 @@ class PPFEstimator(PoseEstimator):
         return cls(models, config)
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
-        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame; score = ICP fitness."""
+        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; score: ICP
+        fitness (share of the cloud within the final ICP distance); votes: the detector's votes for
+        the hypothesis."""
         model, detector = self.models[obj_id]
         cfg, d = self.config, model.diameter
         start = time.perf_counter()
@@ -103,9 +105,9 @@ class PPFEstimator(PoseEstimator):
         if not poses:
             raise EstimationError("the PPF detector returned no hypothesis")
         start = time.perf_counter()
-        refined = [refine_icp(model.icp, cloud, np.asarray(p.pose, dtype=np.float64))
-                   for p in poses[: cfg.hypotheses * max_instances]]
+        poses = poses[: cfg.hypotheses * max_instances]
+        refined = [refine_icp(model.icp, cloud, np.asarray(p.pose, dtype=np.float64)) for p in poses]
         best = distinct_instances(model, refined, max_instances, cfg.min_separation)
         icp = time.perf_counter() - start
-        return [PoseEstimate(obj_id, r.T_m2c, float(np.clip(r.fitness, 0.0, 1.0)), 0, {"detect": detect, "icp": icp})
-                for r in best]
+        return [PoseEstimate(obj_id, refined[i].T_m2c, float(np.clip(refined[i].fitness, 0.0, 1.0)), int(poses[i].numVotes),
+                             {"detect": detect, "icp": icp}) for i in best]
