@@ -18,14 +18,13 @@ from scipy.spatial import cKDTree
 
 from patchvote.config import Config
 from patchvote.errors import CheckpointError, EstimationError, PatchvoteError
-from patchvote.geometry.camera import check_K
+from patchvote.geometry.camera import check_K, project
 from patchvote.geometry.mesh import Mesh, load_mesh, sample_surface
-from patchvote.geometry.se3 import make_T, transform_points
+from patchvote.geometry.se3 import invert, make_T, transform_points
 from patchvote.model.net import PatchVoteNet
 from patchvote.patches import Patches, cut_patches
 from patchvote.refine import ModelCloud, refine_icp
 from patchvote.segment.masks import object_cloud
-from patchvote.synth.render import Renderer
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, load_checkpoint
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
@@ -148,13 +147,17 @@ class PoseEstimator(abc.ABC):
 # ----------------------------------------------------------------------------------------------- 3DPVNet
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """cluster: vote aggregation; hypotheses: clusters refined by ICP per expected instance;
-    model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the
-    depth-consistency score; duplicate: refined poses closer than this (ADD-S / D) are one instance;
-    seed: patch sampling seed (estimates are deterministic)."""
+    """cluster: vote aggregation; hypotheses: cluster centres refined by ICP per expected instance,
+    the best by how much of the segment they explain; inlier: distance / D within which a segment
+    point counts as explained; check_points: segment points used for that; model_points: dense model
+    samples for ICP; score_tolerance: depth agreement / D for the depth-consistency score; duplicate:
+    refined poses closer than this (ADD-S / D) are one instance; seed: patch sampling seed
+    (estimates are deterministic)."""
 
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
-    hypotheses: int = 4
+    hypotheses: int = 3
+    inlier: float = 0.05
+    check_points: int = 300
     model_points: int = 8000
     score_tolerance: float = 0.05
     duplicate: float = 0.1
@@ -164,16 +167,18 @@ class EstimatorConfig:
 @dataclass
 class ObjectModel:
     """Everything the estimator holds for one object: the trained network and its configuration,
-    the checkpoint's record, the CAD model, its ICP cloud, its renderer and evaluation points."""
+    the checkpoint's record, the CAD model, its dense cloud (ICP, scoring) with normals and KD-tree,
+    a subset of it for comparing poses, and its symmetries."""
 
     net: PatchVoteNet
     cfg: Config
     info: CheckpointInfo
     mesh: Mesh
     cloud: ModelCloud
-    renderer: Renderer
+    normals: np.ndarray
     points: np.ndarray
     symmetries: np.ndarray
+    tree: cKDTree
 
 
 class Estimator(PoseEstimator):
@@ -205,8 +210,8 @@ class Estimator(PoseEstimator):
             mesh = load_mesh(folder / "model.ply")
             pts, nrm = sample_surface(mesh, config.model_points, rng)
             symmetries = np.asarray(info.symmetries, dtype=np.float64).reshape(-1, 4, 4)
-            objects[info.obj_id] = ObjectModel(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter),
-                                               Renderer({0: mesh}), pts[:500], symmetries)
+            objects[info.obj_id] = ObjectModel(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter), nrm,
+                                               pts[:500], symmetries, cKDTree(pts))
         return cls(objects, config)
 
     # ------------------------------------------------------------------------------------ stages
@@ -224,18 +229,30 @@ class Estimator(PoseEstimator):
         T_l2o = make_T(R.double().numpy(), t.double().numpy() * o.cfg.patch.radius * o.info.diameter)
         return patches, votes(patches.T_g2l, T_l2o)
 
+    def explained(self, o: ObjectModel, points: np.ndarray, T_m2c: np.ndarray) -> float:
+        """Fraction of ``points`` (S, 3) mm camera frame within ``inlier`` x D of the model surface
+        placed at T_m2c: a cheap first ranking of hypotheses before ICP."""
+        tol = self.config.inlier * o.info.diameter
+        d, _ = o.tree.query(transform_points(invert(T_m2c), points), distance_upper_bound=tol)
+        return float(np.mean(d < tol))
+
     def depth_consistency(self, o: ObjectModel, T_m2c: np.ndarray, frame: FrameContext) -> float:
-        """Fraction of the model's rendered pixels whose observed depth agrees with it or lies in
-        front of it (occlusion), among those with a depth: a pose whose model would hide what the
-        camera sees behind it scores low. Returns: [0, 1]."""
+        """Fraction of the model's camera-facing surface points, projected into the image, whose
+        observed depth agrees with them or lies in front of them (an occluder): a pose whose model
+        would hide what the camera sees behind it scores low. Returns: [0, 1]."""
+        R, t = T_m2c[:3, :3], T_m2c[:3, 3]
+        p = o.cloud.points @ R.T + t
+        facing = np.einsum("ij,ij->i", o.normals @ R.T, p) < 0
+        p = p[facing & (p[:, 2] > 0)]
+        uv = np.round(project(p, frame.K)).astype(np.int64)
         h, w = frame.depth.shape
-        rend = o.renderer.render(frame.K, w, h, [(0, T_m2c)])
-        on = (rend.depth > 0) & (frame.depth > 0)
-        if not on.any():
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        observed = frame.depth[uv[inside, 1], uv[inside, 0]]
+        seen = observed > 0
+        if not seen.any():
             return 0.0
-        diff = frame.depth[on] - rend.depth[on]
         tol = self.config.score_tolerance * o.info.diameter
-        return float(np.mean(diff < tol))
+        return float(np.mean(observed[seen] <= p[inside, 2][seen] + tol))
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
         o = self.objects[obj_id]
@@ -247,14 +264,18 @@ class Estimator(PoseEstimator):
             raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud (too sparse for r = "
                                   f"{o.cfg.patch.radius * o.info.diameter:.0f} mm)")
         clusters = cluster_votes(P, o.info.diameter, self.config.cluster, np.random.default_rng(self.config.seed))
+        rng = np.random.default_rng(self.config.seed)
+        check = cloud[rng.choice(len(cloud), min(len(cloud), self.config.check_points), replace=False)]
+        explained = [self.explained(o, check, cl.T_m2c) for cl in clusters]
         t2 = time.perf_counter()
         hyps = []
-        for cl in clusters[: self.config.hypotheses * max_instances]:
+        for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
+            cl = clusters[i]
             res = refine_icp(o.cloud, cloud, cl.T_m2c)
             score = res.fitness * self.depth_consistency(o, res.T_m2c, frame)
             hyps.append((score, res.T_m2c, cl.support))
         t3 = time.perf_counter()
-        timings = {"patches+network": t1 - t0, "clustering": t2 - t1, "icp+scoring": t3 - t2}
+        timings = {"patches+network": t1 - t0, "clustering": t2 - t1, "icp": t3 - t2}
         hyps.sort(key=lambda h: -h[0])
         out: list[PoseEstimate] = []
         for score, T, support in hyps:
