@@ -1,0 +1,259 @@
+"""Mask R-CNN (torchvision) segmenting the dataset's objects in RGB images, as the paper's §3.2.
+
+The network has one class per dataset object plus background: class ``i + 1`` is ``obj_ids[i]``.
+Two backbones: ``resnet50`` (ResNet-50-FPN, the paper's) and ``mobilenet`` (MobileNetV3-Large-FPN,
+light enough to train on a CPU). No weights are downloaded: a model starts from scratch (trainable
+BatchNorm everywhere) or from a user-supplied torchvision-compatible state dict (frozen BatchNorm,
+as torchvision fine-tunes pretrained weights), whose class-count-dependent heads are re-initialised.
+
+Checkpoint folder: ``weights.safetensors`` (model state), ``config.json`` (MaskRCNNConfig, format
+version, epoch and step), ``optimizer.safetensors`` (for resuming; its param groups in config.json).
+Nothing is ever unpickled.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+from torchvision.models.detection import MaskRCNN
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
+from torchvision.ops import misc as misc_ops
+
+from patchvote.bop import io
+from patchvote.errors import CheckpointError, ConfigError
+
+__all__ = ["BACKBONES", "FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "load_weights_file",
+           "save_checkpoint", "load_checkpoint", "rgb_to_tensor", "predict"]
+
+BACKBONES = ("mobilenet", "resnet50")
+FORMAT_VERSION = 1
+# Parameters whose shape depends on the number of classes: re-initialised when fine-tuning.
+HEAD_PREFIXES = ("roi_heads.box_predictor.", "roi_heads.mask_predictor.mask_fcn_logits.")
+
+
+@dataclass(frozen=True)
+class MaskRCNNConfig:
+    """backbone: 'mobilenet' | 'resnet50'; obj_ids: class i + 1 is obj_ids[i]; min_size / max_size:
+    px, the image's short / long side is resized to (torchvision's GeneralizedRCNNTransform);
+    frozen_bn: BatchNorm frozen (fine-tuning pretrained weights) or trained (from scratch);
+    trainable_layers: backbone stages trained (None: all); rpn_proposals_train: RPN proposals kept per
+    image when training; roi_batch: RoIs sampled per image for the box and mask losses. The last two
+    are CPU-friendly by default (torchvision's are 2000 and 512); the weights do not depend on them."""
+
+    backbone: str
+    obj_ids: tuple[int, ...]
+    min_size: int = 480
+    max_size: int = 640
+    frozen_bn: bool = False
+    trainable_layers: int | None = None
+    rpn_proposals_train: int = 500
+    roi_batch: int = 128
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ConfigError(f"backbone: expected one of {BACKBONES}, got '{self.backbone}'")
+        if not self.obj_ids or len(set(self.obj_ids)) != len(self.obj_ids):
+            raise ConfigError(f"obj_ids: expected distinct object ids, got {self.obj_ids}")
+        if not 32 <= self.min_size <= self.max_size:
+            raise ConfigError(f"min_size/max_size: expected 32 <= min_size <= max_size, got {self.min_size}/{self.max_size}")
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.obj_ids) + 1
+
+    def class_to_obj(self) -> dict[int, int]:
+        return {i + 1: o for i, o in enumerate(self.obj_ids)}
+
+
+@dataclass(frozen=True)
+class TrainState:
+    """Where training stands: epochs completed, optimizer steps taken, the seed and hyper-parameters."""
+
+    epoch: int = 0
+    step: int = 0
+    seed: int = 0
+    lr: float = 0.0
+    batch: int = 0
+
+
+def build_model(config: MaskRCNNConfig) -> MaskRCNN:
+    """A randomly initialised Mask R-CNN for ``config`` (no download)."""
+    norm = misc_ops.FrozenBatchNorm2d if config.frozen_bn else nn.BatchNorm2d
+    if config.backbone == "resnet50":
+        layers = 5 if config.trainable_layers is None else config.trainable_layers
+        backbone = resnet_fpn_backbone(backbone_name="resnet50", weights=None, norm_layer=norm, trainable_layers=layers)
+        anchors = None  # torchvision's default: one size per FPN level
+    else:
+        layers = 6 if config.trainable_layers is None else config.trainable_layers
+        backbone = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True, norm_layer=norm,
+                                      trainable_layers=layers)
+        anchors = AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)
+    kwargs = {"rpn_anchor_generator": anchors} if anchors is not None else {}
+    return MaskRCNN(backbone, num_classes=config.num_classes, min_size=config.min_size, max_size=config.max_size,
+                    rpn_pre_nms_top_n_train=config.rpn_proposals_train, rpn_post_nms_top_n_train=config.rpn_proposals_train,
+                    box_batch_size_per_image=config.roi_batch, **kwargs)
+
+
+def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: weights file not found")
+    try:
+        if path.suffix == ".safetensors":
+            state = load_file(str(path))
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except (SafetensorError, RuntimeError, OSError, EOFError, ValueError) as e:
+        raise CheckpointError(f"{path}: not a readable state dict (safetensors, or a .pth readable with "
+                              f"torch.load(weights_only=True)): {str(e).splitlines()[0]}") from None
+    if isinstance(state, dict) and isinstance(state.get("model"), dict):  # torchvision references' checkpoints
+        state = state["model"]
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise CheckpointError(f"{path}: expected a state dict mapping parameter names to tensors")
+    return state
+
+
+def load_weights_file(model: MaskRCNN, path: str | Path) -> list[str]:
+    """Initialise ``model`` from a torchvision-compatible Mask R-CNN state dict (.safetensors, or .pth
+    read with ``torch.load(weights_only=True)``) to fine-tune from. The class-count heads
+    (HEAD_PREFIXES) are kept re-initialised when their shapes differ; any other missing, unexpected or
+    mis-shaped key means another architecture and raises CheckpointError naming those keys.
+    Returns: the names of the re-initialised parameters."""
+    path = Path(path)
+    state = _read_state_dict(path)
+    own = model.state_dict()
+    optional = lambda k: k.endswith("num_batches_tracked")  # noqa: E731  (absent from frozen-BN files)
+    missing = sorted(k for k in own if k not in state and not optional(k))
+    unexpected = sorted(k for k in state if k not in own and not optional(k))
+    reinit, wrong = [], []
+    for k, v in state.items():
+        if k in own and own[k].shape != v.shape:
+            (reinit if k.startswith(HEAD_PREFIXES) else wrong).append(f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}")
+    if missing or unexpected or wrong:
+        def show(keys):
+            return ", ".join(keys[:6]) + (f" (+{len(keys) - 6} more)" if len(keys) > 6 else "")
+        parts = [f"missing keys: {show(missing)}" if missing else "", f"unexpected keys: {show(unexpected)}" if unexpected else "",
+                 f"mismatching shapes (file vs model): {show(wrong)}" if wrong else ""]
+        raise CheckpointError(f"{path}: not a state dict of this Mask R-CNN architecture; " + "; ".join(p for p in parts if p))
+    keep = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(keep, strict=False)
+    return [r.split(" ")[0] for r in reinit]
+
+
+# ------------------------------------------------------------------------------------------ checkpoints
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    sd = opt.state_dict()
+    tensors = {f"{i}.{k}": (v if isinstance(v, torch.Tensor) else torch.tensor(v)).contiguous()
+               for i, s in sd["state"].items() for k, v in s.items()}
+    return tensors, sd["param_groups"]
+
+
+def save_checkpoint(folder: str | Path, model: MaskRCNN, config: MaskRCNNConfig, state: TrainState,
+                    optimizer: torch.optim.Optimizer | None = None) -> None:
+    """Write the checkpoint folder; each file atomically, config.json last. The weights and optimizer
+    files carry the step in their metadata, so a folder left half-written by a kill is detected."""
+    folder = Path(folder)
+    meta = {"format_version": str(FORMAT_VERSION), "step": str(state.step)}
+    groups = None
+    if optimizer is not None:
+        tensors, groups = _optimizer_tensors(optimizer)
+        io.atomic_write(folder / "optimizer.safetensors", lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    io.atomic_write(folder / "weights.safetensors", lambda tmp: save_file(weights, str(tmp), metadata=meta))
+    io.save_json(folder / "config.json", {"format_version": FORMAT_VERSION, "model": "maskrcnn",
+                                          "config": asdict(config), "train": asdict(state), "optimizer_param_groups": groups})
+
+
+def _metadata(path: Path) -> dict:
+    from safetensors import safe_open
+    try:
+        with safe_open(str(path), "pt") as f:
+            return f.metadata() or {}
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(f"{path}: not a readable safetensors file: {e}") from None
+
+
+def load_checkpoint(folder: str | Path, with_optimizer: bool = False) -> tuple[MaskRCNN, MaskRCNNConfig, TrainState, dict | None]:
+    """Read a checkpoint folder. Returns: (model in eval mode, config, train state, optimizer state
+    dict or None). The optimizer state is read only ``with_optimizer`` (resuming).
+    Raises CheckpointError for a missing/corrupted/other-version folder."""
+    folder = Path(folder)
+    cfg_path = folder / "config.json"
+    if not cfg_path.is_file():
+        raise CheckpointError(f"{folder}: not a checkpoint folder (no config.json)")
+    try:
+        data = io.load_json(cfg_path)
+    except Exception as e:  # BopFormatError for invalid JSON
+        raise CheckpointError(str(e)) from None
+    if not isinstance(data, dict) or data.get("model") != "maskrcnn":
+        raise CheckpointError(f"{cfg_path}: not a Mask R-CNN checkpoint ('model' must be 'maskrcnn')")
+    if data.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{cfg_path}: field 'format_version': expected {FORMAT_VERSION}, got {data.get('format_version')!r}")
+    try:
+        c = dict(data["config"])
+        c["obj_ids"] = tuple(int(o) for o in c["obj_ids"])
+        config = MaskRCNNConfig(**{f.name: c[f.name] for f in fields(MaskRCNNConfig) if f.name in c})
+        state = TrainState(**{f.name: data["train"][f.name] for f in fields(TrainState) if f.name in data["train"]})
+    except (KeyError, TypeError, ValueError, ConfigError) as e:
+        raise CheckpointError(f"{cfg_path}: field 'config'/'train' malformed: {e}") from None
+    w_path = folder / "weights.safetensors"
+    if not w_path.is_file():
+        raise CheckpointError(f"{w_path}: weights file not found")
+    if _metadata(w_path).get("step") != str(state.step):
+        raise CheckpointError(f"{w_path}: written at another step than config.json says ({state.step}); "
+                              "the checkpoint was interrupted while being written")
+    model = build_model(config)
+    weights = load_file(str(w_path))
+    own = model.state_dict()
+    bad = sorted(set(own) ^ set(weights)) + sorted(k for k in own if k in weights and own[k].shape != weights[k].shape)
+    if bad:
+        raise CheckpointError(f"{w_path}: does not match the architecture in config.json; keys: {', '.join(bad[:6])}")
+    model.load_state_dict(weights)
+    model.eval()
+    opt_state = None
+    if with_optimizer:
+        o_path = folder / "optimizer.safetensors"
+        if not o_path.is_file() or data.get("optimizer_param_groups") is None:
+            raise CheckpointError(f"{o_path}: optimizer state not found; cannot resume")
+        if _metadata(o_path).get("step") != str(state.step):
+            raise CheckpointError(f"{o_path}: written at another step than config.json says ({state.step})")
+        per_param: dict[int, dict] = {}
+        for key, t in load_file(str(o_path)).items():
+            i, name = key.split(".", 1)
+            per_param.setdefault(int(i), {})[name] = t
+        opt_state = {"state": per_param, "param_groups": data["optimizer_param_groups"]}
+    return model, config, state, opt_state
+
+
+# ------------------------------------------------------------------------------------------- inference
+def rgb_to_tensor(rgb: np.ndarray) -> torch.Tensor:
+    """Args: rgb (H, W, 3) uint8. Returns: (3, H, W) float32 in [0, 1]."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ConfigError(f"rgb: expected an (H, W, 3) uint8 image, got {rgb.dtype} of shape {rgb.shape}")
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+
+
+@torch.no_grad()
+def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, score_threshold: float = 0.5,
+            mask_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
+    """Segment one image. Args: rgb (H, W, 3) uint8; score_threshold in [0, 1]; mask_threshold: on
+    the mask probability. Returns: (obj_id, score, mask (H, W) bool) per detection, best first;
+    empty when nothing is detected."""
+    model.eval()
+    out = model([rgb_to_tensor(rgb)])[0]
+    to_obj = config.class_to_obj()
+    dets = []
+    for label, score, mask in zip(out["labels"].tolist(), out["scores"].tolist(), out["masks"]):
+        if score < score_threshold:
+            continue
+        m = (mask[0] > mask_threshold).numpy()
+        if m.any():
+            dets.append((to_obj[int(label)], float(score), m))
+    return dets
+

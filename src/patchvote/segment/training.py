@@ -1,0 +1,172 @@
+"""Training Mask R-CNN on the RGB frames of a BOP dataset (e.g. synthetic frames from ``patchvote synth``).
+
+Targets come from ``mask_visib``: one instance per annotated object whose visible fraction is at
+least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; its box is the mask's
+tight box, its label the object's class index. Augmentation: colour jitter (brightness, contrast,
+saturation) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, gradient
+clipping. A checkpoint is written (atomically) after every epoch; ``resume`` continues from it.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from patchvote.bop.dataset import BopDataset, Frame
+from patchvote.errors import CheckpointError, ConfigError
+from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, load_checkpoint, load_weights_file,
+                                        rgb_to_tensor, save_checkpoint)
+
+__all__ = ["TrainOptions", "frame_targets", "augment", "train"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """epochs: total epochs (a resumed run continues up to it); batch: images per step; lr: AdamW
+    learning rate; weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance
+    filter; jitter: colour-jitter strength in [0, 1); flip: horizontal flips; seed."""
+
+    epochs: int = 10
+    batch: int = 2
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    min_visib: float = 0.1
+    min_pixels: int = 32
+    jitter: float = 0.3
+    flip: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.batch < 1 or self.lr <= 0:
+            raise ConfigError(f"epochs, batch and lr must be positive, got {self.epochs}, {self.batch}, {self.lr}")
+        if not 0 <= self.jitter < 1:
+            raise ConfigError(f"jitter: expected a value in [0, 1), got {self.jitter}")
+
+
+def frame_targets(frame: Frame, class_of: dict[int, int], min_visib: float = 0.1, min_pixels: int = 32) -> dict[str, torch.Tensor]:
+    """torchvision detection targets of one frame. Args: class_of: obj_id -> class index (objects not
+    in it are left out). Returns: boxes (N, 4) float x0, y0, x1, y1 px; labels (N,) int64; masks
+    (N, H, W) uint8."""
+    h, w = frame.rgb.shape[:2]
+    boxes, labels, masks = [], [], []
+    for inst in frame.instances:
+        if inst.obj_id not in class_of or inst.mask_visib is None:
+            continue
+        if inst.info is not None and inst.info.visib_fract < min_visib:
+            continue
+        m = inst.mask_visib
+        if m.sum() < min_pixels:
+            continue
+        v, u = np.nonzero(m)
+        boxes.append([u.min(), v.min(), u.max() + 1, v.max() + 1])
+        labels.append(class_of[inst.obj_id])
+        masks.append(m)
+    return {"boxes": torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4),
+            "labels": torch.tensor(labels, dtype=torch.int64),
+            "masks": torch.from_numpy(np.stack(masks).astype(np.uint8)) if masks else torch.zeros((0, h, w), dtype=torch.uint8)}
+
+
+def augment(image: torch.Tensor, target: dict[str, torch.Tensor], gen: torch.Generator, jitter: float = 0.3,
+            flip: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Colour jitter and horizontal flip. Args: image (3, H, W) float in [0, 1]; target as
+    frame_targets. Returns: the augmented pair (new tensors)."""
+    if jitter > 0:
+        b, c, s = (1 + jitter * (2 * torch.rand(3, generator=gen) - 1)).tolist()
+        image = image * b
+        mean = image.mean()
+        image = (image - mean) * c + mean
+        grey = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None]
+        image = ((image - grey) * s + grey).clamp_(0, 1)
+    if flip and torch.rand(1, generator=gen).item() < 0.5:
+        w = image.shape[-1]
+        image = image.flip(-1)
+        boxes = target["boxes"].clone()
+        boxes[:, [0, 2]] = w - target["boxes"][:, [2, 0]]
+        target = {"boxes": boxes, "labels": target["labels"], "masks": target["masks"].flip(-1)}
+    return image, target
+
+
+def _optimizer(model: torch.nn.Module, opt: TrainOptions) -> torch.optim.Optimizer:
+    return torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=opt.lr, weight_decay=opt.weight_decay)
+
+
+def train(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, opt: TrainOptions,
+          weights: str | Path | None = None, resume: bool = False, scene_ids: list[int] | None = None,
+          progress: bool = True) -> TrainState:
+    """Train (or resume training) a Mask R-CNN on the frames of ``dataset`` and checkpoint it to ``out``.
+
+    Args: config: the network (ignored when resuming: the checkpoint's is used); weights: a
+    torchvision-compatible state dict to fine-tune from; resume: continue the checkpoint in ``out``;
+    scene_ids: restrict to these scenes. Returns: the final TrainState.
+    Raises ConfigError (an existing ``out`` without ``resume``, no usable frame) or CheckpointError.
+    """
+    out = Path(out)
+    exists = (out / "config.json").exists()
+    if exists and not resume:
+        raise ConfigError(f"{out}: a checkpoint exists already; pass --resume to continue it, or another --out")
+    if resume and not exists:
+        raise CheckpointError(f"{out}: no checkpoint to resume (no config.json)")
+    if resume:
+        model, config, state, opt_state = load_checkpoint(out, with_optimizer=True)
+        optimizer = _optimizer(model, opt)
+        optimizer.load_state_dict(opt_state)
+        state = replace(state, lr=opt.lr, batch=opt.batch)
+    else:
+        if config is None:
+            raise ConfigError("a network configuration is needed to start training")
+        model = build_model(config)
+        if weights is not None:
+            reinit = load_weights_file(model, weights)
+            log.info("fine-tuning from %s; re-initialised: %s", weights, ", ".join(reinit) or "nothing")
+        optimizer = _optimizer(model, opt)
+        state = TrainState(seed=opt.seed, lr=opt.lr, batch=opt.batch)
+    class_of = {o: c for c, o in config.class_to_obj().items()}
+    unknown = sorted(set(dataset.models_info) - set(class_of))
+    if unknown:
+        log.warning("objects %s of the dataset are not classes of the network; their instances are ignored", unknown)
+
+    items = [(f.scene_id, f.im_id) for f in dataset.frames(scene_ids, load_rgb=False, load_masks=False)]
+    if not items:
+        raise ConfigError(f"{dataset.root / dataset.split}: no frames to train on")
+    torch.manual_seed(state.seed)  # torchvision's samplers (RPN / RoI sampling) draw from the global generator
+    model.train()
+    for epoch in range(state.epoch, opt.epochs):
+        gen = torch.Generator().manual_seed(state.seed * 100003 + epoch)
+        order = torch.randperm(len(items), generator=gen).tolist()
+        batches = [order[i:i + opt.batch] for i in range(0, len(order), opt.batch)]
+        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{opt.epochs}", disable=not progress, unit="step")
+        running = None
+        for idx in bar:
+            images, targets = [], []
+            for i in idx:
+                frame = dataset.frame(*items[i])
+                if frame.rgb is None:
+                    raise ConfigError(f"{dataset.scene_dir(frame.scene_id)}: image {frame.im_id} has no rgb file")
+                image, target = augment(rgb_to_tensor(frame.rgb), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels),
+                                        gen, opt.jitter, opt.flip)
+                images.append(image)
+                targets.append(target)
+            for g in optimizer.param_groups:
+                g["lr"] = opt.lr * min(1.0, (state.step + 1) / max(opt.warmup_steps, 1))
+            losses = model(images, targets)
+            loss = sum(losses.values())
+            if not torch.isfinite(loss):
+                raise ConfigError(f"training diverged at step {state.step} (loss {loss.item()}); lower --lr")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            optimizer.step()
+            state = replace(state, step=state.step + 1)
+            running = loss.item() if running is None else 0.9 * running + 0.1 * loss.item()
+            bar.set_postfix(loss=f"{running:.3f}", mask=f"{losses['loss_mask'].item():.3f}")
+        state = replace(state, epoch=epoch + 1)
+        save_checkpoint(out, model, config, state, optimizer)
+        log.info("epoch %d: loss %.4f, checkpoint %s", epoch + 1, running, out)
+    return state
