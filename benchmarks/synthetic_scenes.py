@@ -100,3 +100,25 @@ def write_scenes(root: Path, obj_ids: list[int], n_frames: int, seed: int, noise
     io.save_scene_gt(scene / "scene_gt.json", gts)
     io.save_scene_gt_info(scene / "scene_gt_info.json", gt_infos)
     return BopDataset(root, split)
+
+
+class SurfaceDistance:
+    """Exact distance (mm) of camera-frame points to the GT-posed model surfaces of a dataset."""
+
+    def __init__(self, dataset: BopDataset, obj_ids: list[int]):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.scenes = {}
+        for o in obj_ids:
+            m = dataset.model(o)
+            s = o3d.t.geometry.RaycastingScene()
+            s.add_triangles(o3d.core.Tensor(m.vertices.astype(np.float32)), o3d.core.Tensor(m.faces.astype(np.uint32)))
+            self.scenes[o] = s
+
+    def __call__(self, obj_id: int, T_m2c: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Args: points (N, 3) mm camera frame; T_m2c (4, 4). Returns: (N,) mm."""
+        from patchvote.geometry.se3 import invert, transform_points
+
+        local = transform_points(invert(T_m2c), points).astype(np.float32)
+        return self.scenes[obj_id].compute_distance(self._o3d.core.Tensor(local)).numpy()

@@ -77,3 +77,14 @@ def write_dataset(root: Path, n_frames: int = 6, seed: int = 0) -> Path:
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     return write_dataset(tmp_path_factory.mktemp("bop") / "tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_dataset, tmp_path_factory) -> Path:
+    """A tiny MobileNet Mask R-CNN trained one epoch (3 steps of 2 images, 120 px) by the CLI."""
+    from patchvote.cli import main
+
+    out = tmp_path_factory.mktemp("ckpt") / "maskrcnn"
+    assert main(["segment", "train", "--dataset", str(tiny_dataset), "--out", str(out), "--epochs", "1",
+                 "--batch", "2", "--min-size", "120", "--max-size", "160"]) == 0
+    return out

@@ -1,8 +1,9 @@
 """Mask R-CNN (torchvision) segmenting the dataset's objects in RGB images, as the paper's §3.2.
 
 The network has one class per dataset object plus background: class ``i + 1`` is ``obj_ids[i]``.
-Two backbones: ``resnet50`` (ResNet-50-FPN, the paper's) and ``mobilenet`` (MobileNetV3-Large-FPN,
-light enough to train on a CPU). No weights are downloaded: a model starts from scratch (trainable
+Two backbones: ``resnet50`` (ResNet-50-FPN, the paper's; torchvision's maskrcnn_resnet50_fpn
+architecture, so its COCO weights fit) and ``mobilenet`` (MobileNetV3-Large-FPN with slimmer RoI
+heads, light enough to train on a CPU; torchvision has no Mask R-CNN weights for it). No weights are downloaded: a model starts from scratch (trainable
 BatchNorm everywhere) or from a user-supplied torchvision-compatible state dict (frozen BatchNorm,
 as torchvision fine-tunes pretrained weights), whose class-count-dependent heads are re-initialised.
 
@@ -12,6 +13,8 @@ Nothing is ever unpickled.
 """
 from __future__ import annotations
 
+import pickle  # only for its exception: torch.load(weights_only=True) never unpickles code
+import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -21,19 +24,27 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 from torchvision.models.detection import MaskRCNN
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
 from torchvision.ops import misc as misc_ops
+from tqdm import tqdm
 
 from patchvote.bop import io
-from patchvote.errors import CheckpointError, ConfigError
+from patchvote.bop.dataset import BopDataset
+from patchvote.errors import BopFormatError, CheckpointError, ConfigError
+from patchvote.segment.coco import Segmentation, mask_bbox, write_segmentations
 
 __all__ = ["BACKBONES", "FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "load_weights_file",
-           "save_checkpoint", "load_checkpoint", "rgb_to_tensor", "predict"]
+           "save_checkpoint", "load_checkpoint", "rgb_to_tensor", "predict", "predict_dataset"]
 
 BACKBONES = ("mobilenet", "resnet50")
 FORMAT_VERSION = 1
 # Parameters whose shape depends on the number of classes: re-initialised when fine-tuning.
+# The light (mobilenet) model's RoI heads: box MLP width, mask-head conv channels (torchvision: 1024, 4 x 256).
+LIGHT_BOX_FEATURES = 512
+LIGHT_MASK_LAYERS = (128, 128)
 HEAD_PREFIXES = ("roi_heads.box_predictor.", "roi_heads.mask_predictor.mask_fcn_logits.")
 
 
@@ -73,9 +84,11 @@ class MaskRCNNConfig:
 
 @dataclass(frozen=True)
 class TrainState:
-    """Where training stands: epochs completed, optimizer steps taken, the seed and hyper-parameters."""
+    """Where training stands: epochs completed, images seen of the epoch in progress (a run stopped
+    mid-epoch), optimizer steps taken, the seed and hyper-parameters."""
 
     epoch: int = 0
+    epoch_images: int = 0
     step: int = 0
     seed: int = 0
     lr: float = 0.0
@@ -85,19 +98,22 @@ class TrainState:
 def build_model(config: MaskRCNNConfig) -> MaskRCNN:
     """A randomly initialised Mask R-CNN for ``config`` (no download)."""
     norm = misc_ops.FrozenBatchNorm2d if config.frozen_bn else nn.BatchNorm2d
-    if config.backbone == "resnet50":
+    if config.backbone == "resnet50":  # torchvision's maskrcnn_resnet50_fpn
         layers = 5 if config.trainable_layers is None else config.trainable_layers
         backbone = resnet_fpn_backbone(backbone_name="resnet50", weights=None, norm_layer=norm, trainable_layers=layers)
-        anchors = None  # torchvision's default: one size per FPN level
-    else:
+        heads = {"num_classes": config.num_classes}
+    else:  # light RoI heads: on a CPU they, not the backbone, dominate the time
         layers = 6 if config.trainable_layers is None else config.trainable_layers
         backbone = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True, norm_layer=norm,
                                       trainable_layers=layers)
-        anchors = AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)
-    kwargs = {"rpn_anchor_generator": anchors} if anchors is not None else {}
-    return MaskRCNN(backbone, num_classes=config.num_classes, min_size=config.min_size, max_size=config.max_size,
+        heads = {"rpn_anchor_generator": AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3),
+                 "box_head": TwoMLPHead(256 * 7 * 7, LIGHT_BOX_FEATURES),
+                 "box_predictor": FastRCNNPredictor(LIGHT_BOX_FEATURES, config.num_classes),
+                 "mask_head": MaskRCNNHeads(256, LIGHT_MASK_LAYERS, 1),
+                 "mask_predictor": MaskRCNNPredictor(LIGHT_MASK_LAYERS[-1], LIGHT_MASK_LAYERS[-1], config.num_classes)}
+    return MaskRCNN(backbone, min_size=config.min_size, max_size=config.max_size,
                     rpn_pre_nms_top_n_train=config.rpn_proposals_train, rpn_post_nms_top_n_train=config.rpn_proposals_train,
-                    box_batch_size_per_image=config.roi_batch, **kwargs)
+                    box_batch_size_per_image=config.roi_batch, **heads)
 
 
 def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
@@ -108,7 +124,7 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
             state = load_file(str(path))
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)
-    except (SafetensorError, RuntimeError, OSError, EOFError, ValueError) as e:
+    except (SafetensorError, pickle.UnpicklingError, RuntimeError, OSError, EOFError, ValueError) as e:
         raise CheckpointError(f"{path}: not a readable state dict (safetensors, or a .pth readable with "
                               f"torch.load(weights_only=True)): {str(e).splitlines()[0]}") from None
     if isinstance(state, dict) and isinstance(state.get("model"), dict):  # torchvision references' checkpoints
@@ -257,3 +273,22 @@ def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, score_thre
             dets.append((to_obj[int(label)], float(score), m))
     return dets
 
+
+
+def predict_dataset(dataset: BopDataset, checkpoint: str | Path, out: str | Path, score_threshold: float = 0.5,
+                    scene_ids: list[int] | None = None, progress: bool = True) -> int:
+    """Segment every frame of ``dataset`` with the checkpoint's network and write the detections as
+    a BOP/COCO segmentation results file ``out`` (atomically; ``time``: seconds for that image).
+    Returns: the number of detections written."""
+    model, config, _, _ = load_checkpoint(checkpoint)
+    segs = []
+    frames = dataset.frames(scene_ids, load_masks=False)
+    for frame in tqdm(frames, desc="segmenting", unit="image", disable=not progress):
+        if frame.rgb is None:
+            raise BopFormatError(dataset.scene_dir(frame.scene_id) / "rgb", f"no rgb image for image {frame.im_id}")
+        start = time.perf_counter()
+        dets = predict(model, config, frame.rgb, score_threshold)
+        elapsed = time.perf_counter() - start
+        segs += [Segmentation(frame.scene_id, frame.im_id, o, s, tuple(mask_bbox(m)), m, elapsed) for o, s, m in dets]
+    write_segmentations(out, segs)
+    return len(segs)

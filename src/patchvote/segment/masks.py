@@ -1,21 +1,72 @@
-"""From a mask to an object cloud: the depth pixels under an object's mask, back-projected."""
+"""From a mask to an object cloud: the depth pixels under an object's mask, back-projected.
+
+Erosion rule (applied before back-projection, on by default): a mask pixel is dropped when any pixel
+within ``erode_px`` (Chebyshev distance, i.e. a (2e+1) x (2e+1) square) lies outside the mask or on a
+depth discontinuity. A depth discontinuity is a pixel whose depth differs by more than
+``depth_jump_mm`` from one of its 4 neighbours, both depths valid. This removes the pixels where a
+mask and the depth image disagree most: mixed/ragged depth at silhouettes, background seen through a
+slightly too large mask, and occluder edges. When the eroded mask keeps fewer than ``min_points``
+valid depth pixels (small or thin objects), the uneroded mask is used.
+"""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from patchvote.errors import EstimationError
 from patchvote.geometry.camera import depth_to_cloud
 
-__all__ = ["object_cloud"]
+__all__ = ["ERODE_PX", "DEPTH_JUMP_MM", "depth_discontinuities", "erode_mask", "object_cloud"]
+
+ERODE_PX = 2
+DEPTH_JUMP_MM = 20.0
 
 
-def object_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_points: int = 1) -> np.ndarray:
+def depth_discontinuities(depth: np.ndarray, depth_jump_mm: float = DEPTH_JUMP_MM) -> np.ndarray:
+    """Args: depth (H, W) mm (0 or non-finite = missing). Returns: (H, W) bool, True on both sides of
+    every jump larger than ``depth_jump_mm`` between 4-neighbours with valid depth."""
+    d = np.asarray(depth, dtype=np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    d = np.where(valid, d, 0)
+    out = np.zeros(d.shape, dtype=bool)
+    for axis in (0, 1):
+        a = [slice(None)] * 2
+        b = [slice(None)] * 2
+        a[axis], b[axis] = slice(1, None), slice(None, -1)
+        jump = valid[tuple(a)] & valid[tuple(b)] & (np.abs(d[tuple(a)] - d[tuple(b)]) > depth_jump_mm)
+        out[tuple(a)] |= jump
+        out[tuple(b)] |= jump
+    return out
+
+
+def erode_mask(mask: np.ndarray, depth: np.ndarray, erode_px: int = ERODE_PX,
+               depth_jump_mm: float = DEPTH_JUMP_MM) -> np.ndarray:
+    """The module's erosion rule. Args: mask (H, W) bool; depth (H, W) mm; erode_px >= 0 (0: no
+    erosion); depth_jump_mm > 0. Returns: (H, W) bool, a subset of ``mask``."""
+    mask = np.asarray(mask, dtype=bool)
+    if erode_px <= 0:
+        return mask
+    bad = (~mask | depth_discontinuities(depth, depth_jump_mm)).astype(np.uint8)
+    kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), dtype=np.uint8)
+    # Beyond the image border nothing is "bad": an object cut by the border keeps its border pixels.
+    bad = cv2.dilate(bad, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return mask & (bad == 0)
+
+
+def object_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_points: int = 1,
+                 erode_px: int = ERODE_PX, depth_jump_mm: float = DEPTH_JUMP_MM) -> np.ndarray:
     """The object's points. Args: depth (H, W) mm; K (3, 3); mask (H, W) bool; min_points: fewer
-    valid pixels raise. Returns: (N, 3) mm, camera frame. Raises EstimationError with the reason."""
+    valid pixels raise; erode_px, depth_jump_mm: the erosion rule of this module (erode_px=0: off).
+    Returns: (N, 3) mm, camera frame. Raises EstimationError with the reason."""
+    mask = np.asarray(mask, dtype=bool)
     if mask.shape != depth.shape:
         raise EstimationError(f"mask of shape {mask.shape} does not match the depth image {depth.shape}")
     if not mask.any():
         raise EstimationError("empty mask")
+    if erode_px > 0:
+        points = depth_to_cloud(depth, K, erode_mask(mask, depth, erode_px, depth_jump_mm))[0]
+        if len(points) >= min_points:
+            return points
     points = depth_to_cloud(depth, K, mask)[0]
     if len(points) < min_points:
         raise EstimationError(f"only {len(points)} valid depth pixels under the mask ({int(mask.sum())} px), "

@@ -4,11 +4,13 @@ Targets come from ``mask_visib``: one instance per annotated object whose visibl
 least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; its box is the mask's
 tight box, its label the object's class index. Augmentation: colour jitter (brightness, contrast,
 saturation) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, gradient
-clipping. A checkpoint is written (atomically) after every epoch; ``resume`` continues from it.
+clipping. A checkpoint is written (atomically) after every epoch, and when training is interrupted
+(Ctrl-C) or reaches its time limit; ``resume`` continues from it, mid-epoch if need be.
 """
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -30,7 +32,8 @@ log = logging.getLogger(__name__)
 class TrainOptions:
     """epochs: total epochs (a resumed run continues up to it); batch: images per step; lr: AdamW
     learning rate; weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance
-    filter; jitter: colour-jitter strength in [0, 1); flip: horizontal flips; seed."""
+    filter; jitter: colour-jitter strength in [0, 1); flip: horizontal flips; seed; time_limit_s:
+    stop (with a checkpoint, resumable mid-epoch) once training has run this long."""
 
     epochs: int = 10
     batch: int = 2
@@ -42,6 +45,7 @@ class TrainOptions:
     jitter: float = 0.3
     flip: bool = True
     seed: int = 0
+    time_limit_s: float | None = None
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch < 1 or self.lr <= 0:
@@ -135,38 +139,50 @@ def train(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, o
     items = [(f.scene_id, f.im_id) for f in dataset.frames(scene_ids, load_rgb=False, load_masks=False)]
     if not items:
         raise ConfigError(f"{dataset.root / dataset.split}: no frames to train on")
-    torch.manual_seed(state.seed)  # torchvision's samplers (RPN / RoI sampling) draw from the global generator
+    torch.manual_seed(state.seed + state.step)  # torchvision's RPN / RoI samplers use the global generator
     model.train()
+    start = time.monotonic()
     for epoch in range(state.epoch, opt.epochs):
-        gen = torch.Generator().manual_seed(state.seed * 100003 + epoch)
-        order = torch.randperm(len(items), generator=gen).tolist()
+        gen = torch.Generator().manual_seed(state.seed * 100003 + epoch * 1009 + state.epoch_images)
+        order = torch.randperm(len(items), generator=torch.Generator().manual_seed(state.seed * 100003 + epoch)).tolist()
+        order = order[state.epoch_images:]  # a resumed epoch goes on with the images not yet seen
         batches = [order[i:i + opt.batch] for i in range(0, len(order), opt.batch)]
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{opt.epochs}", disable=not progress, unit="step")
         running = None
-        for idx in bar:
-            images, targets = [], []
-            for i in idx:
-                frame = dataset.frame(*items[i])
-                if frame.rgb is None:
-                    raise ConfigError(f"{dataset.scene_dir(frame.scene_id)}: image {frame.im_id} has no rgb file")
-                image, target = augment(rgb_to_tensor(frame.rgb), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels),
-                                        gen, opt.jitter, opt.flip)
-                images.append(image)
-                targets.append(target)
-            for g in optimizer.param_groups:
-                g["lr"] = opt.lr * min(1.0, (state.step + 1) / max(opt.warmup_steps, 1))
-            losses = model(images, targets)
-            loss = sum(losses.values())
-            if not torch.isfinite(loss):
-                raise ConfigError(f"training diverged at step {state.step} (loss {loss.item()}); lower --lr")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            optimizer.step()
-            state = replace(state, step=state.step + 1)
-            running = loss.item() if running is None else 0.9 * running + 0.1 * loss.item()
-            bar.set_postfix(loss=f"{running:.3f}", mask=f"{losses['loss_mask'].item():.3f}")
-        state = replace(state, epoch=epoch + 1)
+        try:
+            for idx in bar:
+                images, targets = [], []
+                for i in idx:
+                    frame = dataset.frame(*items[i])
+                    if frame.rgb is None:
+                        raise ConfigError(f"{dataset.scene_dir(frame.scene_id)}: image {frame.im_id} has no rgb file")
+                    image, target = augment(rgb_to_tensor(frame.rgb), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels),
+                                            gen, opt.jitter, opt.flip)
+                    images.append(image)
+                    targets.append(target)
+                for g in optimizer.param_groups:
+                    g["lr"] = opt.lr * min(1.0, (state.step + 1) / max(opt.warmup_steps, 1))
+                losses = model(images, targets)
+                loss = sum(losses.values())
+                if not torch.isfinite(loss):
+                    raise ConfigError(f"training diverged at step {state.step} (loss {loss.item()}); lower --lr")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+                optimizer.step()
+                state = replace(state, step=state.step + 1, epoch_images=state.epoch_images + len(idx))
+                running = loss.item() if running is None else 0.9 * running + 0.1 * loss.item()
+                bar.set_postfix(loss=f"{running:.3f}", mask=f"{losses['loss_mask'].item():.3f}")
+                if opt.time_limit_s is not None and time.monotonic() - start > opt.time_limit_s:
+                    bar.close()
+                    save_checkpoint(out, model, config, state, optimizer)
+                    log.info("time limit reached in epoch %d after %d images; checkpoint %s", epoch + 1, state.epoch_images, out)
+                    return state
+        except KeyboardInterrupt:
+            bar.close()
+            save_checkpoint(out, model, config, state, optimizer)
+            raise
+        state = replace(state, epoch=epoch + 1, epoch_images=0)
         save_checkpoint(out, model, config, state, optimizer)
         log.info("epoch %d: loss %.4f, checkpoint %s", epoch + 1, running, out)
     return state

@@ -1,0 +1,69 @@
+"""Effect of the mask erosion rule (patchvote.segment.masks) on object clouds cut from ground-truth
+masks of noisy rendered frames: the fraction of outlier points (farther than 5 mm from the GT-posed
+model surface, exact point-to-mesh distance) and the points kept, for several erosion settings.
+
+Frames: benchmarks/synthetic_scenes.py (LM-O models over a table plane, lateral + axial depth noise);
+instances with visib_fract > 0.3. Prints one row per setting; pooled over all points, and the mean
+and 90th percentile of the per-instance outlier fractions.
+
+    python benchmarks/bench_mask_erosion.py [--work DIR] [--frames 60]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from patchvote.bop.dataset import BopDataset
+from patchvote.segment.masks import object_cloud
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from synthetic_scenes import LMO, SurfaceDistance, write_scenes  # noqa: E402
+
+SETTINGS = [(0, 20.0), (1, 20.0), (2, 20.0), (3, 20.0), (2, 10.0), (2, 40.0)]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_bench_erosion"))
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--objects", default="1,5,6,9")
+    p.add_argument("--outlier-mm", type=float, default=5.0)
+    a = p.parse_args()
+    if not LMO.is_dir():
+        sys.exit(f"needs the LM-O models at {LMO}")
+    obj_ids = [int(x) for x in a.objects.split(",")]
+    root = a.work / "data"
+    if not (root / "test" / "000001" / "scene_gt_info.json").exists():
+        write_scenes(root, obj_ids, a.frames, seed=7, scene_id=1)
+    dataset = BopDataset(root)
+    distance = SurfaceDistance(dataset, obj_ids)
+    stats = {st: {"out": 0, "n": 0, "fracs": []} for st in SETTINGS}
+    instances = 0
+    for frame in dataset.frames():
+        for inst in frame.instances:
+            if inst.info.visib_fract <= 0.3 or inst.mask_visib.sum() < 100:
+                continue
+            instances += 1
+            for e, jump in SETTINGS:
+                cloud = object_cloud(frame.depth, frame.K, inst.mask_visib, 1, erode_px=e, depth_jump_mm=jump)
+                d = distance(inst.obj_id, inst.T_m2c, cloud)
+                out = int((d > a.outlier_mm).sum())
+                st = stats[(e, jump)]
+                st["out"] += out
+                st["n"] += len(d)
+                st["fracs"].append(out / len(d))
+    n0 = stats[SETTINGS[0]]["n"]
+    print(f"{instances} instances (visib_fract > 0.3) in {a.frames} frames; outlier: > {a.outlier_mm} mm from the GT model surface")
+    print("| erode px | jump mm | outliers (pooled) | per-instance mean | per-instance p90 | points kept |")
+    print("|---|---|---|---|---|---|")
+    for (e, jump), st in stats.items():
+        f = np.array(st["fracs"])
+        print(f"| {e} | {jump:g} | {100 * st['out'] / st['n']:.2f} % | {100 * f.mean():.2f} % | "
+              f"{100 * np.percentile(f, 90):.2f} % | {100 * st['n'] / n0:.1f} % |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from patchvote.bop.dataset import BopDataset
+from patchvote.cli import main
+from patchvote.errors import CheckpointError, ConfigError
+from patchvote.segment.coco import mask_bbox, read_segmentations, rle_decode
+from patchvote.segment.maskrcnn import (MaskRCNNConfig, build_model, load_checkpoint, load_weights_file, predict,
+                                        save_checkpoint)
+from patchvote.segment.training import TrainOptions, augment, frame_targets, train
+
+SMALL = dict(min_size=120, max_size=160)
+
+
+def test_targets_come_from_visible_masks(tiny_dataset):
+    frame = next(BopDataset(tiny_dataset).frames())
+    t = frame_targets(frame, {1: 1, 2: 2, 3: 3})
+    kept = [i for i in frame.instances if i.info.visib_fract >= 0.1 and i.mask_visib.sum() >= 32]
+    assert len(t["labels"]) == len(kept) > 0
+    for box, label, m, inst in zip(t["boxes"], t["labels"], t["masks"], kept):
+        assert label == inst.obj_id
+        np.testing.assert_array_equal(m.numpy().astype(bool), inst.mask_visib)
+        x, y, w, h = mask_bbox(inst.mask_visib)
+        assert box.tolist() == [x, y, x + w, y + h]
+    assert len(frame_targets(frame, {1: 1}, min_visib=1.01)["labels"]) == 0
+
+
+def test_flip_moves_boxes_with_masks(tiny_dataset):
+    frame = next(BopDataset(tiny_dataset).frames())
+    t = frame_targets(frame, {1: 1, 2: 2, 3: 3})
+    image = torch.rand(3, *frame.rgb.shape[:2])
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(6):  # some draws flip, some do not
+        im2, t2 = augment(image, t, gen, jitter=0.3, flip=True)
+        assert im2.shape == image.shape and 0 <= im2.min() and im2.max() <= 1
+        for box, m in zip(t2["boxes"], t2["masks"]):
+            x, y, w, h = mask_bbox(m.numpy().astype(bool))
+            assert box.tolist() == [x, y, x + w, y + h]
+
+
+def test_checkpoint_round_trip(tiny_checkpoint, tiny_dataset):
+    model, config, state, _ = load_checkpoint(tiny_checkpoint)
+    assert config.backbone == "mobilenet" and config.obj_ids == (1, 2, 3) and config.min_size == 120
+    assert (state.epoch, state.step) == (1, 3)
+    saved = load_file(str(tiny_checkpoint / "weights.safetensors"))
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(v, saved[k])
+    frame = next(BopDataset(tiny_dataset).frames())
+    model2, _, _, _ = load_checkpoint(tiny_checkpoint)
+    a, b = predict(model, config, frame.rgb, 0.0), predict(model2, config, frame.rgb, 0.0)
+    assert [(o, s) for o, s, _ in a] == [(o, s) for o, s, _ in b]
+
+
+def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp_path):
+    folder = tmp_path / "ck"
+    folder.mkdir()
+    for f in tiny_checkpoint.iterdir():
+        (folder / f.name).write_bytes(f.read_bytes())
+    before = load_file(str(folder / "weights.safetensors"))
+    with pytest.raises(ConfigError, match="--resume"):
+        train(BopDataset(tiny_dataset), folder, MaskRCNNConfig("mobilenet", (1, 2, 3), **SMALL), TrainOptions(epochs=2))
+    # a time limit stops mid-epoch with a checkpoint; resuming goes on with the images not yet seen
+    state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, time_limit_s=0), resume=True,
+                  progress=False)
+    assert (state.epoch, state.epoch_images, state.step) == (1, 2, 4)
+    assert load_checkpoint(folder)[2] == state
+    state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2), resume=True, progress=False)
+    assert (state.epoch, state.epoch_images, state.step) == (2, 0, 6)
+    _, _, _, opt = load_checkpoint(folder, with_optimizer=True)
+    assert int(opt["state"][0]["step"]) == 6  # AdamW's step count went on from 3
+    after = load_file(str(folder / "weights.safetensors"))
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        train(BopDataset(tiny_dataset), tmp_path / "none", None, TrainOptions(), resume=True)
+
+
+def test_half_written_checkpoint_is_detected(tiny_checkpoint, tmp_path):
+    folder = tmp_path / "ck"
+    folder.mkdir()
+    for f in tiny_checkpoint.iterdir():
+        (folder / f.name).write_bytes(f.read_bytes())
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["train"]["step"] = 99
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="interrupted"):
+        load_checkpoint(folder)
+    cfg["format_version"] = 0
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="format_version"):
+        load_checkpoint(folder)
+    with pytest.raises(CheckpointError, match="no config.json"):
+        load_checkpoint(tmp_path)
+
+
+def test_fine_tuning_reinitialises_the_class_heads_only(tmp_path):
+    torch.manual_seed(0)
+    src = build_model(MaskRCNNConfig("mobilenet", (1, 2, 3), **SMALL))
+    path = tmp_path / "coco.pth"
+    torch.save(src.state_dict(), path)
+    torch.manual_seed(1)
+    dst = build_model(MaskRCNNConfig("mobilenet", (4, 5, 6, 7, 8), **SMALL))
+    reinit = load_weights_file(dst, path)
+    assert sorted(reinit) == ["roi_heads.box_predictor.bbox_pred.bias", "roi_heads.box_predictor.bbox_pred.weight",
+                              "roi_heads.box_predictor.cls_score.bias", "roi_heads.box_predictor.cls_score.weight",
+                              "roi_heads.mask_predictor.mask_fcn_logits.bias", "roi_heads.mask_predictor.mask_fcn_logits.weight"]
+    s, d = src.state_dict(), dst.state_dict()
+    torch.testing.assert_close(d["backbone.body.0.0.weight"], s["backbone.body.0.0.weight"])
+    assert d["roi_heads.box_predictor.cls_score.weight"].shape == (6, 1024)
+    st = tmp_path / "w.safetensors"  # the same through safetensors
+    save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(st))
+    assert sorted(load_weights_file(dst, st)) == sorted(reinit)
+
+
+def test_wrong_architecture_weights_are_refused(tmp_path):
+    resnet = build_model(MaskRCNNConfig("resnet50", (1, 2), **SMALL))
+    path = tmp_path / "resnet.pth"
+    torch.save(resnet.state_dict(), path)
+    light = build_model(MaskRCNNConfig("mobilenet", (1, 2), **SMALL))
+    with pytest.raises(CheckpointError, match=r"not a state dict of this Mask R-CNN.*backbone\.body\.") as e:
+        load_weights_file(light, path)
+    assert "missing keys" in str(e.value) and "unexpected keys" in str(e.value)
+    pickled = tmp_path / "pickle.pth"
+    torch.save({"model": {"x": object()}}, pickled)
+    with pytest.raises(CheckpointError, match="weights_only"):
+        load_weights_file(light, pickled)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a file")
+    with pytest.raises(CheckpointError, match="not a readable"):
+        load_weights_file(light, tmp_path / "junk.safetensors")
+    with pytest.raises(CheckpointError, match="not found"):
+        load_weights_file(light, tmp_path / "none.pth")
+
+
+def test_cli_predict_writes_bop_segmentations(tiny_checkpoint, tiny_dataset, tmp_path):
+    out = tmp_path / "segm.json"
+    assert main(["segment", "predict", "--dataset", str(tiny_dataset), "--checkpoint", str(tiny_checkpoint),
+                 "--out", str(out), "--score-threshold", "0"]) == 0
+    data = json.loads(out.read_text())
+    assert len(data) > 0
+    for d in data:
+        assert set(d) == {"scene_id", "image_id", "category_id", "score", "bbox", "segmentation", "time"}
+        assert d["scene_id"] == 1 and d["category_id"] in (1, 2, 3) and 0 <= d["score"] <= 1 and d["time"] > 0
+        m = rle_decode(d["segmentation"])
+        assert m.shape == (120, 160) and d["bbox"] == mask_bbox(m)
+    assert len(read_segmentations(out)) == len(data)
+    # nothing scores 1: no detections at all is an empty, valid results file
+    assert main(["segment", "predict", "--dataset", str(tiny_dataset), "--checkpoint", str(tiny_checkpoint),
+                 "--out", str(out), "--score-threshold", "1"]) == 0
+    assert json.loads(out.read_text()) == []
+    assert main(["segment", "predict", "--dataset", str(tiny_dataset), "--checkpoint", str(tmp_path),
+                 "--out", str(tmp_path / "x.json")]) == 2
+    assert not (tmp_path / "x.json").exists()
