@@ -46,6 +46,162 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+# ------------------------------------------------------------------------------------------------ train
+@command
+def _train(sub) -> None:
+    p = sub.add_parser("train", help="train 3DPVNet for one object from its CAD model",
+                       description="Train 3DPVNet from a BOP models folder (models_info.json + obj_XXXXXX.ply). "
+                                   "Writes CKPTS/obj_XXXXXX/{weights.safetensors, config.json, model.ply, metrics.jsonl}.")
+    p.add_argument("--models", required=True, help="BOP models folder")
+    p.add_argument("--obj-id", type=int, required=True)
+    p.add_argument("--out", required=True, help="checkpoints root folder")
+    p.add_argument("--preset", choices=["fast", "paper"], default="fast")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--views", type=int, help="rendered training views (data.views)")
+    p.add_argument("--source", choices=["views", "model", "both"], help="training patches (data.source)")
+    p.add_argument("--fusion", choices=["wnff", "concat", "none"])
+    p.add_argument("--neighbours", type=int, help="k (paper: 8)")
+    p.add_argument("--rotation", choices=["rot6d", "axis-angle"])
+    p.add_argument("--seed", type=int)
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_train)
+
+
+def _run_train(args) -> int:
+    from pathlib import Path
+
+    from patchvote.bop.io import load_models_info
+    from patchvote.config import Config
+    from patchvote.errors import ConfigError
+    from patchvote.train.loop import train
+
+    models = Path(args.models)
+    infos = load_models_info(models / "models_info.json")
+    if args.obj_id not in infos:
+        raise ConfigError(f"--obj-id {args.obj_id}: not in {models / 'models_info.json'} (known: {sorted(infos)})")
+    pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
+    cfg = Config.preset(args.preset).replace(
+        train=pick(epochs=args.epochs, seed=args.seed), data=pick(views=args.views, source=args.source),
+        net=pick(fusion=args.fusion, rotation=args.rotation), patch=pick(neighbours=args.neighbours))
+    if args.epochs is not None and args.epochs < 1:
+        raise ConfigError(f"--epochs: expected at least 1, got {args.epochs}")
+    res = train(models / f"obj_{args.obj_id:06d}.ply", args.obj_id, infos[args.obj_id], args.out, cfg,
+                resume=args.resume, progress=not args.quiet)
+    if res.metrics:
+        v = res.metrics.get("val_views") or res.metrics.get("val_model")
+        print(f"obj {args.obj_id}: {res.epochs} epochs in {res.seconds:.0f} s -> {res.folder}; validation votes: "
+              f"median {v['rot_median_deg']:.1f} deg / {v['trans_median_mm']:.1f} mm, "
+              f"{100 * v['within_15deg_0.1d']:.0f}% within 15 deg & 0.1 d")
+    return 0
+
+
+def _synth_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--models", required=True, help="BOP models folder (obj_XXXXXX.ply, models_info.json)")
+    p.add_argument("--out", required=True, help="dataset folder to create")
+    p.add_argument("--scenes", type=int, default=1, help="number of scenes (default 1)")
+    p.add_argument("--images", type=int, default=4, help="images per scene (default 4)")
+    p.add_argument("--objects", type=_int_list, default=None, help="obj ids to place, e.g. 1,5,6 (default: all)")
+    p.add_argument("--instances", type=int, default=1, help="copies of each object per scene (default 1)")
+    p.add_argument("--distractors", type=int, default=3, help="random boxes/cylinders per scene (default 3)")
+    p.add_argument("--noise", default="structured-light", choices=["none", "structured-light"], help="depth noise model")
+    p.add_argument("--layout", nargs="+", default=["random"], metavar=("random|lmo-gt", "FILE"),
+                   help="'random', or 'lmo-gt FILE' to take the poses of a BOP scene_gt.json")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--camera", default=None, help="BOP camera.json (default: the LineMOD camera)")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+
+
+def _run_synth(args) -> int:
+    from patchvote.errors import ConfigError
+    from patchvote.synth.scenes import SynthConfig, generate_dataset
+
+    layout, *rest = args.layout
+    if layout not in ("random", "lmo-gt") or (layout == "random" and rest) or (layout == "lmo-gt" and len(rest) != 1):
+        raise ConfigError(f"synth: --layout expects 'random' or 'lmo-gt FILE', got {' '.join(args.layout)!r}")
+    cfg = SynthConfig(scenes=args.scenes, images=args.images, objects=tuple(args.objects) if args.objects else None,
+                      instances=args.instances, distractors=args.distractors, noise=args.noise, layout=layout,
+                      layout_file=rest[0] if rest else None, camera=args.camera, seed=args.seed, overwrite=args.overwrite)
+    print(generate_dataset(args.models, args.out, cfg))
+    return 0
+
+
+@command
+def _add_synth(sub) -> None:
+    p = sub.add_parser("synth", help="write a synthetic BOP dataset (RGB-D, masks, GT) from CAD models")
+    _synth_args(p)
+    p.set_defaults(run=_run_synth)
+
+
+def _run_demo_objects(args) -> int:
+    from patchvote.synth.objects import write_demo_models
+
+    print(write_demo_models(args.out))
+    return 0
+
+
+@command
+def _add_demo_objects(sub) -> None:
+    p = sub.add_parser("demo-objects", help="write the project's procedural demo parts as BOP models")
+    p.add_argument("--out", required=True, help="models folder to write")
+    p.set_defaults(run=_run_demo_objects)
+
+
+def _run_demo(args) -> int:
+    from patchvote.demo import run_demo
+
+    print(run_demo(args.out))
+    return 0
+
+
+@command
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="run the demo end to end (no external data needed)")
+    p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    p.set_defaults(run=_run_demo)
+
+
+@command
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="score a results CSV: ADD(-S), F1, BOP19 AR (VSD, MSSD, MSPD)",
+                       description="Score pose estimates (a BOP results CSV) against a BOP dataset's ground truth. "
+                                   "Prints a table per object and writes every number to a JSON file.")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, models[_eval]/, SPLIT/)")
+    p.add_argument("--results", required=True, help="results CSV (scene_id,im_id,obj_id,score,R,t,time)")
+    p.add_argument("--split", default=None, help="dataset split (default: from the CSV name METHOD_DATASET-SPLIT.csv, else 'test')")
+    p.add_argument("--out", default=None, help="JSON output (default: NAME_eval.json beside the CSV)")
+    p.add_argument("--metrics", default="add,f1,bop", help="comma-separated subset of add,f1,bop (default: all)")
+    p.add_argument("--models", default=None, help="models folder in the dataset (default: models_eval if present, else models)")
+    p.set_defaults(run=_run_evaluate)
+
+
+def _run_evaluate(args) -> int:
+    from pathlib import Path
+
+    from patchvote import metrics
+    from patchvote.bop.dataset import BopDataset
+    from patchvote.bop.io import save_json
+    from patchvote.bop.results import parse_result_name, read_results
+    from patchvote.errors import ConfigError
+
+    results = Path(args.results)
+    chosen = tuple(m.strip() for m in args.metrics.split(",") if m.strip())
+    if not chosen or set(chosen) - set(metrics.METRICS):
+        raise ConfigError(f"--metrics: expected a comma-separated subset of {','.join(metrics.METRICS)}, got '{args.metrics}'")
+    split = args.split
+    if split is None:
+        try:
+            split = parse_result_name(results)["split"]
+        except PatchvoteError:
+            split = "test"
+    rows = read_results(results, check_name=False)
+    result = metrics.evaluate(BopDataset(args.dataset, split), rows, chosen, models_dir=args.models, results_path=results)
+    out = Path(args.out) if args.out else results.with_name(f"{results.stem}_eval.json")
+    save_json(out, result)
+    print(metrics.format_table(result))
+    print(f"wrote {out}")
+
+
 @command
 def _segment(sub) -> None:
     p = sub.add_parser("segment", help="Mask R-CNN segmentation: train on a BOP dataset, predict masks")

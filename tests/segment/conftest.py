@@ -30,7 +30,7 @@ def _as_mesh(t: trimesh.Trimesh, color) -> Mesh:
                 np.tile(np.asarray(color, dtype=np.float64), (len(v), 1)))
 
 
-def write_dataset(root: Path, n_frames: int = 6, seed: int = 0) -> Path:
+def write_dataset(root: Path, n_frames: int = 4, seed: int = 0) -> Path:
     """A BOP dataset at ``root`` with one test scene of ``n_frames`` frames, 2-3 objects each."""
     rng = np.random.default_rng(seed)
     meshes = {o: _as_mesh(t, COLORS[o]) for o, t in _meshes().items()}
@@ -81,7 +81,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_dataset, tmp_path_factory) -> Path:
-    """A tiny MobileNet Mask R-CNN trained one epoch (3 steps of 2 images, 120 px) by the CLI."""
+    """A tiny MobileNet Mask R-CNN trained one epoch (2 steps of 2 images, 120 px) by the CLI."""
     from patchvote.cli import main
 
     out = tmp_path_factory.mktemp("ckpt") / "maskrcnn"

@@ -9,7 +9,7 @@ from patchvote.bop.dataset import BopDataset
 from patchvote.cli import main
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.coco import mask_bbox, read_segmentations, rle_decode
-from patchvote.segment.maskrcnn import (MaskRCNNConfig, build_model, load_checkpoint, load_weights_file, predict,
+from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, build_model, load_checkpoint, load_weights_file, predict,
                                         save_checkpoint)
 from patchvote.segment.training import TrainOptions, augment, frame_targets, train
 
@@ -45,7 +45,7 @@ def test_flip_moves_boxes_with_masks(tiny_dataset):
 def test_checkpoint_round_trip(tiny_checkpoint, tiny_dataset):
     model, config, state, _ = load_checkpoint(tiny_checkpoint)
     assert config.backbone == "mobilenet" and config.obj_ids == (1, 2, 3) and config.min_size == 120
-    assert (state.epoch, state.step) == (1, 3)
+    assert (state.epoch, state.step) == (1, 2)
     saved = load_file(str(tiny_checkpoint / "weights.safetensors"))
     for k, v in model.state_dict().items():
         torch.testing.assert_close(v, saved[k])
@@ -66,12 +66,12 @@ def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp
     # a time limit stops mid-epoch with a checkpoint; resuming goes on with the images not yet seen
     state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, time_limit_s=0), resume=True,
                   progress=False)
-    assert (state.epoch, state.epoch_images, state.step) == (1, 2, 4)
+    assert (state.epoch, state.epoch_images, state.step) == (1, 2, 3)
     assert load_checkpoint(folder)[2] == state
     state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2), resume=True, progress=False)
-    assert (state.epoch, state.epoch_images, state.step) == (2, 0, 6)
+    assert (state.epoch, state.epoch_images, state.step) == (2, 0, 4)
     _, _, _, opt = load_checkpoint(folder, with_optimizer=True)
-    assert int(opt["state"][0]["step"]) == 6  # AdamW's step count went on from 3
+    assert int(opt["state"][0]["step"]) == 4  # AdamW's step count went on from 2
     after = load_file(str(folder / "weights.safetensors"))
     assert any(not torch.equal(before[k], after[k]) for k in before)
     with pytest.raises(CheckpointError, match="no checkpoint"):
@@ -109,7 +109,7 @@ def test_fine_tuning_reinitialises_the_class_heads_only(tmp_path):
                               "roi_heads.mask_predictor.mask_fcn_logits.bias", "roi_heads.mask_predictor.mask_fcn_logits.weight"]
     s, d = src.state_dict(), dst.state_dict()
     torch.testing.assert_close(d["backbone.body.0.0.weight"], s["backbone.body.0.0.weight"])
-    assert d["roi_heads.box_predictor.cls_score.weight"].shape == (6, 1024)
+    assert d["roi_heads.box_predictor.cls_score.weight"].shape == (6, LIGHT_BOX_FEATURES)
     st = tmp_path / "w.safetensors"  # the same through safetensors
     save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(st))
     assert sorted(load_weights_file(dst, st)) == sorted(reinit)
