@@ -2,9 +2,10 @@
 masks of noisy rendered frames: the fraction of outlier points (farther than 5 mm from the GT-posed
 model surface, exact point-to-mesh distance) and the points kept, for several erosion settings.
 
-Frames: ``patchvote.synth.generate_dataset`` with the LM-O models (../shared/data/lmo), random layouts
-with distractors, the structured-light depth noise model; instances with visib_fract > 0.3. Prints one row per setting; pooled over all points, the mean and
-90th percentile of the per-instance outlier fractions, and the pooled fraction of gross outliers (> 20 mm).
+Frames: ``patchvote.synth.generate_dataset`` with the LM-O models (../shared/data/lmo), random
+layouts with distractors, the structured-light depth noise model; instances with visib_fract > 0.3.
+Prints one row per setting: the outlier fraction pooled over all points, the mean and 90th percentile
+of the per-instance fractions, and the pooled fraction of gross outliers (> 20 mm).
 
     python benchmarks/bench_mask_erosion.py [--work DIR] [--scenes 15] [--images 4]
 """

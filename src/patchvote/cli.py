@@ -219,7 +219,8 @@ def _segment(sub) -> None:
     t.add_argument("--min-size", type=int, default=480, help="short image side the network sees, px")
     t.add_argument("--max-size", type=int, default=None, help="long-side cap, px (default 4/3 of --min-size)")
     t.add_argument("--weights", help="torchvision-compatible Mask R-CNN state dict (.pth/.safetensors) to fine-tune from")
-    t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the checkpoint in --out (mid-epoch if it was stopped; its network settings are kept)")
     t.add_argument("--seed", type=int, default=0)
     t.set_defaults(run=_segment_train)
     q = seg.add_parser("predict", help="segment a dataset's frames, writing a BOP/COCO segmentation JSON")

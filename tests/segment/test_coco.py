@@ -38,7 +38,7 @@ def test_mask_bbox():
 
 def test_results_file_round_trip(tmp_path):
     rng = np.random.default_rng(0)
-    segs = [Segmentation(1, i, 5 + i, 0.9 - 0.1 * i, (1, 2, 3, 4), rng.random((20, 30)) > 0.7, 0.25) for i in range(3)]
+    segs = [Segmentation.from_mask(1, i, 5 + i, 0.9 - 0.1 * i, rng.random((20, 30)) > 0.7, 0.25) for i in range(3)]
     path = tmp_path / "segm.json"
     write_segmentations(path, segs)
     data = json.loads(path.read_text())
@@ -56,6 +56,7 @@ def test_results_file_round_trip(tmp_path):
     ({"scene_id": 1, "image_id": "x", "category_id": 1, "segmentation": {"size": [2, 2], "counts": [4]}}, "[0].image_id"),
     ({"scene_id": 1, "image_id": 0, "category_id": 1, "score": None, "segmentation": {"size": [2, 2], "counts": [4]}}, "[0].score"),
     ({"scene_id": 1, "image_id": 0, "category_id": 1, "segmentation": {"counts": [4]}}, "[0].segmentation"),
+    ({"scene_id": 1, "image_id": 0, "category_id": 1, "segmentation": {"size": [2, 2], "counts": 5}}, "[0].segmentation"),
 ])
 def test_bad_results_file_names_the_field(tmp_path, entry, field):
     path = tmp_path / "segm.json"
@@ -65,3 +66,13 @@ def test_bad_results_file_names_the_field(tmp_path, entry, field):
     path.write_text("{}")
     with pytest.raises(BopFormatError, match="list"):
         read_segmentations(path)
+
+
+def test_results_file_without_bbox_gets_the_mask_box(tmp_path):
+    m = np.zeros((6, 8), bool)
+    m[1:3, 2:7] = True
+    path = tmp_path / "segm.json"
+    path.write_text(json.dumps([{"scene_id": 2, "image_id": 3, "category_id": 4, "segmentation": rle_encode(m)}]))
+    (s,) = read_segmentations(path)
+    assert s.bbox == (2, 1, 5, 2) and s.score == 1.0 and s.shape == (6, 8)
+    np.testing.assert_array_equal(s.mask, m)

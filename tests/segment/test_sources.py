@@ -3,7 +3,7 @@ import pytest
 
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import ConfigError
-from patchvote.segment.coco import Segmentation, mask_bbox, write_segmentations
+from patchvote.segment.coco import Segmentation, write_segmentations
 from patchvote.segment.masks import object_cloud
 from patchvote.segment.sources import Detection, GtMasks, MaskRCNNMasks, SegmentationFile, open_mask_source
 
@@ -17,7 +17,7 @@ def frames(tiny_dataset):
 def gt_json(frames, tmp_path_factory):
     """A segmentation file made from the ground-truth visible masks."""
     path = tmp_path_factory.mktemp("segm") / "gt_segm.json"
-    write_segmentations(path, [Segmentation(f.scene_id, f.im_id, i.obj_id, 1.0, tuple(mask_bbox(i.mask_visib)), i.mask_visib)
+    write_segmentations(path, [Segmentation.from_mask(f.scene_id, f.im_id, i.obj_id, 1.0, i.mask_visib)
                                for f in frames for i in f.instances if i.mask_visib.any()])
     return path
 

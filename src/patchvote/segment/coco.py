@@ -28,9 +28,8 @@ def rle_encode(mask: np.ndarray) -> dict:
     return {"size": [int(rle["size"][0]), int(rle["size"][1])], "counts": rle["counts"].decode("ascii")}
 
 
-def rle_decode(rle: dict) -> np.ndarray:
-    """Args: {"size": [H, W], "counts": str | bytes | list[int]} (compressed or uncompressed RLE).
-    Returns: (H, W) bool. Raises ValueError for a malformed RLE."""
+def _checked_rle(rle) -> dict:
+    """A valid compressed RLE {"size": [H, W], "counts": str} from any RLE form; raises ValueError."""
     if not isinstance(rle, dict) or "size" not in rle or "counts" not in rle:
         raise ValueError("expected an RLE object with 'size' and 'counts'")
     size = rle["size"]
@@ -45,9 +44,18 @@ def rle_decode(rle: dict) -> np.ndarray:
         obj = {"size": size, "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
     else:
         raise ValueError(f"expected 'counts' as a string or a list of integers, got {type(counts).__name__}")
-    mask = mask_utils.decode(obj)
-    if mask.shape != tuple(size):
-        raise ValueError(f"RLE decodes to shape {mask.shape}, 'size' says {tuple(size)}")
+    if not 0 <= int(mask_utils.area(obj)) <= size[0] * size[1]:
+        raise ValueError("RLE counts do not fit its size")
+    return {"size": list(size), "counts": obj["counts"].decode("ascii")}
+
+
+def rle_decode(rle: dict) -> np.ndarray:
+    """Args: {"size": [H, W], "counts": str | bytes | list[int]} (compressed or uncompressed RLE).
+    Returns: (H, W) bool. Raises ValueError for a malformed RLE."""
+    rle = _checked_rle(rle)
+    mask = mask_utils.decode({"size": rle["size"], "counts": rle["counts"].encode("ascii")})
+    if mask.shape != tuple(rle["size"]):
+        raise ValueError(f"RLE decodes to shape {mask.shape}, 'size' says {tuple(rle['size'])}")
     return mask.astype(bool)
 
 
@@ -61,20 +69,36 @@ def mask_bbox(mask: np.ndarray) -> list[int]:
 
 @dataclass(frozen=True)
 class Segmentation:
-    """One detection of a results file. mask (H, W) bool; bbox (x, y, w, h) px; time s (per image)."""
+    """One detection of a results file. rle: its mask as compressed COCO RLE (see rle_encode; kept
+    encoded, so a large results file stays small in memory); bbox (x, y, w, h) px; time s (per image)."""
 
     scene_id: int
     image_id: int
     obj_id: int
     score: float
     bbox: tuple[int, int, int, int]
-    mask: np.ndarray
+    rle: dict
     time: float = -1.0
+
+    @classmethod
+    def from_mask(cls, scene_id: int, image_id: int, obj_id: int, score: float, mask: np.ndarray,
+                  time: float = -1.0) -> "Segmentation":
+        """Args: mask (H, W) bool; the box is the mask's tight box."""
+        return cls(scene_id, image_id, obj_id, score, tuple(mask_bbox(mask)), rle_encode(mask), time)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.rle["size"])
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool, decoded on each access."""
+        return rle_decode(self.rle)
 
     def to_json(self) -> dict:
         return {"scene_id": int(self.scene_id), "image_id": int(self.image_id), "category_id": int(self.obj_id),
                 "score": float(self.score), "bbox": [int(x) for x in self.bbox],
-                "segmentation": rle_encode(self.mask), "time": float(self.time)}
+                "segmentation": self.rle, "time": float(self.time)}
 
 
 def write_segmentations(path: str | Path, segmentations: list[Segmentation]) -> None:
@@ -103,13 +127,13 @@ def read_segmentations(path: str | Path) -> list[Segmentation]:
         if isinstance(score, bool) or not isinstance(score, (int, float)) or not np.isfinite(score):
             raise BopFormatError(path, f"expected a finite number, got {score!r}", f"[{i}].score")
         try:
-            mask = rle_decode(d.get("segmentation"))
+            rle = _checked_rle(d.get("segmentation"))
         except ValueError as e:
             raise BopFormatError(path, str(e), f"[{i}].segmentation") from None
         bbox = d.get("bbox")
         if not (isinstance(bbox, list) and len(bbox) == 4 and all(isinstance(x, (int, float)) for x in bbox)):
-            bbox = mask_bbox(mask)
+            bbox = mask_bbox(rle_decode(rle))
         t = d.get("time", -1.0)
         out.append(Segmentation(vals["scene_id"], vals["image_id"], vals["category_id"], float(score),
-                                tuple(int(round(x)) for x in bbox), mask, float(t) if isinstance(t, (int, float)) else -1.0))
+                                tuple(int(round(x)) for x in bbox), rle, float(t) if isinstance(t, (int, float)) else -1.0))
     return out

@@ -3,9 +3,10 @@
 The network has one class per dataset object plus background: class ``i + 1`` is ``obj_ids[i]``.
 Two backbones: ``resnet50`` (ResNet-50-FPN, the paper's; torchvision's maskrcnn_resnet50_fpn
 architecture, so its COCO weights fit) and ``mobilenet`` (MobileNetV3-Large-FPN with slimmer RoI
-heads, light enough to train on a CPU; torchvision has no Mask R-CNN weights for it). No weights are downloaded: a model starts from scratch (trainable
-BatchNorm everywhere) or from a user-supplied torchvision-compatible state dict (frozen BatchNorm,
-as torchvision fine-tunes pretrained weights), whose class-count-dependent heads are re-initialised.
+heads, light enough to train on a CPU; torchvision has no Mask R-CNN weights for it). No weights are
+downloaded: a model starts from scratch (trainable BatchNorm everywhere) or from a user-supplied
+torchvision-compatible state dict (frozen BatchNorm, as torchvision fine-tunes pretrained weights),
+whose class-count-dependent heads are re-initialised.
 
 Checkpoint folder: ``weights.safetensors`` (model state), ``config.json`` (MaskRCNNConfig, format
 version, epoch and step), ``optimizer.safetensors`` (for resuming; its param groups in config.json).
@@ -34,7 +35,7 @@ from tqdm import tqdm
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
-from patchvote.segment.coco import Segmentation, mask_bbox, write_segmentations
+from patchvote.segment.coco import Segmentation, write_segmentations
 
 __all__ = ["BACKBONES", "FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "load_weights_file",
            "save_checkpoint", "load_checkpoint", "rgb_to_tensor", "predict", "predict_dataset"]
@@ -289,6 +290,6 @@ def predict_dataset(dataset: BopDataset, checkpoint: str | Path, out: str | Path
         start = time.perf_counter()
         dets = predict(model, config, frame.rgb, score_threshold)
         elapsed = time.perf_counter() - start
-        segs += [Segmentation(frame.scene_id, frame.im_id, o, s, tuple(mask_bbox(m)), m, elapsed) for o, s, m in dets]
+        segs += [Segmentation.from_mask(frame.scene_id, frame.im_id, o, s, m, elapsed) for o, s, m in dets]
     write_segmentations(out, segs)
     return len(segs)

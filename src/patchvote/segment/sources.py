@@ -89,9 +89,9 @@ class SegmentationFile(MaskSource):
         for s in self._index.get((frame.scene_id, frame.im_id), []):
             if s.obj_id not in wanted or s.score < self.score_threshold:
                 continue
-            if s.mask.shape != shape:
+            if s.shape != shape:
                 raise EstimationError(f"{self.path}: scene {frame.scene_id} image {frame.im_id}: segmentation of size "
-                                      f"{s.mask.shape} does not match the image {shape}")
+                                      f"{s.shape} does not match the image {shape}")
             out.append(Detection(s.obj_id, s.mask, s.score))
         return _ranked(out)
 
