@@ -263,7 +263,7 @@ def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, score_thre
     the mask probability. Returns: (obj_id, score, mask (H, W) bool) per detection, best first;
     empty when nothing is detected."""
     model.eval()
-    out = model([rgb_to_tensor(rgb)])[0]
+    out = {k: v.cpu() for k, v in model([rgb_to_tensor(rgb).to(next(model.parameters()).device)])[0].items()}
     to_obj = config.class_to_obj()
     dets = []
     for label, score, mask in zip(out["labels"].tolist(), out["scores"].tolist(), out["masks"]):
