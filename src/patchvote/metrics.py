@@ -169,8 +169,8 @@ def match_greedy(errors: np.ndarray, scores: np.ndarray, threshold: float,
     Args: errors (E, G); scores (E,); gt_valid (G,) bool or None (all valid).
     Returns: (E,) int, the matched ground-truth index per estimate, -1 for none.
     """
-    errors = np.asarray(errors, dtype=np.float64).reshape(len(scores), -1)
-    free = np.ones(errors.shape[1], dtype=bool) if gt_valid is None else np.array(gt_valid, dtype=bool)
+    free = np.ones(np.shape(errors)[-1], dtype=bool) if gt_valid is None else np.array(gt_valid, dtype=bool)
+    errors = np.asarray(errors, dtype=np.float64).reshape(len(scores), len(free))
     match = np.full(len(scores), -1)
     for e in np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable"):
         cand = np.where(free & (errors[e] < threshold), errors[e], np.inf)

@@ -159,6 +159,9 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     open_mask_source(masks_spec, dataset)  # refuse a bad --masks before any work
     appender = ResultsAppender(out_csv)
     targets = image_targets(dataset, targets_file)
+    if spec.obj_ids is not None:
+        keep = set(spec.obj_ids)
+        targets = {k: w for k, v in targets.items() if (w := {o: c for o, c in v.items() if o in keep})}
     known = {(s, i) for s in dataset.scene_ids() for i in dataset.scene_camera(s)}
     missing = sorted(set(targets) - known)
     if missing:
