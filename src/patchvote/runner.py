@@ -106,12 +106,13 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
 _state: dict = {}
 
 
-def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str) -> None:
+def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threads: int | None = None) -> None:
     from patchvote.segment.sources import open_mask_source
 
     import torch
 
-    torch.set_num_threads(1)
+    if threads:
+        torch.set_num_threads(threads)
     dataset = BopDataset(root, split)
     _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset), estimator=build_estimator(spec))
 
@@ -152,11 +153,10 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     out_csv: METHOD_DATASET-SPLIT.csv; workers: processes on this machine; ray_address: a Ray cluster
     ('local' starts one here), overriding workers.
     """
-    from patchvote.segment.sources import open_mask_source
-
     start = time.perf_counter()
-    dataset = BopDataset(root, split)
-    open_mask_source(masks_spec, dataset)  # refuse a bad --masks before any work
+    init = (str(Path(root)), split, spec, masks_spec)
+    _init_worker(*init)  # refuse a bad method, checkpoint or --masks before writing anything
+    dataset = _state["dataset"]
     appender = ResultsAppender(out_csv)
     targets = image_targets(dataset, targets_file)
     if spec.obj_ids is not None:
@@ -167,7 +167,6 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     if missing:
         raise ConfigError(f"targets name images that are not in {dataset.root / split}: e.g. scene {missing[0][0]} image {missing[0][1]}")
     jobs = [(s, i, targets[(s, i)]) for (s, i) in sorted(targets) if (s, i) not in appender.done]
-    init = (str(dataset.root), split, spec, masks_spec)
     skips: list[tuple[int, int, Skip]] = []
     n_rows = 0
     bar = tqdm(total=len(jobs), desc=f"estimate {spec.method}", unit="image", disable=not progress)
@@ -192,13 +191,12 @@ def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
         ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
                  include_dashboard=False, log_to_driver=False)
         n = max(1, workers)
-        pool = ActorPool([ray.remote(num_cpus=1)(_RayWorker).remote(*init) for _ in range(n)])
+        pool = ActorPool([ray.remote(num_cpus=1)(_RayWorker).remote(*init, 1) for _ in range(n)])
         yield from pool.map_unordered(lambda actor, job: actor.work.remote(job), jobs)
         return
-    if workers <= 1:
-        _init_worker(*init)
+    if workers <= 1:  # in this process, whose state estimate_dataset prepared
         for job in jobs:
             yield _work(job)
         return
-    with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init) as pool:
+    with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(*init, 1)) as pool:
         yield from pool.imap_unordered(_work, jobs)

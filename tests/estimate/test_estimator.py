@@ -1,0 +1,81 @@
+"""The 3DPVNet estimator end to end on synthetic frames, and its handling of bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from patchvote.bop.dataset import BopDataset
+from patchvote.estimate import Estimator, Target
+from patchvote.metrics import add_or_adi
+
+
+@pytest.fixture(scope="module")
+def estimator(part_checkpoints):
+    return Estimator.load(part_checkpoints)
+
+
+def _visible(ds):
+    for fr in ds.frames():
+        for inst in fr.instances:
+            if inst.info.visib_fract > 0.5:
+                yield fr, inst
+
+
+def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
+    ds = BopDataset(part_scenes)
+    d = estimator.objects[1].info.diameter
+    pts = estimator.objects[1].points
+    right, total = 0, 0
+    for fr, inst in _visible(ds):
+        total += 1
+        est = estimator.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])
+        if est:
+            e = add_or_adi(est[0].R, est[0].t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False)
+            right += e < 0.1 * d
+            assert set(est[0].timings) >= {"patches+network", "clustering", "icp", "cloud"}
+            assert 0 <= est[0].score <= 1
+    assert total >= 6
+    assert right >= 0.75 * total, f"{right}/{total} poses within ADD < 0.1 d"
+
+
+def test_one_mask_holding_two_instances_gives_two_poses(estimator, part_scenes):
+    ds = BopDataset(part_scenes)
+    d = estimator.objects[1].info.diameter
+    pts = estimator.objects[1].points
+    found = []
+    for fr in ds.frames():
+        both = [i for i in fr.instances if i.info.visib_fract > 0.7]
+        if len(both) < 2:
+            continue
+        union = both[0].mask_visib | both[1].mask_visib
+        est = estimator.estimate(fr.depth, fr.K, [Target(1, mask=union, max_instances=2)])
+        assert len(est) <= 2
+        hits = {j for e in est for j, inst in enumerate(both)
+                if add_or_adi(e.R, e.t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False) < 0.1 * d}
+        found.append(len(est) == 2 and hits == {0, 1})
+    assert found, "no frame shows both instances well"
+    assert np.mean(found) >= 0.5
+
+
+def test_bad_input_is_skipped_with_a_reason(estimator, part_scenes):
+    fr = next(BopDataset(part_scenes).frames())
+    mask = fr.instances[0].mask_visib
+    tiny = np.zeros_like(mask)
+    tiny[np.nonzero(mask)[0][0], np.nonzero(mask)[1][0]] = True
+    cases = {
+        "empty mask": (fr.depth, fr.K, [Target(1, mask=np.zeros_like(mask))]),
+        "valid depth pixels": (fr.depth, fr.K, [Target(1, mask=tiny)]),
+        "unknown object id 7": (fr.depth, fr.K, [Target(7, mask=mask)]),
+        "no valid": (np.zeros_like(fr.depth), fr.K, [Target(1, mask=mask)]),
+        "principal point": (fr.depth, fr.K * np.array([[1, 1, 10], [1, 1, 10], [1, 1, 1]]), [Target(1, mask=mask)]),
+        "does not match": (fr.depth, fr.K, [Target(1, mask=mask[:100])]),
+    }
+    for reason, (depth, K, targets) in cases.items():
+        assert estimator.estimate(depth, K, targets) == []
+        assert len(estimator.skips) == 1 and reason in estimator.skips[0].reason, (reason, estimator.skips)
+    nan = fr.depth.copy()
+    nan[:] = np.nan
+    assert estimator.estimate(nan, fr.K, [Target(1, mask=mask)]) == []
+    # a bad target does not stop the others
+    out = estimator.estimate(fr.depth, fr.K, [Target(7, mask=mask), Target(1, mask=mask)])
+    assert len(out) == 1 and len(estimator.skips) == 1

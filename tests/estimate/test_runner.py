@@ -1,0 +1,66 @@
+"""``patchvote estimate`` over a dataset: results CSV, resumption, parallel workers, Ray."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from patchvote.bop.results import read_results
+from patchvote.errors import ConfigError
+from patchvote.runner import MethodSpec, estimate_dataset
+
+
+def _rows(path):
+    return sorted((r.scene_id, r.im_id, r.obj_id, round(r.score, 4)) for r in read_results(path))
+
+
+def test_results_resume_and_workers_agree(part_checkpoints, part_scenes, tmp_path):
+    spec = MethodSpec("3dpvnet", str(part_checkpoints))
+    one = tmp_path / "3dpvnet_part-test.csv"
+    s = estimate_dataset(part_scenes, spec, "gt", one, progress=False)
+    assert s.images == 6 and s.estimates >= 6
+    times = {}
+    for r in read_results(one):
+        assert times.setdefault((r.scene_id, r.im_id), r.time) == r.time
+    again = estimate_dataset(part_scenes, spec, "gt", one, progress=False)
+    assert again.images == 0 and again.skipped_images == 6
+    # a run cut short keeps whole images only; the re-run completes it without duplicates
+    lines = one.read_text().splitlines()
+    cut = tmp_path / "cut" / "3dpvnet_part-test.csv"
+    cut.parent.mkdir()
+    cut.write_text("\n".join(lines[:3]) + "\n" + lines[3][:20])
+    (cut.parent / (cut.name + ".done")).write_text("0 0\n")
+    estimate_dataset(part_scenes, spec, "gt", cut, progress=False)
+    assert _rows(cut) == _rows(one)
+    two = tmp_path / "w2" / "3dpvnet_part-test.csv"
+    estimate_dataset(part_scenes, spec, "gt", two, workers=2, progress=False)
+    assert _rows(two) == _rows(one)
+
+
+def test_ray_local_cluster(part_checkpoints, part_scenes, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "3dpvnet_part-test.csv"
+    code = ("from patchvote.runner import MethodSpec, estimate_dataset; import sys; "
+            f"s = estimate_dataset({str(part_scenes)!r}, MethodSpec('3dpvnet', {str(part_checkpoints)!r}), 'gt', "
+            f"{str(out)!r}, workers=2, ray_address='local', progress=False); print(s.images)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().splitlines()[-1] == "6"
+    assert len(read_results(out)) >= 6
+
+
+def test_cli_estimate_and_errors(part_checkpoints, part_scenes, tmp_path):
+    out = tmp_path / "3dpvnet_part-test.csv"
+    cli = [sys.executable, "-m", "patchvote", "estimate", "--dataset", str(part_scenes), "--quiet"]
+    ok = subprocess.run(cli + ["--checkpoints", str(part_checkpoints), "--out", str(out)], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    assert "6 images estimated" in ok.stdout
+    bad = subprocess.run(cli + ["--checkpoints", str(part_checkpoints), "--out", str(tmp_path / "bad.csv")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "METHOD_DATASET-SPLIT.csv" in bad.stderr and "Traceback" not in bad.stderr
+    nock = subprocess.run(cli + ["--checkpoints", str(tmp_path / "none"), "--out", str(tmp_path / "x_part-test.csv")],
+                          capture_output=True, text=True)
+    assert nock.returncode == 2 and "no checkpoint folders" in nock.stderr
+    with pytest.raises(ConfigError, match="--masks"):
+        estimate_dataset(part_scenes, MethodSpec("3dpvnet", str(part_checkpoints)), "nonsense", tmp_path / "y_part-test.csv")
