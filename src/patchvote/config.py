@@ -26,8 +26,8 @@ class PatchConfig:
     """
 
     radius: float = 0.25
-    points: int = 64
-    patches: int = 96
+    points: int = 32
+    patches: int = 64
     neighbours: int = 8
     min_points: int = 12
 
@@ -77,9 +77,9 @@ class TrainConfig:
     """Optimisation. lr divided by 10 at each epoch of lr_steps; batch: neighbourhoods per step for
     the 'model' source (views are one batch each); seed for every random choice."""
 
-    epochs: int = 40
-    lr: float = 1e-3
-    lr_steps: tuple[int, ...] = (25, 35)
+    epochs: int = 60
+    lr: float = 2e-3
+    lr_steps: tuple[int, ...] = (40, 52)
     batch: int = 32
     seed: int = 0
 
@@ -99,6 +99,7 @@ class Config:
             return Config(
                 net=NetConfig(backbone=(64, 128, 256, 2048), fusion="wnff", geometry=False, rotation="axis-angle",
                               head=(1024, 512, 256)),
+                patch=PatchConfig(points=64),
                 data=DataConfig(source="model"),
                 train=TrainConfig(epochs=600, lr=1e-3, lr_steps=(80, 120), batch=32),
             )

@@ -158,7 +158,7 @@ class EstimatorConfig:
     hypotheses: int = 3
     inlier: float = 0.05
     check_points: int = 300
-    model_points: int = 8000
+    model_points: int = 3000
     score_tolerance: float = 0.05
     duplicate: float = 0.1
     seed: int = 0

@@ -42,7 +42,7 @@ class IcpResult:
 
 
 def refine_icp(model: ModelCloud, scene_points: np.ndarray, T_m2c: np.ndarray, schedule: tuple[float, ...] = SCHEDULE,
-               iterations: int = 10, voxel: float = 0.03) -> IcpResult:
+               iterations: int = 10, voxel: float = 0.05) -> IcpResult:
     """Refine a pose.
 
     Args: model; scene_points (N, 3) mm, camera frame (the object's segment); T_m2c (4, 4) initial

@@ -38,13 +38,15 @@ def _train(models: Path, out: Path, cfg: Config, **kw):
 
 
 def test_overfits_a_tiny_set(part_models, tmp_path):
-    cfg = tiny(data={"views": 4, "val_fraction": 0.25, "point_dropout": 0.0, "noise": "none"},
-               train={"epochs": 60, "lr_steps": (45,)})
+    # 48 fixed patches of the complete mesh (the paper's source), seen 150 times each
+    cfg = tiny(data={"source": "model", "model_patches": 60, "val_fraction": 0.2},
+               train={"epochs": 150, "lr": 3e-3, "batch": 16, "lr_steps": (120,)})
     res = _train(part_models, tmp_path, cfg)
     log = [json.loads(line) for line in (res.folder / "metrics.jsonl").read_text().splitlines()]
-    assert len(log) == 60
+    assert len(log) == 150
     first, last = log[0]["train_loss"], log[-1]["train_loss"]
-    assert last < 0.35 * first, (first, last)
+    assert last < 0.45 * first, (first, last)
+    assert last < 0.8 * log[-1]["val_model"]["loss"]  # it fits its own patches, not the held-out ones
     for name, t in load_file(str(res.folder / "weights.safetensors")).items():
         assert torch.isfinite(t).all(), name
 
