@@ -1,65 +1,147 @@
-"""The demo: needs no external data. Makes the project's demo objects, a small synthetic BOP dataset
-with occlusion and sensor noise, and an overview picture of a few of its frames."""
+"""The demo, end to end, with no external data: the project's demo parts, a noisy synthetic test set
+with occlusion, 3DPVNet trained for each part (reused when present), poses estimated by 3DPVNet and by
+the PPF baseline, both evaluated, and ``report.html``: the overlays, the votes of one object and the
+accuracy/time table. Every stage reuses what an earlier run left in the same folder."""
 from __future__ import annotations
 
+import html
+import json
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from patchvote.bop.dataset import BopDataset
-from patchvote.bop.io import atomic_write
+from patchvote.bop.io import atomic_write, load_models_info, save_json
+from patchvote.bop.results import read_results
+from patchvote.config import Config
+from patchvote.estimate import Estimator, FrameContext
+from patchvote.metrics import evaluate
+from patchvote.runner import MethodSpec, estimate_dataset
+from patchvote.segment.masks import object_cloud
+from patchvote.show import show_results, vote_picture
 from patchvote.synth.objects import write_demo_models
 from patchvote.synth.scenes import SynthConfig, generate_dataset
+from patchvote.train.checkpoint import checkpoint_dir
+from patchvote.train.loop import train
 
-__all__ = ["run_demo", "overview"]
+__all__ = ["DemoConfig", "run_demo"]
 
-
-def _colormap_depth(depth: np.ndarray) -> np.ndarray:
-    valid = depth > 0
-    if not valid.any():
-        return np.zeros(depth.shape + (3,), np.uint8)
-    lo, hi = np.percentile(depth[valid], [1, 99])
-    scaled = np.clip((depth - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-    img = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
-    img[~valid] = 0
-    return img
+# Sized for about ten minutes on two CPU cores (docs/RESULTS.md has the fast preset's figures).
+DEMO_TRAINING = {"data": {"views": 160}, "train": {"epochs": 36, "lr_steps": (24, 31)}}
 
 
-def _mask_overlay(rgb: np.ndarray, masks: list[np.ndarray]) -> np.ndarray:
-    out = rgb.astype(np.float32) * 0.45
-    palette = np.array([cv2.cvtColor(np.uint8([[[int(179 * i / max(len(masks), 1)), 220, 255]]]), cv2.COLOR_HSV2RGB)[0, 0]
-                        for i in range(len(masks))], dtype=np.float32)
-    for m, c in zip(masks, palette):
-        out[m] = 0.35 * rgb[m] + 0.65 * c
-    return out.astype(np.uint8)
+@dataclass(frozen=True)
+class DemoConfig:
+    """scenes x images: the synthetic test set; training: Config.replace overrides of the fast preset;
+    methods: what is compared; pictures: overlay images in the report; seed."""
+
+    scenes: int = 2
+    images: int = 4
+    training: dict = field(default_factory=lambda: DEMO_TRAINING)
+    methods: tuple[str, ...] = ("3dpvnet", "ppf")
+    pictures: int = 4
+    seed: int = 0
 
 
-def overview(dataset_dir: str | Path, out_png: str | Path, frames: int = 4) -> Path:
-    """Write a picture with one row per frame: rgb | depth (colour map, black = missing) | visible
-    masks over the rgb. Args: a BOP dataset folder; the PNG to write; how many frames. Returns: the PNG."""
-    rows = []
-    for frame in BopDataset(dataset_dir).frames():
-        masks = [inst.mask_visib for inst in frame.instances if inst.mask_visib is not None]
-        rows.append(np.hstack([frame.rgb, _colormap_depth(frame.depth), _mask_overlay(frame.rgb, masks)]))
-        if len(rows) == frames:
-            break
-    img = cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR)
-    out_png = Path(out_png)
-
-    def write(tmp: Path) -> None:
-        cv2.imwrite(str(tmp), img)
-
-    atomic_write(out_png, write)
-    return out_png
+def _say(step: int, total: int, text: str) -> None:
+    print(f"[{step}/{total}] {text}", flush=True)
 
 
-def run_demo(out_dir: str | Path, seed: int = 0) -> Path:
-    """Demo objects -> OUT/models, a synthetic dataset (2 scenes x 3 images, 4 distractors, two
-    instances of each part, structured-light noise) -> OUT/synth, and OUT/overview.png. Re-running
-    replaces them. Returns: the overview PNG's path."""
+def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> Path:
+    """Run the demo into ``out_dir``. Returns: the path of report.html."""
+    start = time.perf_counter()
     out = Path(out_dir)
+    steps = 6
+    _say(1, steps, "demo parts -> models/")
     models = write_demo_models(out / "models")
-    cfg = SynthConfig(scenes=2, images=3, instances=2, distractors=4, noise="structured-light", seed=seed, overwrite=True)
-    data = generate_dataset(models, out / "synth", cfg)
-    return overview(data, out / "overview.png", frames=4)
+    infos = load_models_info(models / "models_info.json")
+
+    _say(2, steps, f"synthetic test set ({config.scenes} scenes x {config.images} images, occlusion, sensor noise) -> test-data/")
+    data = out / "test-data"
+    if not (data / "test_targets_bop19.json").exists():
+        generate_dataset(models, data, SynthConfig(scenes=config.scenes, images=config.images, distractors=3,
+                                                   seed=config.seed, overwrite=True))
+
+    _say(3, steps, f"training 3DPVNet for objects {sorted(infos)} -> checkpoints/")
+    cfg = Config.preset("fast").replace(**config.training)
+    train_seconds = {}
+    for obj_id, info in sorted(infos.items()):
+        folder = checkpoint_dir(out / "checkpoints", obj_id)
+        done = folder / "config.json"
+        if done.exists() and json.loads(done.read_text())["epoch"] == cfg.train.epochs - 1:
+            continue
+        res = train(models / f"obj_{obj_id:06d}.ply", obj_id, info, out / "checkpoints", cfg, resume=True)
+        train_seconds[obj_id] = res.seconds
+
+    _say(4, steps, f"estimating poses with {', '.join(config.methods)} (ground-truth masks) -> results/")
+    csvs = {}
+    for method in config.methods:
+        source = str(out / "checkpoints") if method == "3dpvnet" else str(models)
+        csvs[method] = out / "results" / f"{method}_demo-test.csv"
+        estimate_dataset(data, MethodSpec(method, source), "gt", csvs[method])
+
+    _say(5, steps, "evaluating (ADD(-S), BOP AR) and drawing the overlays -> show-*/")
+    dataset = BopDataset(data)
+    scores, shown = {}, {}
+    for method, csv in csvs.items():
+        rows = read_results(csv)
+        scores[method] = evaluate(dataset, rows, metrics=("add", "bop"), progress=False)
+        save_json(csv.with_name(csv.stem + "_eval.json"), scores[method])
+        shown[method] = show_results(data, csv, out / f"show-{method}", images=config.pictures, progress=False)
+
+    _say(6, steps, "votes of one object -> votes.png; report.html")
+    votes_png = _votes_picture(out, dataset)
+    report = _report(out, scores, shown, votes_png, train_seconds)
+    print()
+    print(_summary_table(scores))
+    print(f"\ndemo finished in {time.perf_counter() - start:.0f} s; open {report.resolve()}")
+    return report
+
+
+def _votes_picture(out: Path, dataset: BopDataset) -> Path:
+    estimator = Estimator.load(out / "checkpoints")
+    frame = next(iter(dataset.frames()))
+    inst = max(frame.instances, key=lambda i: i.info.visib_fract)
+    cloud = object_cloud(frame.depth, frame.K, inst.mask_visib)
+    return vote_picture(estimator, inst.obj_id, cloud, out / "votes.png", inst.T_m2c, FrameContext(frame.depth, frame.K)).png
+
+
+def _rows(scores: dict) -> list[tuple[str, float, float, float]]:
+    """(method, ADD(-S) accuracy, AR, mean ms per estimated object: image time x images / estimates)."""
+    return [(m, r["all"]["add"]["accuracy"], r["all"]["bop"]["ar"],
+             1000 * r["time_per_image_s"] * r["counts"]["images"] / max(r["counts"]["estimates"], 1))
+            for m, r in scores.items()]
+
+
+def _summary_table(scores: dict) -> str:
+    lines = [f"{'method':10s} {'ADD(-S)@0.1d':>13s} {'BOP AR':>7s} {'ms / object':>12s}"]
+    for m, add, ar, t in _rows(scores):
+        lines.append(f"{m:10s} {100 * add:12.1f}% {100 * ar:6.1f}% {t:12.0f}")
+    return "\n".join(lines)
+
+
+def _report(out: Path, scores: dict, shown: dict, votes_png: Path, train_seconds: dict) -> Path:
+    e = html.escape
+    parts = ["<!doctype html><meta charset='utf-8'><title>patchvote demo</title>",
+             "<style>body{font-family:sans-serif;max-width:1400px;margin:auto}img{max-width:49%;margin:2px}"
+             "table{border-collapse:collapse}td,th{border:1px solid #999;padding:4px 8px;text-align:right}</style>",
+             "<h1>patchvote demo</h1><p>Demo parts, synthetic noisy frames with occlusion, ground-truth masks. "
+             "Green: correct by ADD(-S) &lt; 0.1 d; red: wrong; white: ground truth.</p>",
+             "<h2>Accuracy and time</h2><table><tr><th>method</th><th>ADD(-S)@0.1d</th><th>BOP AR</th><th>ms / object</th></tr>"]
+    for m, add, ar, t in _rows(scores):
+        parts.append(f"<tr><td>{e(m)}</td><td>{100 * add:.1f} %</td><td>{100 * ar:.1f} %</td><td>{t:.0f}</td></tr>")
+    parts.append("</table>")
+    if train_seconds:
+        parts.append("<p>Training: " + ", ".join(f"object {o}: {s:.0f} s" for o, s in train_seconds.items()) + "</p>")
+    for method, index in shown.items():
+        idx = json.loads(Path(index).read_text())
+        parts.append(f"<h2>{e(method)}</h2>")
+        for im in idx["images"]:
+            rel = (Path(index).parent / im["png"]).relative_to(out)
+            parts.append(f"<img src='{e(str(rel))}' title='scene {im['scene_id']} image {im['im_id']}'>")
+    parts.append(f"<h2>Votes of one object</h2><img src='{e(votes_png.name)}' style='max-width:100%'>")
+    report = out / "report.html"
+    atomic_write(report, lambda tmp: tmp.write_text("\n".join(parts)))
+    return report
