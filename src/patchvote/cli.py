@@ -357,3 +357,102 @@ def _run_estimate_frame(args) -> int:
     if args.out:
         io.save_json(args.out, out)
     return 0
+
+
+# ---------------------------------------------------------------------------------- pictures, export
+@command
+def _add_show(sub) -> None:
+    p = sub.add_parser("show", help="draw estimated poses over the images (green correct, red wrong by ADD(-S))",
+                       description="For each image with results, outline each estimated model's silhouette over the "
+                                   "RGB image (or the colour-mapped depth): green when ADD(-S) < 0.1 d against a "
+                                   "ground truth, red when not, yellow without ground truth; ground truths thin in "
+                                   "white. Writes OUT/SCENE_IMAGE.png and OUT/index.json. Any method's BOP results.")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder")
+    p.add_argument("--results", required=True, help="results CSV (scene_id,im_id,obj_id,score,R,t,time)")
+    p.add_argument("--out", required=True, help="folder for the pictures")
+    p.add_argument("--split", default="test")
+    p.add_argument("--images", type=int, help="only the first N images with results")
+    p.add_argument("--models", default="models", help="models folder in the dataset (default: models)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_show)
+
+
+def _run_show(args) -> int:
+    import json
+
+    from patchvote.show import show_results
+
+    index = show_results(args.dataset, args.results, args.out, args.split, args.images, args.models,
+                         progress=not args.quiet)
+    c = json.loads(index.read_text())["counts"]
+    print(f"{index}: {c['poses']} poses drawn ({c['correct']} correct, {c['wrong']} wrong, {c['unknown']} without "
+          "ground truth)")
+    return 0
+
+
+@command
+def _add_show_votes(sub) -> None:
+    p = sub.add_parser("show-votes", help="draw the pose votes of one object instance, coloured by cluster",
+                       description="Cut the instance's GT mask_visib out of the depth image, let 3DPVNet vote and "
+                                   "draw the vote translations by cluster (camera, top and side views) and each "
+                                   "vote's rotation vs translation error against the ground truth.")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder (with depth and mask_visib)")
+    p.add_argument("--checkpoints", required=True, help="3DPVNet checkpoints folder")
+    p.add_argument("--scene", type=int, required=True)
+    p.add_argument("--image", type=int, required=True)
+    p.add_argument("--obj-id", type=int, required=True)
+    p.add_argument("--instance", type=int, default=0, help="which instance of the object in the image (default 0)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", required=True, help="PNG to write")
+    p.set_defaults(run=_run_show_votes)
+
+
+def _run_show_votes(args) -> int:
+    from patchvote.bop.dataset import BopDataset
+    from patchvote.errors import BopFormatError
+    from patchvote.estimate import Estimator, FrameContext
+    from patchvote.segment.masks import object_cloud
+    from patchvote.show import vote_picture
+
+    dataset = BopDataset(args.dataset, args.split)
+    frame = dataset.frame(args.scene, args.image)
+    gt = dataset.scene_dir(args.scene) / "scene_gt.json"
+    insts = [x for x in frame.instances if x.obj_id == args.obj_id]
+    if not 0 <= args.instance < len(insts):
+        raise BopFormatError(gt, f"image {args.image} has {len(insts)} instances of object {args.obj_id}; "
+                                 f"--instance {args.instance} asked")
+    inst = insts[args.instance]
+    mask_path = dataset.scene_dir(args.scene) / "mask_visib" / f"{args.image:06d}_{inst.gt_id:06d}.png"
+    if inst.mask_visib is None:
+        raise BopFormatError(mask_path, "mask_visib not found")
+    if frame.depth is None:
+        raise BopFormatError(dataset.scene_dir(args.scene) / "depth" / f"{args.image:06d}.png", "depth image not found")
+    estimator = Estimator.load(args.checkpoints, [args.obj_id])
+    cloud = object_cloud(frame.depth, frame.K, inst.mask_visib, estimator.min_points)
+    pic = vote_picture(estimator, args.obj_id, cloud, args.out, inst.T_m2c, FrameContext(frame.depth, frame.K))
+    basin = f", {100 * pic.in_basin:.0f}% within 15 deg & 0.1 d of the truth" if pic.in_basin is not None else ""
+    print(f"{pic.png}: {pic.votes} votes, {len(pic.clusters)} clusters (largest {pic.clusters[:3]}){basin}")
+    return 0
+
+
+@command
+def _add_export_onnx(sub) -> None:
+    p = sub.add_parser("export-onnx", help="export a trained network to ONNX, checked with ONNX Runtime",
+                       description="Export CKPTS/obj_XXXXXX's 3DPVNet (eval mode, opset 17, dynamic patch and "
+                                   "neighbourhood counts) to ONNX; inputs points, centres, neighbours, omega, "
+                                   "geometry; output raw (see patchvote.export for decoding). The file is written "
+                                   "only after ONNX Runtime's output matched PyTorch's on random inputs.")
+    p.add_argument("--checkpoint", required=True, help="one object's checkpoint folder, CKPTS/obj_XXXXXX")
+    p.add_argument("--out", required=True, help="the .onnx file to write")
+    p.add_argument("--patches", type=int, default=96, help="patches of the tracing input (default 96)")
+    p.set_defaults(run=_run_export_onnx)
+
+
+def _run_export_onnx(args) -> int:
+    from patchvote.export import export_onnx
+
+    r = export_onnx(args.checkpoint, args.out, args.patches)
+    sizes = ", ".join(f"P={P} B={B}" for P, B in r.checked)
+    print(f"{r.path}: opset 17, ONNX Runtime vs PyTorch max abs diff {r.max_abs_diff:.2e} ({sizes}); "
+          f"object {r.metadata['obj_id']}, rotation {r.metadata['rotation']}")
+    return 0

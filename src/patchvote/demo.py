@@ -9,21 +9,11 @@ import numpy as np
 
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.io import atomic_write
+from patchvote.show import colormap_depth
 from patchvote.synth.objects import write_demo_models
 from patchvote.synth.scenes import SynthConfig, generate_dataset
 
 __all__ = ["run_demo", "overview"]
-
-
-def _colormap_depth(depth: np.ndarray) -> np.ndarray:
-    valid = depth > 0
-    if not valid.any():
-        return np.zeros(depth.shape + (3,), np.uint8)
-    lo, hi = np.percentile(depth[valid], [1, 99])
-    scaled = np.clip((depth - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-    img = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
-    img[~valid] = 0
-    return img
 
 
 def _mask_overlay(rgb: np.ndarray, masks: list[np.ndarray]) -> np.ndarray:
@@ -41,7 +31,7 @@ def overview(dataset_dir: str | Path, out_png: str | Path, frames: int = 4) -> P
     rows = []
     for frame in BopDataset(dataset_dir).frames():
         masks = [inst.mask_visib for inst in frame.instances if inst.mask_visib is not None]
-        rows.append(np.hstack([frame.rgb, _colormap_depth(frame.depth), _mask_overlay(frame.rgb, masks)]))
+        rows.append(np.hstack([frame.rgb, colormap_depth(frame.depth), _mask_overlay(frame.rgb, masks)]))
         if len(rows) == frames:
             break
     img = cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR)

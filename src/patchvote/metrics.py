@@ -41,7 +41,7 @@ from patchvote.synth.render import Renderer
 __all__ = [
     "add", "adi", "add_or_adi", "mssd", "mspd", "vsd", "vsd_from_distances",
     "depth_to_distance", "visibility_masks",
-    "match_greedy", "precision_recall_f1", "auc",
+    "match_greedy", "precision_recall_f1", "auc", "check_rows",
     "EvalSettings", "METRICS", "evaluate", "format_table",
 ]
 
@@ -246,8 +246,10 @@ class _Tally:
         return self
 
 
-def _check_rows(dataset: BopDataset, rows: list[ResultRow], obj_ids: set[int], where: Path) -> dict:
-    """Group the rows by (scene, image, object), after checking every id against the dataset."""
+def check_rows(dataset: BopDataset, rows: list[ResultRow], obj_ids: set[int], where: Path) -> dict:
+    """Group results rows by (scene, image, object) -> rows, after checking every id against the dataset.
+    Args: rows; obj_ids: the known objects; where: the results file, named in errors. Raises:
+    BopFormatError naming the first row whose object, scene or image the dataset lacks."""
     scenes = set(dataset.scene_ids())
     images: dict[int, set[int]] = {}
     grouped: dict[tuple[int, int, int], list[ResultRow]] = defaultdict(list)
@@ -408,7 +410,7 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
     models_dir = models_dir or ("models_eval" if (dataset.root / "models_eval").is_dir() else dataset.models_dir.name)
     models = BopDataset(dataset.root, dataset.split, models_dir=models_dir)
     infos = models.models_info
-    grouped = _check_rows(dataset, rows, set(infos), Path(results_path or "results"))
+    grouped = check_rows(dataset, rows, set(infos), Path(results_path or "results"))
     targets, targets_source = _targets(dataset, settings.visib_gt_min)
     by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
     for t in targets:

@@ -43,7 +43,7 @@ class PatchVoteNet(nn.Module):
         idx = torch.cat([centres[:, None], neighbours], dim=1)  # (B, k+1)
         group = features[idx]  # (B, k+1, F)
         if self.geometry is not None:
-            centre = self.centre_geometry.expand(len(idx), 1, 9)
+            centre = self.centre_geometry.expand(idx.shape[0], 1, 9)
             group = self.geometry(group, torch.cat([centre, geometry], dim=1))
         if self.wnff is not None:
             weights = torch.cat([torch.ones_like(omega[:, :1]), omega], dim=1)
