@@ -42,3 +42,18 @@ def part_models(tmp_path_factory) -> Path:
     diameter = float(np.max(np.linalg.norm(v[:, None] - v[None], axis=-1)))
     save_models_info(folder / "models_info.json", {1: ModelInfo(diameter, v.min(0), v.max(0) - v.min(0))})
     return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoints(part_models, tmp_path_factory) -> Path:
+    """A checkpoints root holding obj_000001/, the part trained for 2 epochs with the tiny network of
+    the training tests (seconds; its votes are poor, its shapes and files are real)."""
+    from patchvote.bop.io import load_models_info
+    from patchvote.config import Config
+    from patchvote.train.loop import train
+    from tests.train.test_train import TINY
+
+    root = tmp_path_factory.mktemp("checkpoints")
+    cfg = Config.preset("fast").replace(**TINY).replace(train={"epochs": 2})
+    train(part_models / "obj_000001.ply", 1, load_models_info(part_models / "models_info.json")[1], root, cfg, progress=False)
+    return root

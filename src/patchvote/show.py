@@ -133,12 +133,13 @@ def overlay(image: np.ndarray, K: np.ndarray, renderer: Renderer, rows: list[Res
     row_h = 18
     band = np.full((row_h * len(lines) + 8, w, 3), 24, np.uint8)
     for i, (text, colour) in enumerate(lines):
-        _text(band, text, (6, row_h * (i + 1)), colour)
+        _text(band, text, (6, row_h * (i + 1)), colour, outline=False)
     return np.vstack([img, band])
 
 
-def _text(img: np.ndarray, text: str, at: tuple[int, int], colour: tuple[int, int, int]) -> None:
-    cv2.putText(img, text, at, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+def _text(img: np.ndarray, text: str, at: tuple[int, int], colour: tuple[int, int, int], outline: bool = True) -> None:
+    if outline:  # a dark rim keeps the text readable over any image
+        cv2.putText(img, text, at, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(img, text, at, cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
 
 
