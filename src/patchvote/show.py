@@ -173,10 +173,11 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
     obj_ids = sorted({r.obj_id for k in keys for r in by_image[k]})
     meshes = {o: dataset.model(o) for o in obj_ids}
     gt_objs: set[int] = set()
-    annotated: dict[int, dict] = {}
+    scenes: dict[int, tuple] = {}  # scene -> (cameras, ground truths or None when not annotated, gt infos)
     for scene_id in sorted({s for s, _ in keys}):
-        gts = dataset.scene_gt(scene_id) if (dataset.scene_dir(scene_id) / "scene_gt.json").exists() else None
-        annotated[scene_id] = gts
+        annotated = (dataset.scene_dir(scene_id) / "scene_gt.json").exists()
+        gts = dataset.scene_gt(scene_id) if annotated else None
+        scenes[scene_id] = (dataset.scene_camera(scene_id), gts, dataset.scene_gt_info(scene_id) if annotated else {})
         gt_objs |= {g.obj_id for im in (gts or {}).values() for g in im if g.obj_id in infos}
     for o in sorted(gt_objs - set(meshes)):
         meshes[o] = dataset.model(o)
@@ -187,8 +188,10 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
     entries, counts = [], {"poses": 0, "correct": 0, "wrong": 0, "unknown": 0}
     for scene_id, im_id in tqdm(keys, desc="show", unit="image", disable=not progress):
         rows_i = sorted(by_image[(scene_id, im_id)], key=lambda r: -r.score)
-        has_gt = annotated[scene_id] is not None and im_id in annotated[scene_id]
-        frame = dataset.frame(scene_id, im_id, load_masks=False)
+        cams, gts, gt_infos = scenes[scene_id]
+        has_gt = gts is not None and im_id in gts
+        frame = dataset.frame(scene_id, im_id, cams[im_id], gts[im_id] if has_gt else [],
+                              gt_infos.get(im_id) if has_gt else None, load_masks=False)
         if frame.rgb is not None:
             image, source = frame.rgb, "rgb"
         elif frame.depth is not None:
