@@ -84,3 +84,21 @@ def test_cli_prints_the_difference(tiny_checkpoints, tmp_path, capsys):
     assert "max abs diff" in capsys.readouterr().out and out.is_file()
     assert cli.main(["export-onnx", "--checkpoint", str(tmp_path / "nothing"), "--out", str(out)]) == 2
     assert "checkpoint file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("net", [{"fusion": "concat", "rotation": "axis-angle"}, {"fusion": "none", "geometry": False}])
+def test_other_architectures_export(net, tmp_path):
+    from patchvote.config import Config
+    from patchvote.model.net import PatchVoteNet
+    from patchvote.train.checkpoint import CheckpointInfo, save_checkpoint
+    from tests.train.test_train import TINY
+
+    cfg = Config.preset("fast").replace(**TINY).replace(net=net)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path, PatchVoteNet(cfg.net, cfg.patch.neighbours), cfg, CheckpointInfo(3, 80.0, "0" * 64, [], 0))
+    report = export_onnx(tmp_path, tmp_path / "m.onnx", patches=12)
+    assert report.max_abs_diff < 1e-4 and report.metadata["rotation"] == cfg.net.rotation
+    x = example_inputs(30, 9, cfg.patch.points, cfg.patch.neighbours, torch.Generator().manual_seed(1))
+    assert run_onnx(report.path, x).shape == (9, 6 if cfg.net.rotation == "axis-angle" else 9)
+    names = [i.name for i in onnx.load(str(report.path)).graph.input]
+    assert names == [n for n in INPUTS if n in names] and names[:2] == ["points", "centres"]

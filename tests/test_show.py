@@ -149,3 +149,18 @@ def test_cli_show_votes(dataset, tiny_checkpoints, tmp_path, capsys):
     assert "votes" in capsys.readouterr().out and _is_png(tmp_path / "v.png")
     assert cli.main(base + ["--instance", "5"]) == 2
     assert "has 2 instances of object 1" in capsys.readouterr().err
+
+
+def test_legend_is_capped(dataset):
+    from patchvote.bop.io import load_model
+    from patchvote.show import PoseVerdict, overlay
+    from patchvote.synth.render import Renderer
+
+    frame = BopDataset(dataset).frame(0, 0)
+    renderer = Renderer({1: load_model(dataset / "models" / "obj_000001.ply")})
+    rows = [ResultRow(0, 0, 1, 1.0 - i / 100, frame.instances[0].T_m2c[:3, :3], frame.instances[0].T_m2c[:3, 3], 1.0)
+            for i in range(20)]
+    verdicts = [PoseVerdict(1, r.score, 0.0, 0, True) for r in rows]
+    few = overlay(frame.rgb, frame.K, renderer, rows[:3], verdicts[:3])
+    many = overlay(frame.rgb, frame.K, renderer, rows, verdicts, legend=12)
+    assert few.shape[0] == 480 + 3 * 18 + 8 and many.shape[0] == 480 + 12 * 18 + 8

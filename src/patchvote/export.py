@@ -11,7 +11,8 @@ inputs   points     (P, n, 3) float32  each patch's points in its LPCF, divided 
                                        the centre's LPCF
 output   raw        (B, 6 | 9) float32 the transformation vector of T_l2o
 
-P and B are dynamic; n and k are those of the checkpoint (metadata ``points``, ``neighbours``). The
+Inputs a network does not use are left out of its graph (omega with ``concat`` fusion; all but points
+and centres with fusion ``none``): feed those the graph declares. P and B are dynamic; n and k are those of the checkpoint (metadata ``points``, ``neighbours``). The
 inputs are what :func:`patchvote.patches.cut_patches` produces (``inputs``, ``arange(m)``,
 ``neighbours``, ``omega``, ``geometry``). Decoding ``raw`` (metadata ``rotation``): its first 6 values
 (``rot6d``: the first two columns of R_l2o, Gram-Schmidt orthonormalised, the third their cross
@@ -74,16 +75,18 @@ def _onnx_modules():
         import onnxruntime
     except ImportError as e:
         raise ConfigError(f"export-onnx needs the packages onnx and onnxruntime ({e}); install them with "
-                          "pip install onnx onnxruntime") from None
+                          "pip install 'patchvote[onnx]' (or pip install onnx onnxruntime)") from None
     return onnx, onnxruntime
 
 
 def run_onnx(path: str | Path, inputs: tuple[np.ndarray, ...] | tuple[torch.Tensor, ...]) -> np.ndarray:
-    """Run an exported network with ONNX Runtime (CPU). Args: the five inputs in ``INPUTS`` order.
-    Returns: raw (B, 6|9) float32."""
+    """Run an exported network with ONNX Runtime (CPU). Args: the five inputs in ``INPUTS`` order (those
+    the graph does not declare are ignored). Returns: raw (B, 6|9) float32."""
     _, ort = _onnx_modules()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feed = {name: (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)) for name, x in zip(INPUTS, inputs)}
+    wanted = {i.name for i in session.get_inputs()}
+    feed = {name: (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)) for name, x in zip(INPUTS, inputs)
+            if name in wanted}
     return session.run([OUTPUT], feed)[0]
 
 

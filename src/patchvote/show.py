@@ -105,12 +105,12 @@ def _contours(mask: np.ndarray) -> list[np.ndarray]:
 
 
 def overlay(image: np.ndarray, K: np.ndarray, renderer: Renderer, rows: list[ResultRow], verdicts: list[PoseVerdict],
-            gt: list[tuple[int, np.ndarray]] = ()) -> np.ndarray:
+            gt: list[tuple[int, np.ndarray]] = (), legend: int = 12) -> np.ndarray:
     """Draw the estimates' and ground truths' silhouette contours over an image.
 
     Args: image (H, W, 3) uint8 RGB; K (3, 3); renderer keyed by obj_id; rows and their verdicts;
-    gt: (obj_id, T_m2c (4, 4) mm) of the ground-truth instances. Returns: (H', W, 3) uint8 RGB, the
-    image with a legend band below it.
+    gt: (obj_id, T_m2c (4, 4) mm) of the ground-truth instances; legend: at most this many legend
+    lines (the rest are counted). Returns: (H', W, 3) uint8 RGB, the image with a legend band below.
     """
     h, w = image.shape[:2]
     img = np.ascontiguousarray(image.copy())
@@ -130,6 +130,8 @@ def overlay(image: np.ndarray, K: np.ndarray, renderer: Renderer, rows: list[Res
         lines.append((f"{n}: obj {r.obj_id}  score {r.score:.3f}  {err}{verdict}", colour))
     if not lines:
         lines = [("no estimate", GT)]
+    if len(lines) > legend:
+        lines = lines[: legend - 1] + [(f"... and {len(lines) - legend + 1} more", GT)]
     row_h = 18
     band = np.full((row_h * len(lines) + 8, w, 3), 24, np.uint8)
     for i, (text, colour) in enumerate(lines):
