@@ -133,3 +133,14 @@ def test_empty_mesh(tmp_path):
         io.load_model(p)
     with pytest.raises(BopFormatError, match=r"obj_000002\.ply: mesh file not found"):
         io.load_model(tmp_path / "obj_000002.ply")
+
+
+def test_atomic_write_gives_the_usual_permissions(tmp_path):
+    import os
+
+    umask = os.umask(0o022)
+    os.umask(umask)
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    io.atomic_write(tmp_path / "atomic.txt", lambda tmp: tmp.write_text("x"))
+    assert (tmp_path / "atomic.txt").stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
