@@ -160,7 +160,6 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
     Raises: BopFormatError when the results name objects, scenes or images the dataset does not have,
     or dataset files are malformed; ConfigError for images < 1.
     """
-
     if images is not None and images < 1:
         raise ConfigError(f"--images: expected at least 1, got {images}")
     results, out = Path(results), Path(out_dir)
@@ -286,11 +285,11 @@ def vote_picture(estimator, obj_id: int, cloud: np.ndarray, out_png: str | Path,
             c = cl.T_m2c[:3, 3]
             ax.scatter(c[a], c[b], s=90, marker="P", color=palette[j % 10], edgecolors="k", linewidths=0.8,
                        label=f"cluster {j + 1}: {cl.support} votes" if a == 0 and b == 1 else None)
-        if T_true is not None:
-            ax.scatter(T_true[a, 3], T_true[b, 3], s=160, marker="x", color="k", linewidths=2.5, label="truth")
         if estimate is not None:
-            ax.scatter(estimate[a, 3], estimate[b, 3], s=220, marker="*", color="gold", edgecolors="k", linewidths=1,
+            ax.scatter(estimate[a, 3], estimate[b, 3], s=260, marker="*", color="gold", edgecolors="k", linewidths=1,
                        label="estimate (after ICP)")
+        if T_true is not None:  # on top: a cross on the star when the estimate is right
+            ax.scatter(T_true[a, 3], T_true[b, 3], s=110, marker="x", color="k", linewidths=2, label="truth")
         ax.set_xlim(centre[a] - half, centre[a] + half)
         ax.set_ylim(centre[b] + half, centre[b] - half) if flip else ax.set_ylim(centre[b] - half, centre[b] + half)
         ax.set_aspect("equal")
