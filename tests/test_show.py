@@ -9,6 +9,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+import trimesh
 
 from patchvote import cli
 from patchvote.bop.dataset import BopDataset
@@ -149,6 +150,11 @@ def test_cli_show_votes(dataset, tiny_checkpoints, tmp_path, capsys):
     assert "votes" in capsys.readouterr().out and _is_png(tmp_path / "v.png")
     assert cli.main(base + ["--instance", "5"]) == 2
     assert "has 2 instances of object 1" in capsys.readouterr().err
+    other = tmp_path / "other"  # the same dataset with another model as object 1
+    shutil.copytree(dataset, other)
+    trimesh.creation.box(extents=(50, 60, 70)).export(other / "models" / "obj_000001.ply")
+    assert cli.main(base[:2] + [str(other)] + base[3:]) == 2
+    assert "trained on another model" in capsys.readouterr().err
 
 
 def test_legend_is_capped(dataset):

@@ -409,10 +409,11 @@ def _add_show_votes(sub) -> None:
 
 def _run_show_votes(args) -> int:
     from patchvote.bop.dataset import BopDataset
-    from patchvote.errors import BopFormatError
+    from patchvote.errors import BopFormatError, CheckpointError
     from patchvote.estimate import Estimator, FrameContext
     from patchvote.segment.masks import object_cloud
     from patchvote.show import vote_picture
+    from patchvote.train.checkpoint import file_sha256
 
     dataset = BopDataset(args.dataset, args.split)
     frame = dataset.frame(args.scene, args.image)
@@ -428,6 +429,10 @@ def _run_show_votes(args) -> int:
     if frame.depth is None:
         raise BopFormatError(dataset.scene_dir(args.scene) / "depth" / f"{args.image:06d}.png", "depth image not found")
     estimator = Estimator.load(args.checkpoints, [args.obj_id])
+    trained_on = estimator.objects[args.obj_id].info.model_sha256
+    if file_sha256(dataset.model_path(args.obj_id)) != trained_on:
+        raise CheckpointError(f"{args.checkpoints}: object {args.obj_id} was trained on another model than "
+                              f"{dataset.model_path(args.obj_id)} (SHA-256 {trained_on[:12]}... differs)")
     cloud = object_cloud(frame.depth, frame.K, inst.mask_visib, estimator.min_points)
     pic = vote_picture(estimator, args.obj_id, cloud, args.out, inst.T_m2c, FrameContext(frame.depth, frame.K))
     basin = f", {100 * pic.in_basin:.0f}% within 15 deg & 0.1 d of the truth" if pic.in_basin is not None else ""
