@@ -1,16 +1,31 @@
-import cv2
+"""The demo in a reduced configuration: every stage runs, the report and the summary are produced, and
+a second run reuses what the first one made."""
+from __future__ import annotations
 
-from patchvote import cli
-from patchvote.bop.dataset import BopDataset
+import re
+
+from patchvote.demo import DemoConfig, run_demo
+
+SMALL = DemoConfig(scenes=1, images=2, pictures=2, training={
+    "patch": {"points": 32, "patches": 32, "neighbours": 4}, "net": {"backbone": (16, 32), "head": (64, 32)},
+    "data": {"views": 8}, "train": {"epochs": 2, "lr_steps": (100,)}})
 
 
-def test_demo_runs_end_to_end(tmp_path, capsys):
-    assert cli.main(["demo", "--out", str(tmp_path / "demo")]) == 0
-    png = capsys.readouterr().out.strip().splitlines()[-1]
-    img = cv2.imread(png)
-    assert img.shape == (4 * 480, 3 * 640, 3) and img.std() > 20
-    ds = BopDataset(tmp_path / "demo" / "synth")
-    assert ds.scene_ids() == [0, 1] and len(ds.test_targets()) > 0
-    frame = ds.frame(1, 2)
-    assert (frame.depth == 0).mean() > 0.001  # sensor noise removed some pixels
-    assert any(i.info.visib_fract < 0.9 for f in ds.frames(load_rgb=False) for i in f.instances)  # occlusion
+def test_demo_end_to_end_and_rerun(tmp_path, capsys):
+    report = run_demo(tmp_path / "demo", SMALL)
+    out = capsys.readouterr().out
+    assert report == tmp_path / "demo" / "report.html" and report.exists()
+    text = report.read_text()
+    for method in ("3dpvnet", "ppf"):
+        assert re.search(rf"^{method}\s+\d+\.\d%\s+\d+\.\d%\s+\d+$", out, re.M), out
+        assert f"<td>{method}</td>" in text
+    imgs = re.findall(r"<img src='([^']+)'", text)
+    assert len(imgs) >= 3 and all((tmp_path / "demo" / i).exists() for i in imgs)
+    assert "votes.png" in imgs
+    assert "open " in out
+    # a re-run trains nothing and estimates no image again
+    kept = [tmp_path / "demo" / "checkpoints" / "obj_000001" / "weights.safetensors",
+            tmp_path / "demo" / "results" / "3dpvnet_demo-test.csv", tmp_path / "demo" / "test-data" / "camera.json"]
+    before = [p.stat().st_mtime_ns for p in kept]
+    run_demo(tmp_path / "demo", SMALL)
+    assert [p.stat().st_mtime_ns for p in kept] == before
