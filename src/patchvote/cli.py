@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return int(args.run(args) or 0)
     except PatchvoteError as e:
@@ -356,4 +357,43 @@ def _run_estimate_frame(args) -> int:
     print(text)
     if args.out:
         io.save_json(args.out, out)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ bench
+@command
+def _add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="3DPVNet vs PPF vs FPFH on the same synthetic frames, and the paper's ablations",
+                       description="Generate LM-style (unoccluded), LM-O-style (occluded) and bin-picking datasets from "
+                                   "the models, train 3DPVNet (or reuse its checkpoints), run every method with GT masks, "
+                                   "evaluate, print one side-by-side table, write OUT/results.json, plots and RESULTS.md. "
+                                   "Every stage is reused when complete: re-run the same command to resume.")
+    p.add_argument("--models", required=True, help="BOP models folder (obj_XXXXXX.ply + models_info.json)")
+    p.add_argument("--out", required=True, help="work folder (datasets, checkpoints, results, plots)")
+    p.add_argument("--objects", type=_int_list, help="object ids (default: 1,6,10 when present)")
+    p.add_argument("--frames", type=int, default=50, help="images per dataset (default 50)")
+    p.add_argument("--epochs", type=int, help="3DPVNet training epochs (default: the fast preset's)")
+    p.add_argument("--methods", default="3dpvnet,ppf,fpfh", help="comma-separated (default 3dpvnet,ppf,fpfh)")
+    p.add_argument("--ablations", action="store_true", help="also Table 4 (k=0, concat, WNFF) and the k sweep")
+    p.add_argument("--k-sweep", type=_int_list, help="k values of the sweep (default 0,4,8,12)")
+    p.add_argument("--ablation-object", type=int, help="object of the ablations (default: the first of --objects)")
+    p.add_argument("--scene-gt", help="BOP scene_gt.json whose poses lay out the occluded dataset "
+                                      "(default: MODELS/../test/000002/scene_gt.json when present)")
+    p.add_argument("--tiny", action="store_true", help="tiny configuration (1 object, tiny network, 1 epoch): a smoke test")
+    p.add_argument("--results-md", default="docs/RESULTS.md", help="the results page to write ('' for none)")
+    p.add_argument("--workers", type=int, default=1, help="estimation processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=_run_bench)
+
+
+def _run_bench(args) -> int:
+    import shlex
+
+    from patchvote.bench import BenchConfig, run_bench
+
+    cfg = BenchConfig(args.models, args.out, tuple(args.objects) if args.objects else None, args.frames, args.epochs,
+                      tuple(m.strip() for m in args.methods.split(",") if m.strip()), args.ablations,
+                      tuple(args.k_sweep) if args.k_sweep else None, args.ablation_object, args.tiny,
+                      args.results_md or None, args.scene_gt, args.workers, args.seed)
+    run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
     return 0

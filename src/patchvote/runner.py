@@ -1,8 +1,14 @@
 """Estimation over a BOP dataset: which objects to find in which image, their masks, the estimator,
 and the results CSV. Resumable (images already in the CSV are skipped) and parallel over frames, on
-worker processes or on a Ray cluster."""
+worker processes or on a Ray cluster.
+
+Beside RESULTS.csv, ``RESULTS.csv.timings.jsonl`` gets one JSON line per image, written before the
+image's rows: ``{"scene_id", "im_id", "targets": [{"obj_id", "seconds", "estimates", "stages"}]}``, the
+wall time of each target (cloud cut and estimation, seconds) and its first estimate's stage timings.
+A line may repeat for an image that was re-run after a kill; :func:`read_timings` keeps the last."""
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing as mp
 import time
@@ -19,7 +25,8 @@ from patchvote.bop.results import ResultRow, ResultsAppender
 from patchvote.errors import ConfigError, PatchvoteError
 from patchvote.estimate import PoseEstimator, Skip, Target
 
-__all__ = ["MethodSpec", "build_estimator", "image_targets", "estimate_frame", "estimate_dataset", "RunSummary"]
+__all__ = ["MethodSpec", "build_estimator", "image_targets", "estimate_frame", "estimate_dataset", "RunSummary",
+           "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
 METHODS = ("3dpvnet", "ppf", "fpfh")
@@ -69,9 +76,10 @@ def image_targets(dataset: BopDataset, targets_file: str | Path | None = None) -
 
 
 def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_id: int, im_id: int,
-                   wanted: dict[int, int]) -> tuple[list[ResultRow], list[Skip]]:
+                   wanted: dict[int, int]) -> tuple[list[ResultRow], list[Skip], list[dict]]:
     """Find the wanted objects in one image. Returns: its result rows (one shared time, seconds, for
-    the whole image: masks and estimation) and the targets skipped, with reasons."""
+    the whole image: masks and estimation), the targets skipped, with reasons, and each target's
+    timing ``{"obj_id", "seconds", "estimates", "stages"}`` (targets estimated one at a time)."""
     start = time.perf_counter()
     try:
         frame = dataset.frame(scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
@@ -79,7 +87,7 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
             raise PatchvoteError(f"scene {scene_id} image {im_id}: no depth image")
         detections = masks.masks(frame, set(wanted))
     except PatchvoteError as e:
-        return [], [Skip(o, str(e)) for o in wanted]
+        return [], [Skip(o, str(e)) for o in wanted], []
     by_obj = defaultdict(list)
     for d in detections:
         by_obj[d.obj_id].append(d)
@@ -91,15 +99,21 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
         # one detection for several instances: a segment that may hold all of them
         each = count if len(dets) == 1 else 1
         targets += [Target(obj_id, mask=d.mask, max_instances=each) for d in dets[: max(count * 2, 1)]]
-    estimates = estimator.estimate(frame.depth, frame.K, targets)
-    skips += estimator.skips
+    estimates, times = [], []
+    for target in targets:
+        t0 = time.perf_counter()
+        found = estimator.estimate(frame.depth, frame.K, [target])
+        times.append({"obj_id": target.obj_id, "seconds": time.perf_counter() - t0, "estimates": len(found),
+                      "stages": dict(found[0].timings) if found else {}})
+        estimates += found
+        skips += estimator.skips
     best = defaultdict(list)
     for e in sorted(estimates, key=lambda e: -e.score):
         if len(best[e.obj_id]) < wanted[e.obj_id]:
             best[e.obj_id].append(e)
     seconds = time.perf_counter() - start
     rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for o in best for e in best[o]]
-    return rows, skips
+    return rows, skips, times
 
 
 # ------------------------------------------------------------------------------------ parallel workers
@@ -118,8 +132,8 @@ def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str) -> No
 
 def _work(job: tuple[int, int, dict[int, int]]):
     scene_id, im_id, wanted = job
-    rows, skips = estimate_frame(_state["dataset"], _state["masks"], _state["estimator"], scene_id, im_id, wanted)
-    return scene_id, im_id, rows, skips
+    rows, skips, times = estimate_frame(_state["dataset"], _state["masks"], _state["estimator"], scene_id, im_id, wanted)
+    return scene_id, im_id, rows, skips, times
 
 
 class _RayWorker:
@@ -171,7 +185,10 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     skips: list[tuple[int, int, Skip]] = []
     n_rows = 0
     bar = tqdm(total=len(jobs), desc=f"estimate {spec.method}", unit="image", disable=not progress)
-    for scene_id, im_id, rows, sk in _run(jobs, init, workers, ray_address):
+    timings = timings_path(out_csv)
+    for scene_id, im_id, rows, sk, times in _run(jobs, init, workers, ray_address):
+        with open(timings, "a") as fh:
+            fh.write(json.dumps({"scene_id": scene_id, "im_id": im_id, "targets": times}) + "\n")
         appender.append(scene_id, im_id, rows)
         n_rows += len(rows)
         skips += [(scene_id, im_id, s) for s in sk]
@@ -180,6 +197,28 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
         bar.update(1)
     bar.close()
     return RunSummary(len(jobs), len(targets) - len(jobs), n_rows, skips, time.perf_counter() - start)
+
+
+def timings_path(out_csv: str | Path) -> Path:
+    """The per-target timings file written beside a results CSV."""
+    out_csv = Path(out_csv)
+    return out_csv.with_name(out_csv.name + ".timings.jsonl")
+
+
+def read_timings(out_csv: str | Path) -> dict[tuple[int, int], list[dict]]:
+    """(scene_id, im_id) -> the targets' timings of that image (the last line written for it); {} when
+    the file is missing. A torn last line (a killed run) is ignored."""
+    path = timings_path(out_csv)
+    out: dict[tuple[int, int], list[dict]] = {}
+    if not path.exists():
+        return out
+    for line in path.read_text().splitlines():
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        out[(int(d["scene_id"]), int(d["im_id"]))] = d["targets"]
+    return out
 
 
 def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
