@@ -158,7 +158,7 @@ def dataset_configs(cfg: BenchConfig, obj_ids: tuple[int, ...], available: list[
         lmo = SynthConfig(scenes=1, images=cfg.frames, objects=tuple(o for o in available if o in gt_ids),
                           layout="lmo-gt", layout_file=str(scene_gt), distractors=3, seed=cfg.seed, noise="structured-light")
     else:
-        lmo = SynthConfig(objects=tuple(available), instances=1, distractors=4, elevation_deg=(25.0, 60.0),
+        lmo = SynthConfig(objects=tuple(available), instances=1, distractors=4, elevation_deg=(15.0, 45.0),
                           distance_mm=(500.0, 1100.0), **common)
     binp = SynthConfig(objects=obj_ids[:1], instances=3 if cfg.tiny else BIN_INSTANCES, distractors=2,
                        elevation_deg=(60.0, 90.0), distance_mm=(500.0, 900.0), **common)
@@ -368,6 +368,10 @@ def _ms(x) -> str:
     return "-" if x is None else f"{1000 * x:.0f}"
 
 
+def _secs(x) -> str:
+    return "-" if x is None else f"{x:.0f}"
+
+
 def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
     head = ["dataset", "method", "ADD(-S)@0.1d", "F1", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "t med ms", "t p95 ms",
             "3DPVNet speed-up", "3DPVNet dADD", "3DPVNet dAR"]
@@ -495,7 +499,8 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         f"Measured by `patchvote bench` on {results['date']}.", "",
         "```", results["command"], "```", "",
         f"Machine: {m['cpu']}, {m['cores']} logical cores, torch {m['torch']} with {m['torch_threads']} threads, "
-        f"{m['platform']}, Python {m['python']}. Wall time of the whole run: {results['wall_seconds'] / 60:.1f} min.", "",
+        f"{m['platform']}, Python {m['python']}. Wall time of this invocation: {results['wall_seconds'] / 60:.1f} min "
+        "(stages reused from an earlier invocation not counted).", "",
         "## Data", "",
         f"Synthetic BOP datasets rendered from the models in `{c['models']}` (depth with structured-light noise), "
         f"objects {', '.join(map(str, results['objects']))}. Every method gets the same frames and the same ground-truth "
@@ -525,10 +530,10 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     if abl:
         lines += ["## Ablations (paper Table 4 and Fig. 5)", "",
                   f"Object {abl['object']} on the {DATASET_TITLES[abl['dataset']]} dataset; each variant trained as above.", "",
-                  "| variant | ADD(-S)@0.1d | training min |", "|---|---|---|"]
-        lines += [f"| {n} | {_pct(v['add'])} | {(v['train_seconds'] or 0) / 60:.1f} |" for n, v in abl["variants"].items()]
-        lines += ["", "| k | ADD(-S)@0.1d | training min |", "|---|---|---|"]
-        lines += [f"| {r['k']} | {_pct(r['add'])} | {(r['train_seconds'] or 0) / 60:.1f} |" for r in abl["k_sweep"]]
+                  "| variant | ADD(-S)@0.1d | training s |", "|---|---|---|"]
+        lines += [f"| {n} | {_pct(v['add'])} | {_secs(v['train_seconds'])} |" for n, v in abl["variants"].items()]
+        lines += ["", "| k | ADD(-S)@0.1d | training s |", "|---|---|---|"]
+        lines += [f"| {r['k']} | {_pct(r['add'])} | {_secs(r['train_seconds'])} |" for r in abl["k_sweep"]]
         lines += [""]
     lines += ["## Figures", ""] + [f"{link}\n" for link in links]
     lines += ["Every number is in `results.json` of the bench output folder.", ""]

@@ -1,0 +1,142 @@
+"""patchvote bench: the tiny configuration end to end on the demo objects (table, results.json,
+RESULTS.md, plots, resumption), and its pieces against known answers."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from patchvote import bench
+from patchvote.bop import io
+from patchvote.cli import main
+from patchvote.config import Config
+from patchvote.runner import read_timings, timings_path
+from patchvote.synth.objects import write_demo_models
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    models = write_demo_models(root / "models")
+    md = root / "docs" / "RESULTS.md"
+    argv = ["bench", "--models", str(models), "--out", str(root / "out"), "--tiny", "--frames", "2", "--ablations",
+            "--results-md", str(md)]
+    return root, models, md, argv
+
+
+def test_tiny_bench_end_to_end(tiny_run, capsys):
+    root, models, md, argv = tiny_run
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    res = json.loads((root / "out" / "results.json").read_text())
+    for key in ("command", "date", "machine", "config", "objects", "datasets", "training", "results", "comparison",
+                "ablations", "table", "plots", "wall_seconds"):
+        assert key in res, key
+    assert res["objects"] == [1]
+    assert res["command"].startswith("patchvote bench --models")
+    assert set(res["results"]) == {"lm", "lmo", "bin"}
+    for name, methods in res["results"].items():
+        assert set(methods) == {"3dpvnet", "ppf", "fpfh"}
+        for m, s in methods.items():
+            assert 0 <= s["add"] <= 1 and 0 <= s["ar"] <= 1, (name, m)
+            assert s["ar"] == pytest.approx(np.mean([s["ar_vsd"], s["ar_mssd"], s["ar_mspd"]]))
+            assert 0 < s["time_median_s"] <= s["time_p95_s"]
+            # every target of the dataset was timed
+            assert s["timed_targets"] == res["datasets"][name]["targets"]
+            assert (s["f1"] is not None) == (name == "bin")
+        for b in ("ppf", "fpfh"):
+            c = res["comparison"][name][b]
+            assert c["speedup"] == pytest.approx(methods[b]["time_median_s"] / methods["3dpvnet"]["time_median_s"])
+            assert c["add_diff"] == pytest.approx(methods["3dpvnet"]["add"] - methods[b]["add"])
+    # the LM-style targets are the unoccluded ones
+    assert res["datasets"]["lm"]["visib_min"] >= bench.LM_MIN_VISIB
+    assert res["datasets"]["bin"]["instances"] > res["datasets"]["bin"]["targets"]
+    # the table printed: one row per dataset and method
+    table = res["table"]
+    assert table in printed
+    rows = [line.split() for line in table.splitlines()[2:]]
+    assert [(r[0], r[1]) for r in rows] == [(d, m) for d in ("lm", "lmo", "bin") for m in ("3dpvnet", "ppf", "fpfh")]
+    # ablations: the three variants and the k sweep, k = 0 being the no-fusion variant itself
+    abl = res["ablations"]
+    assert list(abl["variants"]) == ["k = 0 (no neighbouring patches)", "concatenation", "WNFF"]
+    assert [r["k"] for r in abl["k_sweep"]] == [0, 4]
+    assert abl["k_sweep"][0]["checkpoint"] == abl["variants"]["k = 0 (no neighbouring patches)"]["checkpoint"]
+    assert abl["variants"]["WNFF"]["checkpoint"] == res["training"]["main"]["1"]["folder"]
+    assert all(v["train_seconds"] > 0 for v in abl["variants"].values())
+    # RESULTS.md with the command, machine, table and figures
+    text = md.read_text()
+    assert res["command"] in text and res["machine"]["cpu"] in text
+    assert bench.format_bench_table(res, markdown=True) in text
+    for p in res["plots"]:
+        assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (md.parent / "img" / Path(p).name).exists() and f"img/{Path(p).name}" in text
+
+
+def test_tiny_bench_resumes(tiny_run, capsys):
+    """A second run reuses every stage: nothing is generated, trained or estimated again."""
+    root, models, md, argv = tiny_run
+    if not (root / "out" / "results.json").exists():
+        pytest.skip("needs the end-to-end run")
+    csvs = sorted((root / "out").rglob("*.csv"))
+    stamps = [p.stat().st_mtime_ns for p in csvs]
+    assert main(argv[:-3] + ["--methods", "fpfh", "--results-md", ""]) == 0
+    out = capsys.readouterr().out
+    assert "generating" not in out and "data lmo: reusing" in out
+    assert [p.stat().st_mtime_ns for p in csvs] == stamps
+
+
+def test_train_seconds_adds_resumed_segments(tmp_path):
+    lines = [{"epoch": 0, "seconds": 5.0}, {"epoch": 1, "seconds": 9.0},  # first call, killed
+             {"epoch": 2, "seconds": 4.0}, {"epoch": 3, "seconds": 7.5}]  # resumed call
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    assert bench._train_seconds(tmp_path) == pytest.approx(16.5)
+    assert bench._train_seconds(tmp_path / "none") is None
+
+
+def test_ablation_configs():
+    base = Config.preset("fast")
+    variants, sweep = bench.ablation_configs(base, (0, 4, 12))
+    none = variants["k = 0 (no neighbouring patches)"]
+    assert (none.net.fusion, none.patch.neighbours) == ("none", 0)
+    assert variants["concatenation"].net.fusion == "concat"
+    assert variants["concatenation"].patch.neighbours == base.patch.neighbours
+    assert sweep[0] == none and sweep[12].patch.neighbours == 12 and sweep[12].net.fusion == "wnff"
+
+
+def test_compare_and_table():
+    ours = {"add": 0.8, "f1": None, "ar": 0.7, "time_median_s": 0.05}
+    ppf = {"add": 0.6, "f1": None, "ar": 0.75, "time_median_s": 1.0}
+    c = bench._compare(ours, ppf)
+    assert c["speedup"] == pytest.approx(20.0) and c["add_diff"] == pytest.approx(0.2)
+    assert c["ar_diff"] == pytest.approx(-0.05) and c["f1_diff"] is None
+    blank = {"ar_vsd": None, "ar_mssd": None, "ar_mspd": None, "time_p95_s": None}
+    res = {"results": {"lm": {"3dpvnet": {**blank, **ours}, "ppf": {**blank, **ppf}}}, "comparison": {"lm": {"ppf": c}}}
+    rows = bench.format_bench_table(res).splitlines()
+    assert rows[3].split()[:3] == ["lm", "ppf", "60.0"]
+    assert "20.0x" in rows[3] and "+20.0" in rows[3] and "-5.0" in rows[3]
+
+
+def test_restrict_targets_keeps_objects_and_visible(tmp_path):
+    root = tmp_path / "ds"
+    scene = root / "test" / "000000"
+    R, t = np.eye(3), np.zeros(3)
+    io.save_scene_gt(scene / "scene_gt.json", {0: [io.GtPose(1, R, t), io.GtPose(2, R, t)], 1: [io.GtPose(1, R, t)]})
+    info = lambda v: io.GtInfo((0, 0, 1, 1), (0, 0, 1, 1), 10, 10, int(10 * v), v)  # noqa: E731
+    io.save_scene_gt_info(scene / "scene_gt_info.json", {0: [info(0.95), info(1.0)], 1: [info(0.5)]})
+    targets = [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1}, {"scene_id": 0, "im_id": 0, "obj_id": 2, "inst_count": 1},
+               {"scene_id": 0, "im_id": 1, "obj_id": 1, "inst_count": 1}]
+    io.save_test_targets(root / "test_targets_bop19.json", targets)
+    assert bench._restrict_targets(root, (1,), None) == [targets[0], targets[2]]
+    assert bench._restrict_targets(root, (1, 2), 0.9) == targets[:2]
+    assert io.load_test_targets(root / "test_targets_all.json") == targets  # the full list is kept
+
+
+def test_read_timings_keeps_the_last_line_and_skips_a_torn_one(tmp_path):
+    csv = tmp_path / "ppf_lm-test.csv"
+    lines = [{"scene_id": 0, "im_id": 0, "targets": [{"obj_id": 1, "seconds": 1.0}]},
+             {"scene_id": 0, "im_id": 0, "targets": [{"obj_id": 1, "seconds": 2.0}]}]
+    timings_path(csv).write_text("".join(json.dumps(x) + "\n" for x in lines) + '{"scene_id": 0, "im')
+    assert read_timings(csv) == {(0, 0): [{"obj_id": 1, "seconds": 2.0}]}
+    assert read_timings(tmp_path / "fpfh_lm-test.csv") == {}
