@@ -52,6 +52,8 @@ LM_MIN_VISIB = 0.9
 BIN_INSTANCES = 5
 IMAGES_PER_SCENE = 4
 K_SWEEP = (0, 4, 8, 12)
+# The paper's Table 4 (ADD on LineMOD, real images, 600 epochs), for the page's comparison.
+PAPER_TABLE4 = {"k = 0 (no neighbouring patches)": 0.634, "concatenation": 0.846, "WNFF": 0.955}
 # The tiny configuration of --tiny (the test suite): a small network trained for a moment.
 TINY_TRAIN = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours": 4},
                   net={"backbone": (16, 32), "head": (64, 32)},
@@ -529,9 +531,12 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     abl = results.get("ablations")
     if abl:
         lines += ["## Ablations (paper Table 4 and Fig. 5)", "",
-                  f"Object {abl['object']} on the {DATASET_TITLES[abl['dataset']]} dataset; each variant trained as above.", "",
-                  "| variant | ADD(-S)@0.1d | training s |", "|---|---|---|"]
-        lines += [f"| {n} | {_pct(v['add'])} | {_secs(v['train_seconds'])} |" for n, v in abl["variants"].items()]
+                  f"Object {abl['object']} on the {DATASET_TITLES[abl['dataset']]} dataset; each variant trained as above. "
+                  "The paper's figures (Table 4) are the mean ADD over the 13 LineMOD objects on real images after 600 "
+                  "epochs: a different dataset, object set and training budget, given for the trend only.", "",
+                  "| variant | ADD(-S)@0.1d | training s | paper ADD |", "|---|---|---|---|"]
+        lines += [f"| {n} | {_pct(v['add'])} | {_secs(v['train_seconds'])} | {_pct(PAPER_TABLE4.get(n))} |"
+                  for n, v in abl["variants"].items()]
         lines += ["", "| k | ADD(-S)@0.1d | training s |", "|---|---|---|"]
         lines += [f"| {r['k']} | {_pct(r['add'])} | {_secs(r['train_seconds'])} |" for r in abl["k_sweep"]]
         lines += [""]
