@@ -318,8 +318,15 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     from patchvote.bop.results import read_results
     from patchvote.runner import MethodSpec, estimate_dataset, read_timings
 
+    import torch
+
     _say(f"estimate {method} on {name} ({', '.join(map(str, obj_ids))}) -> {csv}")
-    s = estimate_dataset(root, MethodSpec(method, source, obj_ids), "gt", csv, workers=workers, progress=True)
+    threads = torch.get_num_threads()
+    try:  # the runner sets this process's torch threads for estimation; training gets them back
+        s = estimate_dataset(root, MethodSpec(method, source, obj_ids), "gt", csv, workers=workers, progress=True)
+        estimation_threads = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(threads)
     if s.skips:
         _say(f"  {len(s.skips)} targets without a pose (e.g. {s.skips[0][2].reason})")
     eval_path = csv.with_name(csv.name + f".eval-{'-'.join(metrics)}.json")
@@ -332,6 +339,7 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
         io.save_json(eval_path, result)
     timings = read_timings(csv)
     wanted = set(obj_ids)
+    result["torch_threads"] = estimation_threads if workers == 1 else None
     result["times"] = {str(o): [t["seconds"] for ts in timings.values() for t in ts if t["obj_id"] == o] for o in sorted(wanted)}
     return result
 
@@ -486,6 +494,11 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
     return out
 
 
+def _estimation_threads(results: dict) -> str:
+    found = sorted({s["torch_threads"] for m in results["results"].values() for s in m.values() if s.get("torch_threads")})
+    return "/".join(map(str, found)) or "?"
+
+
 def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     """The RESULTS.md page: command, machine, date, the data, the table, ablations and the figures
     (copied to PATH's folder/img/)."""
@@ -586,7 +599,8 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
             ev = estimate_and_evaluate(name, root, method, source, ids, folder / f"{method}_{name}-test.csv",
                                        ("add", "f1", "bop"), cfg.workers)
             evals[(name, method)] = ev
-            results["results"][name][method] = {**_summary(ev), "csv": str(folder / f"{method}_{name}-test.csv")}
+            results["results"][name][method] = {**_summary(ev), "csv": str(folder / f"{method}_{name}-test.csv"),
+                                                "torch_threads": ev["torch_threads"]}
         ours = results["results"][name].get("3dpvnet")
         results["comparison"][name] = {b: _compare(ours, results["results"][name][b])
                                        for b in BASELINES if ours and b in results["results"][name]}
