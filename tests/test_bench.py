@@ -43,8 +43,8 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
             assert 0 <= s["add"] <= 1 and 0 <= s["ar"] <= 1, (name, m)
             assert s["ar"] == pytest.approx(np.mean([s["ar_vsd"], s["ar_mssd"], s["ar_mspd"]]))
             assert 0 < s["time_median_s"] <= s["time_p95_s"]
-            # every target of the dataset was timed
-            assert s["timed_targets"] == res["datasets"][name]["targets"]
+            # every GT mask of the targets (one per instance) was estimated and timed
+            assert s["timed_targets"] == res["datasets"][name]["instances"]
             assert (s["f1"] is not None) == (name == "bin")
         for b in ("ppf", "fpfh"):
             c = res["comparison"][name][b]
