@@ -157,7 +157,7 @@ class EstimatorConfig:
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
     hypotheses: int = 3
     inlier: float = 0.05
-    check_points: int = 300
+    check_points: int = 200
     model_points: int = 3000
     score_tolerance: float = 0.05
     duplicate: float = 0.1
@@ -215,11 +215,14 @@ class Estimator(PoseEstimator):
         return cls(objects, config)
 
     # ------------------------------------------------------------------------------------ stages
-    def vote(self, obj_id: int, cloud: np.ndarray) -> tuple[Patches, np.ndarray]:
-        """Cut the cloud into patches and let every patch vote. Args: cloud (N, 3) mm camera frame.
+    def vote(self, obj_id: int, cloud: np.ndarray, timings: dict[str, float] | None = None) -> tuple[Patches, np.ndarray]:
+        """Cut the cloud into patches and let every patch vote. Args: cloud (N, 3) mm camera frame;
+        timings: if given, receives the seconds of 'patches' and 'network'.
         Returns: the patches and their votes P (m, 4, 4) T_m2c."""
         o = self.objects[obj_id]
+        t0 = time.perf_counter()
         patches = cut_patches(cloud, o.info.diameter, o.cfg.patch, np.random.default_rng(self.config.seed))
+        t1 = time.perf_counter()
         if len(patches) == 0:
             return patches, np.zeros((0, 4, 4))
         f = torch.from_numpy
@@ -227,14 +230,18 @@ class Estimator(PoseEstimator):
             raw = o.net(f(patches.inputs), torch.arange(len(patches)), f(patches.neighbours), f(patches.omega), f(patches.geometry))
             R, t = o.net.decode(raw)
         T_l2o = make_T(R.double().numpy(), t.double().numpy() * o.cfg.patch.radius * o.info.diameter)
-        return patches, votes(patches.T_g2l, T_l2o)
+        P = votes(patches.T_g2l, T_l2o)
+        if timings is not None:
+            timings.update(patches=t1 - t0, network=time.perf_counter() - t1)
+        return patches, P
 
-    def explained(self, o: ObjectModel, points: np.ndarray, T_m2c: np.ndarray) -> float:
+    def explained(self, o: ObjectModel, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
         """Fraction of ``points`` (S, 3) mm camera frame within ``inlier`` x D of the model surface
-        placed at T_m2c: a cheap first ranking of hypotheses before ICP."""
+        placed at each pose T_m2c (H, 4, 4): a cheap first ranking of hypotheses before ICP.
+        Returns: (H,)."""
         tol = self.config.inlier * o.info.diameter
-        d, _ = o.tree.query(transform_points(invert(T_m2c), points), distance_upper_bound=tol)
-        return float(np.mean(d < tol))
+        d, _ = o.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
+        return np.mean(d < tol, axis=-1)
 
     def depth_consistency(self, o: ObjectModel, T_m2c: np.ndarray, frame: FrameContext) -> float:
         """Fraction of the model's camera-facing surface points, projected into the image, whose
@@ -256,9 +263,8 @@ class Estimator(PoseEstimator):
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
         o = self.objects[obj_id]
-        timings = {}
-        t0 = time.perf_counter()
-        patches, P = self.vote(obj_id, cloud)
+        timings: dict[str, float] = {}
+        patches, P = self.vote(obj_id, cloud, timings)
         t1 = time.perf_counter()
         if len(P) == 0:
             raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud (too sparse for r = "
@@ -266,7 +272,7 @@ class Estimator(PoseEstimator):
         clusters = cluster_votes(P, o.info.diameter, self.config.cluster, np.random.default_rng(self.config.seed))
         rng = np.random.default_rng(self.config.seed)
         check = cloud[rng.choice(len(cloud), min(len(cloud), self.config.check_points), replace=False)]
-        explained = [self.explained(o, check, cl.T_m2c) for cl in clusters]
+        explained = self.explained(o, check, np.array([cl.T_m2c for cl in clusters]).reshape(-1, 4, 4))
         t2 = time.perf_counter()
         hyps = []
         for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
@@ -275,7 +281,7 @@ class Estimator(PoseEstimator):
             score = res.fitness * self.depth_consistency(o, res.T_m2c, frame)
             hyps.append((score, res.T_m2c, cl.support))
         t3 = time.perf_counter()
-        timings = {"patches+network": t1 - t0, "clustering": t2 - t1, "icp": t3 - t2}
+        timings.update(clustering=t2 - t1, icp=t3 - t2)
         hyps.sort(key=lambda h: -h[0])
         out: list[PoseEstimate] = []
         for score, T, support in hyps:

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from patchvote.geometry.se3 import invert, make_T
+from patchvote.errors import ConfigError
+from patchvote.geometry.se3 import invert
 
 __all__ = ["votes", "ClusterConfig", "Cluster", "cluster_votes", "chordal_mean"]
 
@@ -42,6 +43,10 @@ class ClusterConfig:
     min_votes: int = 2
     shift_steps: int = 3
 
+    def __post_init__(self):
+        if self.K < 1 or self.shift_steps < 1 or self.iterations < 0:
+            raise ConfigError(f"cluster: expected K >= 1, shift_steps >= 1, iterations >= 0, got {self}")
+
 
 @dataclass(frozen=True)
 class Cluster:
@@ -52,11 +57,14 @@ class Cluster:
     members: np.ndarray
 
 
-def chordal_mean(R: np.ndarray) -> np.ndarray:
-    """The rotation nearest (Frobenius) to the mean of R (n, 3, 3). Returns: (3, 3)."""
-    U, _, Vt = np.linalg.svd(R.mean(axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+def chordal_mean(R: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """The rotation nearest (Frobenius) to the weighted mean of R (n, 3, 3); batched: weights (K, n)
+    gives (K, 3, 3). Returns: (3, 3) or (K, 3, 3)."""
+    M = R.mean(axis=0) if weights is None else np.einsum("kn,nij->kij", weights / weights.sum(1, keepdims=True), R)
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U * np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)[..., None, :]
+    return U @ Vt
 
 
 def _embed(P: np.ndarray, diameter: float, cfg: ClusterConfig) -> np.ndarray:
@@ -64,8 +72,8 @@ def _embed(P: np.ndarray, diameter: float, cfg: ClusterConfig) -> np.ndarray:
     return np.concatenate([P[:, :3, 3] / (cfg.tau_t * diameter), P[:, :3, :3].reshape(-1, 9) / chord], axis=1)
 
 
-def _centre(P: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    return make_T(chordal_mean(P[idx, :3, :3]), P[idx, :3, 3].mean(axis=0))
+def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a * a).sum(1)[:, None] - 2 * a @ b.T + (b * b).sum(1)[None]
 
 
 def cluster_votes(P: np.ndarray, diameter: float, cfg: ClusterConfig, rng: np.random.Generator) -> list[Cluster]:
@@ -78,33 +86,28 @@ def cluster_votes(P: np.ndarray, diameter: float, cfg: ClusterConfig, rng: np.ra
     if m == 0:
         return []
     x = _embed(P, diameter, cfg)
-    seeds = rng.choice(m, size=min(cfg.K, m), replace=False)
-    centres = x[seeds]
+    centres = x[rng.choice(m, size=min(cfg.K, m), replace=False)]
     for _ in range(cfg.iterations):  # Lloyd
-        label = ((x[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
-        centres = np.stack([x[label == j].mean(0) if np.any(label == j) else centres[j] for j in range(len(centres))])
-    poses = []
-    for c in centres:  # mean-shift refinement on the votes within unit distance
-        T = None
-        for _ in range(cfg.shift_steps):
-            near = np.nonzero(((x - c) ** 2).sum(-1) <= 1.0)[0]
-            if len(near) == 0:
-                break
-            T = _centre(P, near)
-            c = _embed(T[None], diameter, cfg)[0]
-        if T is not None:
-            poses.append((T, c))
-    clusters: list[Cluster] = []
-    for T, c in poses:
-        members = np.nonzero(((x - c) ** 2).sum(-1) <= 1.0)[0]
-        clusters.append(Cluster(T, len(members), members))
-    clusters.sort(key=lambda cl: -cl.support)
-    kept: list[Cluster] = []
-    kept_x: list[np.ndarray] = []
-    for cl in clusters:  # merge: a centre within delta of a better one is the same cluster
-        cx = _embed(cl.T_m2c[None], diameter, cfg)[0]
-        if cl.support < cfg.min_votes or any(((cx - k) ** 2).sum() < cfg.delta**2 for k in kept_x):
+        label = _sq_dist(x, centres).argmin(1)
+        onehot = np.eye(len(centres))[label]  # (m, K)
+        count = onehot.sum(0)
+        centres = np.where(count[:, None] > 0, onehot.T @ x / np.maximum(count, 1)[:, None], centres)
+    for _ in range(cfg.shift_steps):  # mean shift: the proper pose mean of the votes within unit distance
+        near = (_sq_dist(centres, x) <= 1.0).astype(np.float64)  # (K, m)
+        alive = near.sum(1) > 0
+        if not alive.any():
+            return []
+        centres, near = centres[alive], near[alive]
+        T = np.zeros((len(near), 4, 4))
+        T[:, :3, :3] = chordal_mean(P[:, :3, :3], near)
+        T[:, :3, 3] = near @ P[:, :3, 3] / near.sum(1, keepdims=True)
+        T[:, 3, 3] = 1.0
+        centres = _embed(T, diameter, cfg)
+    members = _sq_dist(centres, x) <= 1.0
+    support = members.sum(1)
+    kept: list[int] = []
+    for j in np.argsort(-support, kind="stable"):  # merge: a centre within delta of a better one is the same cluster
+        if support[j] < cfg.min_votes or any(((centres[j] - centres[k]) ** 2).sum() < cfg.delta**2 for k in kept):
             continue
-        kept.append(cl)
-        kept_x.append(cx)
-    return kept
+        kept.append(j)
+    return [Cluster(T[j], int(support[j]), np.nonzero(members[j])[0]) for j in kept]
