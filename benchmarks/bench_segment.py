@@ -105,9 +105,10 @@ def main() -> None:
               resume=resume, scene_ids=[1])
     wall = time.time() - start
     res = evaluate(dataset, ckpt, 2, a.score_threshold, obj_ids)
-    res.update({"train_wall_min": wall / 60, "budget_min": a.budget_min, "train_frames": a.train_frames,
-                "test_frames": a.test_frames, "objects": obj_ids, "min_size": a.min_size, "roi_batch": a.roi_batch, "batch": a.batch, "lr": a.lr,
-                "threads": a.threads})
+    if not a.eval_only:
+        res.update({"train_wall_min": wall / 60, "budget_min": a.budget_min, "lr": a.lr, "batch": a.batch})
+    res.update({"train_frames": a.train_frames, "test_frames": a.test_frames, "objects": obj_ids,
+                "min_size": a.min_size, "roi_batch": a.roi_batch, "threads": a.threads})
     print(json.dumps(res, indent=2))
 
 
