@@ -21,6 +21,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
@@ -36,7 +37,7 @@ from patchvote.synth.noise import DepthNoise, apply_depth_noise
 from patchvote.synth.objects import compute_model_info
 from patchvote.synth.render import Renderer
 
-__all__ = ["SynthConfig", "generate_dataset", "LM_CAMERA", "Placement", "random_layout", "look_at",
+__all__ = ["SynthConfig", "generate_dataset", "LM_CAMERA", "Placement", "RestingBody", "random_layout", "look_at",
            "visib_mask", "gt_info"]
 
 # LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
@@ -106,9 +107,10 @@ class Placement:
 
 
 # ------------------------------------------------------------------------------------------ layout
-class _Body:
-    """A mesh's resting poses on the plane z = 0 (trimesh's stable poses, centred on the footprint),
-    their probabilities, and each pose's footprint radius (mm)."""
+class RestingBody:
+    """A mesh's resting poses on the table. ``poses``: list of (4, 4) T_m2w resting on z = 0 with the
+    footprint centred on the origin (trimesh's stable poses); ``prob``: (P,) their probabilities;
+    ``radii``: each pose's footprint radius, mm (farthest point from the vertical axis)."""
 
     def __init__(self, mesh: Mesh):
         tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
@@ -125,10 +127,9 @@ class _Body:
             self.poses.append(T)
             self.radii.append(float(np.linalg.norm(p[:, :2], axis=1).max()))
         self.prob = np.asarray(prob, dtype=np.float64) / np.sum(prob)
-        self.height = [float(transform_points(T, hull)[:, 2].max()) for T in self.poses]
 
 
-def _place(bodies: list[tuple[object, _Body, bool]], rng: np.random.Generator,
+def _place(bodies: list[tuple[object, RestingBody, bool]], rng: np.random.Generator,
            taken: list[tuple[np.ndarray, float]] | None = None) -> list[Placement]:
     """Drop bodies on the table at random positions and yaws, their footprint discs apart by >= 2 mm.
     ``taken``: discs (centre (2,), radius) already occupied. The area grows when it gets crowded."""
@@ -144,6 +145,8 @@ def _place(bodies: list[tuple[object, _Body, bool]], rng: np.random.Generator,
             c = rng.uniform(-area, area, 2)
             if all(np.linalg.norm(c - c2) >= r + r2 + 2.0 for c2, r2 in taken):
                 break
+        else:
+            raise ConfigError(f"synth: found no free place on the table for {key} among {len(taken)} bodies")
         yaw = rng.uniform(0, 2 * np.pi)
         Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
         out.append(Placement(key, make_T(Rz, [c[0], c[1], 0.0]) @ body.poses[k], gt))
@@ -151,8 +154,8 @@ def _place(bodies: list[tuple[object, _Body, bool]], rng: np.random.Generator,
     return out
 
 
-def random_layout(objects: dict[int, "_Body"], obj_ids: list[int], instances: int,
-                  distractors: dict[object, "_Body"], n_distractors: int, rng: np.random.Generator) -> list[Placement]:
+def random_layout(objects: dict[int, "RestingBody"], obj_ids: list[int], instances: int,
+                  distractors: dict[object, "RestingBody"], n_distractors: int, rng: np.random.Generator) -> list[Placement]:
     """A cluttered table: each of ``obj_ids`` ``instances`` times, plus ``n_distractors`` shapes drawn
     from ``distractors``, in random order so that distractors stand among the objects."""
     bodies = [(o, objects[o], True) for o in obj_ids for _ in range(instances)]
@@ -192,25 +195,27 @@ def _random_camera(placements: list[Placement], cfg: SynthConfig, rng: np.random
 
 
 def _table_frame(gts: list[io.GtPose], meshes: dict[int, Mesh]) -> np.ndarray:
-    """T_w2c of the supporting plane of real GT poses: the largest convex-hull facet of all posed model
-    points on the far side from the camera becomes the table z = 0 (world z toward the camera)."""
-    pts = np.vstack([transform_points(g.T_m2c, meshes[g.obj_id].vertices[:: max(1, len(meshes[g.obj_id].vertices) // 1500)])
-                     for g in gts])
-    hull = ConvexHull(pts)
-    view = pts.mean(0) / np.linalg.norm(pts.mean(0))
-    tri = pts[hull.simplices]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    far = hull.equations[:, :3] @ view > 0.5
-    if not far.any():
-        far[:] = True
-    best = np.flatnonzero(far)[np.argmax(area[far])]
-    n, off = hull.equations[best, :3], hull.equations[best, 3]  # n . x + off = 0, n outward (away from camera)
-    z_w = -n
-    origin = pts.mean(0) - (n @ pts.mean(0) + off + 0.5) * n  # 0.5 mm below the support, no z-fighting
-    x_w = np.cross([0.0, 1.0, 0.0], z_w)
+    """T_w2c of the table under real GT poses: a plane fitted to the objects' lowest points (iterated
+    from the mean model z-axis when the objects agree on it, as LineMOD's models do, else from the
+    direction to the camera), lowered to the lowest point so that nothing penetrates it."""
+    pts = [transform_points(g.T_m2c, meshes[g.obj_id].vertices) for g in gts]
+    centroid = np.vstack(pts).mean(0)
+    toward_camera = -centroid / np.linalg.norm(centroid)
+    z_axes = np.array([g.R[:, 2] for g in gts])
+    up = z_axes.mean(0)
+    if np.linalg.norm(up) < 1e-6 or np.min(z_axes @ (up / np.linalg.norm(up))) < 0.9:
+        up = toward_camera
+    up = up / np.linalg.norm(up) * np.sign(up @ toward_camera or 1.0)
+    for _ in range(4 if len(gts) >= 3 else 0):
+        low = np.array([p[np.argmin(p @ up)] for p in pts])
+        normal = np.linalg.svd(low - low.mean(0))[2][2]
+        up = normal * np.sign(normal @ up)
+    height = min(float((p @ up).min()) for p in pts) - 0.5  # 0.5 mm below: no z-fighting
+    origin = centroid - (centroid @ up - height) * up
+    x_w = np.cross([0.0, 1.0, 0.0], up)
     x_w /= np.linalg.norm(x_w)
-    R_w2c = np.stack([x_w, np.cross(z_w, x_w), z_w], axis=1)  # columns: world axes in the camera frame
-    return invert(make_T(R_w2c, origin))
+    R_w2c = np.stack([x_w, np.cross(up, x_w), up], axis=1)  # columns: world axes in the camera frame
+    return make_T(R_w2c, origin)
 
 
 def _distractor_shapes(rng: np.random.Generator) -> dict[object, Mesh]:
@@ -232,10 +237,16 @@ def visib_mask(depth_test: np.ndarray, depth_gt: np.ndarray, K: np.ndarray, delt
     exists and is not more than ``delta`` mm (as distance along the ray) behind the measured depth, or
     the measurement is missing. Args: depth_test, depth_gt (H, W) mm, 0 = none; K (3, 3).
     Returns: (H, W) bool."""
-    rays = pixel_rays(K, depth_test.shape[1], depth_test.shape[0])
+    out = np.zeros(depth_gt.shape, dtype=bool)
+    rows, cols = np.flatnonzero((depth_gt > 0).any(1)), np.flatnonzero((depth_gt > 0).any(0))
+    if len(rows) == 0:
+        return out
+    win = np.s_[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]  # the silhouette's box only
+    rays = pixel_rays(K, depth_test.shape[1], depth_test.shape[0])[win]
     norms = np.sqrt(rays[..., 0] ** 2 + rays[..., 1] ** 2 + 1.0)
-    d_test, d_gt = depth_test * norms, depth_gt * norms
-    return (d_gt > 0) & ((d_gt - d_test <= delta) | (d_test == 0))
+    d_test, d_gt = depth_test[win] * norms, depth_gt[win] * norms
+    out[win] = (d_gt > 0) & ((d_gt - d_test <= delta) | (d_test == 0))
+    return out
 
 
 def _bbox(mask: np.ndarray, du: int = 0, dv: int = 0) -> tuple[int, int, int, int]:
@@ -279,9 +290,9 @@ class _Generator:
         info_path = models_dir / "models_info.json"
         known = io.load_models_info(info_path) if info_path.exists() else {}
         self.infos = {o: known.get(o) or compute_model_info(m) for o, m in self.meshes.items()}
-        self.bodies = {o: _Body(m) for o, m in self.meshes.items()}
+        self.bodies = {o: RestingBody(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
         shapes = _distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
-        self.distractor_bodies = {k: _Body(m) for k, m in shapes.items()}
+        self.distractor_bodies = {k: RestingBody(m) for k, m in shapes.items()}
         self.renderer = Renderer({**self.meshes, **shapes})
         self.noise = DepthNoise.preset(cfg.noise)
         self.layout_gt = None
@@ -323,26 +334,32 @@ class _Generator:
     def _table(self, T_w2c: np.ndarray, half: np.ndarray, texture: np.ndarray):
         """Analytic table: depth (H, W) mm (0 off the table), texture colour (H, W, 3), normal (3,)."""
         cam = self.camera
-        d = pixel_rays(cam.K, cam.width, cam.height)
         R, t = T_w2c[:3, :3], T_w2c[:3, 3]
         eye = -R.T @ t
-        # Ray r = eye + s * R^T d (s = camera depth, d_z = 1) meets z = 0 at s = -eye_z / (R^T d)_z.
-        dz = d @ R[:, 2].astype(np.float32)
+        # Ray eye + s * R^T d (s = camera depth, as d_z = 1) meets z = 0 at s = -eye_z / (R^T d)_z.
+        # d = (x_u, y_v, 1), so each world component of R^T d is separable in u and v.
+        K = cam.K
+        x = ((np.arange(cam.width) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
+        y = ((np.arange(cam.height) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
+        Rf = R.astype(np.float32)
+        dx, dy, dz = (Rf[0, k] * x + Rf[1, k] * y + Rf[2, k] for k in range(3))
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = (-eye[2] / dz).astype(np.float32)
-        px = eye[0] + s * (d @ R[:, 0].astype(np.float32))
-        py = eye[1] + s * (d @ R[:, 1].astype(np.float32))
+            s = np.float32(-eye[2]) / dz
+        px = np.float32(eye[0]) + s * dx
+        py = np.float32(eye[1]) + s * dy
         on = (s > 0) & (np.abs(px) <= half[0]) & (np.abs(py) <= half[1])
-        depth = np.where(on, s, 0.0).astype(np.float32)
+        depth = np.where(on, s, np.float32(0.0))
         n = texture.shape[0]
-        tu = np.where(on, (px + half[0]) / (2 * half[0]) * (n - 1), 0).astype(np.int64)
-        tv = np.where(on, (py + half[1]) / (2 * half[1]) * (n - 1), 0).astype(np.int64)
-        return depth, texture[tv, tu], R @ np.array([0.0, 0.0, 1.0])
+        tu = np.where(on, (px + np.float32(half[0])) * np.float32((n - 1) / (2 * half[0])), np.float32(0.0))
+        tv = np.where(on, (py + np.float32(half[1])) * np.float32((n - 1) / (2 * half[1])), np.float32(0.0))
+        colour = cv2.remap(texture, tu, tv, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        return depth, colour, R @ np.array([0.0, 0.0, 1.0])
 
     def render_image(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
                      rng: np.random.Generator):
         """Returns: rgb (H, W, 3) uint8, depth (H, W) float32 mm as written (noisy, quantised to
-        depth_scale), the Rendering, and the GT placements' indices in it."""
+        depth_scale), and the Rendering of the placements (its normals and colours then include the
+        table)."""
         cam = self.camera
         insts = [(p.key, compose(T_w2c, p.T_m2w)) for p in placements]
         r = self.renderer.render(cam.K, cam.width, cam.height, insts)
@@ -350,12 +367,13 @@ class _Generator:
         obj = r.depth > 0
         on_table = (t_depth > 0) & (~obj | (t_depth < r.depth))
         depth = np.where(on_table, t_depth, r.depth)
-        normals = np.where(on_table[..., None], t_normal.astype(np.float32), r.normals)
-        albedo = np.where(on_table[..., None], t_colour, np.where(obj[..., None], r.colors, background))
+        normals, albedo = r.normals, r.colors  # the Rendering's own buffers, updated in place
+        np.copyto(normals, t_normal.astype(np.float32), where=on_table[..., None])
+        np.copyto(albedo, t_colour, where=on_table[..., None])
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
-        has_surface = (depth > 0)[..., None]
-        rgb = np.where(has_surface, appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5)), background)
+        rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5))
+        np.copyto(rgb, background, where=(depth == 0)[..., None])
         rgb = appearance.finish_rgb(rgb, rng)
         noisy = apply_depth_noise(depth, normals, cam.K, self.noise, rng)
         q = np.round(noisy / self.cfg.depth_scale)
