@@ -24,7 +24,7 @@ def gt_json(frames, tmp_path_factory):
 
 def test_sources_give_identical_clouds_for_identical_masks(frames, gt_json):
     gt, js = open_mask_source("gt"), open_mask_source(str(gt_json))
-    assert isinstance(gt, GtMasks) and isinstance(js, SegmentationFile)
+    assert isinstance(gt, GtMasks) and isinstance(js, SegmentationFile) and (gt.name, js.name) == ("gt", "json")
     n = 0
     for f in frames:
         a, b = gt.masks(f, [1, 2, 3]), js.masks(f, [1, 2, 3])
@@ -52,7 +52,7 @@ def test_sources_filter_objects_and_images(frames, gt_json):
 
 def test_maskrcnn_source_format(tiny_checkpoint, tiny_dataset, frames):
     src = open_mask_source(f"maskrcnn:{tiny_checkpoint}", BopDataset(tiny_dataset), score_threshold=0.0)
-    assert isinstance(src, MaskRCNNMasks) and src.obj_ids == (1, 2, 3)
+    assert isinstance(src, MaskRCNNMasks) and src.obj_ids == (1, 2, 3) and src.name == "maskrcnn"
     dets = src.masks(frames[0], [1, 2, 3])
     assert all(isinstance(d, Detection) and d.mask.shape == (120, 160) and d.mask.dtype == bool
                and d.obj_id in (1, 2, 3) and 0 <= d.score <= 1 for d in dets)

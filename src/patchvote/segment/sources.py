@@ -30,7 +30,8 @@ class Detection:
 
 
 class MaskSource(abc.ABC):
-    """Gives the masks of the requested objects in a frame."""
+    """Gives the masks of the requested objects in a frame. ``name``: the kind of source, 'gt',
+    'json' or 'maskrcnn' (what a frame must load for it: mask_visib files, nothing, the RGB image)."""
 
     name: str = ""
 
@@ -75,9 +76,10 @@ class SegmentationFile(MaskSource):
     """Detections read from a BOP/COCO segmentation results file, indexed by (scene_id, image_id).
     Detections scoring below ``score_threshold`` are left out."""
 
+    name = "json"
+
     def __init__(self, path: str | Path, score_threshold: float = 0.0):
         self.path = Path(path)
-        self.name = str(self.path)
         self.score_threshold = score_threshold
         self._index: dict[tuple[int, int], list[Segmentation]] = {}
         for s in read_segmentations(self.path):
@@ -100,9 +102,10 @@ class MaskRCNNMasks(MaskSource):
     """Our Mask R-CNN run on the frame's RGB image. Asking for an object the checkpoint was not
     trained on raises ConfigError (its masks can never come)."""
 
+    name = "maskrcnn"
+
     def __init__(self, checkpoint: str | Path, score_threshold: float = 0.5, device: str = "cpu"):
         self.checkpoint = Path(checkpoint)
-        self.name = f"maskrcnn:{self.checkpoint}"
         self.model, self.config, _, _ = load_checkpoint(self.checkpoint)
         self.model.to(device)
         self.device = device
