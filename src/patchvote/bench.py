@@ -449,10 +449,10 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
         for i, m in enumerate(methods):
             vals = [100 * (results["results"][d].get(m, {}).get(key) or 0.0) for d in datasets]
             ax.bar(x + (i - (len(methods) - 1) / 2) * w, vals, w, label=m)
-        ax.set_xticks(x, [DATASET_TITLES[d] for d in datasets], fontsize=8)
+        ax.set_xticks(x, [DATASET_TITLES[d].replace(" (", "\n(") for d in datasets], fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_title(title)
-    axes[0].legend()
+    axes[0].legend(loc="upper left", fontsize=8, framealpha=0.8)
     out.append(folder / "bench_accuracy.png")
     _savefig(fig, out[-1])
 
@@ -462,10 +462,10 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
         p95 = [results["results"][d].get(m, {}).get("time_p95_s") or 0.0 for d in datasets]
         ax.bar(x + (i - (len(methods) - 1) / 2) * w, 1000 * np.array(med), w, label=m,
                yerr=[np.zeros(len(med)), 1000 * (np.array(p95) - np.array(med))], capsize=3)
-    ax.set_xticks(x, [DATASET_TITLES[d] for d in datasets], fontsize=8)
+    ax.set_xticks(x, [DATASET_TITLES[d].replace(" (", "\n(") for d in datasets], fontsize=8)
     ax.set_yscale("log")
     ax.set_ylabel("time per object (ms): median, bar to p95")
-    ax.legend()
+    ax.legend(fontsize=8, framealpha=0.8)
     out.append(folder / "bench_time.png")
     _savefig(fig, out[-1])
 
@@ -474,7 +474,8 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
         names = list(abl["variants"])
         fig, ax = plt.subplots(figsize=(6, 3.5))
         ax.bar(range(len(names)), [100 * (abl["variants"][n]["add"] or 0.0) for n in names], color="tab:blue")
-        ax.set_xticks(range(len(names)), names, fontsize=8)
+        ax.set_xticks(range(len(names)), [n.replace(" (", "\n(") for n in names], fontsize=8)
+        ax.set_ylim(0, 100)
         ax.set_ylabel("ADD(-S) accuracy at 0.1 d (%)")
         ax.set_title(f"Ablation: object {abl['object']}, {DATASET_TITLES[abl['dataset']]}")
         out.append(folder / "bench_ablation.png")
@@ -483,6 +484,7 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
         ks = [r["k"] for r in abl["k_sweep"]]
         fig, ax = plt.subplots(figsize=(6, 3.5))
         ax.plot(ks, [100 * (r["add"] or 0.0) for r in abl["k_sweep"]], "o-", color="tab:blue")
+        ax.set_ylim(0, 100)
         ax.set_xlabel("k (neighbouring patches)")
         ax.set_ylabel("ADD(-S) accuracy at 0.1 d (%)", color="tab:blue")
         ax2 = ax.twinx()
