@@ -29,7 +29,7 @@ from patchvote.train.loop import train
 __all__ = ["DemoConfig", "run_demo"]
 
 # Sized for about ten minutes on two CPU cores (docs/RESULTS.md has the fast preset's figures).
-DEMO_TRAINING = {"data": {"views": 160}, "train": {"epochs": 36, "lr_steps": (24, 31)}}
+DEMO_TRAINING = {"data": {"views": 128}, "train": {"epochs": 32, "lr_steps": (22, 28)}}
 
 
 @dataclass(frozen=True)
