@@ -11,7 +11,7 @@ from patchvote.synth.scenes import SynthConfig, generate_dataset
 from patchvote.train.loop import train
 
 # Small but real: enough for the part's poses to be found on noisy synthetic frames.
-PART_TRAINING = dict(patch={"points": 32, "patches": 48}, data={"views": 120}, train={"epochs": 24, "lr": 2e-3, "lr_steps": (16, 21)})
+PART_TRAINING = dict(data={"views": 160}, train={"epochs": 40, "lr_steps": (28, 35)})
 
 
 @pytest.fixture(scope="session")
