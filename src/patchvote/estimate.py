@@ -264,7 +264,7 @@ class Estimator(PoseEstimator):
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
         o = self.objects[obj_id]
         timings: dict[str, float] = {}
-        patches, P = self.vote(obj_id, cloud, timings)
+        _, P = self.vote(obj_id, cloud, timings)
         t1 = time.perf_counter()
         if len(P) == 0:
             raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud (too sparse for r = "
