@@ -22,7 +22,9 @@ from patchvote.segment.masks import object_cloud
 from patchvote.synth.scenes import SynthConfig, generate_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from synthetic_scenes import LMO, SurfaceDistance  # noqa: E402
+from surface_distance import SurfaceDistance  # noqa: E402
+
+LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
 
 GROSS_MM = 20.0  # gross outliers: background, occluder or mixed pixels rather than axial noise
 SETTINGS = [(0, 20.0), (1, 20.0), (2, 20.0), (3, 20.0), (2, 10.0), (2, 40.0)]

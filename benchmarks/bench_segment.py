@@ -1,12 +1,20 @@
-"""Mask R-CNN (light backbone) trained from scratch on CPU within a wall-clock budget, evaluated on
-held-out synthetic frames: mean mask IoU and detection recall of the instances with visib_fract > 0.3.
+"""The segmentation stage end to end: the light Mask R-CNN trained from scratch on a CPU within a
+wall-clock budget, then, on held-out frames, mean mask IoU and detection recall (instances with
+visib_fract > 0.3), the outliers of the clouds cut from predicted vs GT masks (erosion 0 / 1 / 2 px)
+and, given 3DPVNet checkpoints of the objects, ADD(-S)@0.1d of the full pipeline with predicted vs
+GT masks on the same targets.
 
-Data: benchmarks/synthetic_scenes.py (LM-O models, ../shared/data/lmo); training scene 1, held-out
-scene 2 (other seed). Training stops at the budget (TrainOptions.time_limit_s), mid-epoch if need be.
-Definitions, per held-out GT instance (visib_fract > 0.3):
-IoU = best mask IoU with a prediction of the same object (0 if none); detected = that IoU >= 0.5.
+Data: ``patchvote.synth.generate_dataset`` with the LM-O models (../shared/data/lmo): random layouts
+of the objects with 3 distractors on a textured table, structured-light depth noise, the LineMOD
+camera; training set --train-scenes x 4 images (seed 11), held-out set 15 x 4 images (seed 12).
+Training stops at --epochs or at the budget (mid-epoch, resumable), whichever comes first; re-running
+the command reuses the data and the finished checkpoint.
+Per held-out GT instance: IoU = best mask IoU with a detection of the same object scoring at least
+--score-threshold (0 if none); detected = IoU >= 0.5. Outlier: a cloud point > 5 mm from the
+GT-posed model surface. 3DPVNet checkpoints: ``patchvote train`` or ``patchvote bench`` output,
+e.g. bench_out/checkpoints/<hash>.
 
-    python benchmarks/bench_segment.py [--work DIR] [--budget-min 45] [--train-frames 240] ...
+    python benchmarks/bench_segment.py [--work DIR] [--checkpoints DIR] [--budget-min 60] ...
 """
 from __future__ import annotations
 
@@ -20,96 +28,128 @@ import numpy as np
 import torch
 
 from patchvote.bop.dataset import BopDataset
+from patchvote.bop.results import read_results
 from patchvote.errors import EstimationError
-from patchvote.segment.maskrcnn import MaskRCNNConfig, load_checkpoint, predict
+from patchvote.metrics import evaluate
+from patchvote.runner import MethodSpec, estimate_dataset
+from patchvote.segment.maskrcnn import MaskRCNNConfig, load_checkpoint, predict_dataset
 from patchvote.segment.masks import object_cloud
+from patchvote.segment.sources import SegmentationFile
 from patchvote.segment.training import TrainOptions, train
+from patchvote.synth.scenes import SynthConfig, generate_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from synthetic_scenes import LMO, SurfaceDistance, write_scenes  # noqa: E402
+from surface_distance import SurfaceDistance  # noqa: E402
+
+LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
+MIN_VISIB = 0.3
+OUTLIER_MM = 5.0
 
 
-def evaluate(dataset: BopDataset, ckpt: Path, scene_id: int, score_threshold: float, obj_ids: list[int],
-             min_visib: float = 0.3, outlier_mm: float = 5.0) -> dict:
-    """Mask IoU / recall, and the outlier fraction (points > outlier_mm from the GT model surface) of
-    the clouds cut from matched predicted masks (IoU >= 0.5) and from the GT masks, erosion 0 vs 2 px."""
-    model, config, state, _ = load_checkpoint(ckpt)
+def mask_quality(dataset: BopDataset, segm: Path, obj_ids: list[int]) -> dict:
+    """Mask IoU and recall of the held-out instances (visib_fract > MIN_VISIB), and the outlier fraction
+    of the clouds cut from the matched predicted masks (IoU >= 0.5) and from the GT masks."""
+    detections = SegmentationFile(segm)
     distance = SurfaceDistance(dataset, obj_ids)
-    ious, times = [], []
+    ious, false_positives, n_dets = [], 0, 0
     clouds = {(src, e): [0, 0] for src in ("pred", "gt") for e in (0, 1, 2)}
-    for frame in dataset.frames([scene_id]):
-        t = time.perf_counter()
-        dets = predict(model, config, frame.rgb, score_threshold)
-        times.append(time.perf_counter() - t)
+    for frame in dataset.frames():
+        dets = detections.masks(frame, obj_ids)
+        n_dets += len(dets)
+        matched = set()
         for inst in frame.instances:
-            if inst.info.visib_fract <= min_visib:
+            if inst.obj_id not in obj_ids or inst.info.visib_fract <= MIN_VISIB:
                 continue
-            best, best_mask = 0.0, None
-            for obj_id, _, m in dets:
-                if obj_id == inst.obj_id:
-                    iou = np.logical_and(m, inst.mask_visib).sum() / np.logical_or(m, inst.mask_visib).sum()
+            best, best_i = 0.0, None
+            for i, d in enumerate(dets):
+                if d.obj_id == inst.obj_id:
+                    iou = np.logical_and(d.mask, inst.mask_visib).sum() / np.logical_or(d.mask, inst.mask_visib).sum()
                     if iou > best:
-                        best, best_mask = iou, m
+                        best, best_i = float(iou), i
             ious.append(best)
             if best < 0.5:
                 continue
-            for src, mask in (("pred", best_mask), ("gt", inst.mask_visib)):
+            matched.add(best_i)
+            for src, mask in (("pred", dets[best_i].mask), ("gt", inst.mask_visib)):
                 for e in (0, 1, 2):
                     try:
-                        d = distance(inst.obj_id, inst.T_m2c, object_cloud(frame.depth, frame.K, mask, 1, erode_px=e))
+                        dist = distance(inst.obj_id, inst.T_m2c, object_cloud(frame.depth, frame.K, mask, 1, erode_px=e))
                     except EstimationError:
                         continue
-                    clouds[(src, e)][0] += int((d > outlier_mm).sum())
-                    clouds[(src, e)][1] += len(d)
+                    clouds[(src, e)][0] += int((dist > OUTLIER_MM).sum())
+                    clouds[(src, e)][1] += len(dist)
+        false_positives += sum(1 for i, d in enumerate(dets) if i not in matched and not any(
+            inst.obj_id == d.obj_id and np.logical_and(d.mask, inst.mask_visib).sum() > 0.5 * d.mask.sum()
+            for inst in frame.instances if inst.mask_visib is not None))
     ious = np.array(ious)
     out = {"instances": len(ious), "mean_mask_iou": float(ious.mean()), "recall_iou50": float((ious >= 0.5).mean()),
-           "recall_iou75": float((ious >= 0.75).mean()), "predict_s_per_image": float(np.mean(times)),
-           "epochs": state.epoch + state.epoch_images / max(len(dataset.scene_gt(1)), 1), "steps": state.step}
+           "recall_iou75": float((ious >= 0.75).mean()), "detections": n_dets,
+           "false_detections": false_positives}
     for (src, e), (n_out, n) in clouds.items():
         out[f"outliers_{src}_masks_erode{e}"] = n_out / max(n, 1)
-        out[f"points_{src}_masks_erode{e}"] = n
     return out
+
+
+def pose_accuracy(root: Path, checkpoints: Path, segm: Path, obj_ids: list[int], out: Path) -> dict:
+    """ADD(-S)@0.1d (per object and mean) of 3DPVNet with GT masks and with the predicted masks, on
+    the dataset's BOP19 targets; and the median time per object."""
+    dataset = BopDataset(root)
+    res = {}
+    for name, masks in (("gt", "gt"), ("predicted", str(segm))):
+        csv = out / f"3dpvnet-{name}_synth-test.csv"
+        estimate_dataset(root, MethodSpec("3dpvnet", str(checkpoints), tuple(obj_ids)), masks, csv)
+        ev = evaluate(dataset, read_results(csv), metrics=("add",), progress=False)
+        res[name] = {"add_mean": ev["mean"]["add"], "per_object": {o: v["add"] for o, v in ev["objects"].items()},
+                     "targets": ev["all"].get("targets", ev["all"].get("n"))}
+    return res
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_bench_segment"))
-    p.add_argument("--budget-min", type=float, default=45.0)
-    p.add_argument("--train-frames", type=int, default=240)
-    p.add_argument("--test-frames", type=int, default=60)
-    p.add_argument("--objects", default="1,5,6,9")
-    p.add_argument("--min-size", type=int, default=320)
-    p.add_argument("--roi-batch", type=int, default=64)
-    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--checkpoints", type=Path, help="3DPVNet checkpoints of the objects (adds the ADD(-S) comparison)")
+    p.add_argument("--objects", default="1,6,10")
+    p.add_argument("--train-scenes", type=int, default=100)
+    p.add_argument("--budget-min", type=float, default=60.0)
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--lr-steps", default="9")
     p.add_argument("--lr", type=float, default=6e-4)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--min-size", type=int, default=400)
+    p.add_argument("--roi-batch", type=int, default=64)
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--score-threshold", type=float, default=0.5)
-    p.add_argument("--eval-only", action="store_true", help="evaluate the checkpoint in --work, no training")
     a = p.parse_args()
     if not LMO.is_dir():
         sys.exit(f"needs the LM-O models at {LMO}")
     torch.set_num_threads(a.threads)
     obj_ids = [int(x) for x in a.objects.split(",")]
-    root = a.work / "data"
-    if not (root / "test" / "000002" / "scene_gt_info.json").exists():
-        write_scenes(root, obj_ids, a.train_frames, seed=1, scene_id=1)
-        write_scenes(root, obj_ids, a.test_frames, seed=2, scene_id=2)
-    dataset = BopDataset(root)
-    ckpt = a.work / "ckpt"
-    config = MaskRCNNConfig("mobilenet", tuple(obj_ids), min_size=a.min_size, max_size=a.min_size * 4 // 3,
-                            roi_batch=a.roi_batch)
+    a.work.mkdir(parents=True, exist_ok=True)
+    data = {"train": (a.train_scenes, 11), "test": (15, 12)}
+    for name, (scenes, seed) in data.items():
+        if not (a.work / name).is_dir():
+            generate_dataset(LMO / "models", a.work / name, SynthConfig(scenes=scenes, images=4, objects=tuple(obj_ids), seed=seed))
+    ckpt = a.work / "maskrcnn"
+    config = MaskRCNNConfig("mobilenet", tuple(obj_ids), min_size=a.min_size, max_size=a.min_size * 4 // 3, roi_batch=a.roi_batch)
+    opt = TrainOptions(epochs=a.epochs, batch=a.batch, lr=a.lr, lr_steps=tuple(int(x) for x in a.lr_steps.split(",") if x),
+                       time_limit_s=a.budget_min * 60)
     start = time.time()
-    resume = (ckpt / "config.json").exists()
-    if not a.eval_only:
-        train(dataset, ckpt, config, TrainOptions(epochs=100, batch=a.batch, lr=a.lr, time_limit_s=a.budget_min * 60),
-              resume=resume, scene_ids=[1])
+    state = train(BopDataset(a.work / "train"), ckpt, config, opt, resume=(ckpt / "config.json").exists())
     wall = time.time() - start
-    res = evaluate(dataset, ckpt, 2, a.score_threshold, obj_ids)
-    if not a.eval_only:
-        res.update({"train_wall_min": wall / 60, "budget_min": a.budget_min, "lr": a.lr, "batch": a.batch})
-    res.update({"train_frames": a.train_frames, "test_frames": a.test_frames, "objects": obj_ids,
-                "min_size": a.min_size, "roi_batch": a.roi_batch, "threads": a.threads})
-    print(json.dumps(res, indent=2))
+    test = BopDataset(a.work / "test")
+    segm = a.work / "segm_test.json"
+    start = time.time()
+    predict_dataset(test, ckpt, segm, a.score_threshold)
+    n_images = len(list(test.frames(load_rgb=False, load_masks=False)))
+    res = {"train_wall_min_this_run": wall / 60, "epochs": state.epoch + state.epoch_images / (4 * a.train_scenes),
+           "steps": state.step, "predict_s_per_image": (time.time() - start) / n_images,
+           **mask_quality(test, segm, obj_ids)}
+    if a.checkpoints:
+        res["add_0.1d"] = pose_accuracy(a.work / "test", a.checkpoints, segm, obj_ids, a.work)
+    res["settings"] = {**vars(a), "work": str(a.work), "checkpoints": str(a.checkpoints), "train_images": 4 * a.train_scenes,
+                       "test_images": n_images, "network": load_checkpoint(ckpt)[1].__dict__ | {"obj_ids": obj_ids}}
+    (a.work / "results.json").write_text(json.dumps(res, indent=2, default=str))
+    print(json.dumps(res, indent=2, default=str))
 
 
 if __name__ == "__main__":

@@ -217,6 +217,7 @@ def _segment(sub) -> None:
     t.add_argument("--epochs", type=int, default=10, help="total epochs (a resumed run continues up to this)")
     t.add_argument("--batch", type=int, default=2, help="images per step")
     t.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate")
+    t.add_argument("--lr-steps", type=_int_list, default=(), help="comma-separated epochs from which the rate is divided by 10")
     t.add_argument("--min-size", type=int, default=480, help="short image side the network sees, px")
     t.add_argument("--max-size", type=int, default=None, help="long-side cap, px (default 4/3 of --min-size)")
     t.add_argument("--weights", help="torchvision-compatible Mask R-CNN state dict (.pth/.safetensors) to fine-tune from")
@@ -248,7 +249,8 @@ def _segment_train(args) -> int:
             raise ConfigError(f"{dataset.models_dir / 'models_info.json'}: no objects")
         config = MaskRCNNConfig(args.backbone, obj_ids, args.min_size, args.max_size or args.min_size * 4 // 3,
                                 frozen_bn=bool(args.weights), trainable_layers=3 if args.weights else None)
-    state = train(dataset, args.out, config, TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed),
+    state = train(dataset, args.out, config, TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr,
+                                                            lr_steps=tuple(args.lr_steps), seed=args.seed),
                   weights=args.weights, resume=args.resume, scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")
     return 0
@@ -410,11 +412,10 @@ def _add_show_votes(sub) -> None:
 
 def _run_show_votes(args) -> int:
     from patchvote.bop.dataset import BopDataset
-    from patchvote.errors import BopFormatError, CheckpointError
+    from patchvote.errors import BopFormatError
     from patchvote.estimate import Estimator, FrameContext
     from patchvote.segment.masks import object_cloud
     from patchvote.show import vote_picture
-    from patchvote.train.checkpoint import file_sha256
 
     dataset = BopDataset(args.dataset, args.split)
     frame = dataset.frame(args.scene, args.image)
@@ -430,10 +431,7 @@ def _run_show_votes(args) -> int:
     if frame.depth is None:
         raise BopFormatError(dataset.scene_dir(args.scene) / "depth" / f"{args.image:06d}.png", "depth image not found")
     estimator = Estimator.load(args.checkpoints, [args.obj_id])
-    trained_on = estimator.objects[args.obj_id].info.model_sha256
-    if file_sha256(dataset.model_path(args.obj_id)) != trained_on:
-        raise CheckpointError(f"{args.checkpoints}: object {args.obj_id} was trained on another model than "
-                              f"{dataset.model_path(args.obj_id)} (SHA-256 {trained_on[:12]}... differs)")
+    estimator.check_models(dataset)
     cloud = object_cloud(frame.depth, frame.K, inst.mask_visib, estimator.min_points)
     pic = vote_picture(estimator, args.obj_id, cloud, args.out, inst.T_m2c, FrameContext(frame.depth, frame.K))
     basin = f", {100 * pic.in_basin:.0f}% within 15 deg & 0.1 d of the truth" if pic.in_basin is not None else ""

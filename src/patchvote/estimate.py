@@ -25,7 +25,7 @@ from patchvote.model.net import PatchVoteNet
 from patchvote.patches import Patches, cut_patches
 from patchvote.refine import ModelCloud, refine_icp
 from patchvote.segment.masks import object_cloud
-from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, load_checkpoint
+from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
 __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "EstimatorConfig", "Estimator"]
@@ -90,6 +90,11 @@ class PoseEstimator(abc.ABC):
 
     def __init__(self) -> None:
         self.skips: list[Skip] = []
+
+    def check_models(self, dataset) -> None:
+        """Raise CheckpointError when this estimator was built for other CAD models than those of
+        ``dataset`` (a BopDataset). The baselines read their models from a folder the user names:
+        nothing to check."""
 
     @abc.abstractmethod
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
@@ -213,6 +218,21 @@ class Estimator(PoseEstimator):
             objects[info.obj_id] = ObjectModel(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter), nrm,
                                                pts[:500], symmetries, cKDTree(pts))
         return cls(objects, config)
+
+    def check_models(self, dataset) -> None:
+        """Refuse a dataset whose model of an object is not the one its network was trained on: the
+        same file (SHA-256), or failing that the same geometry (bounding boxes within 1 % of the
+        diameter: a re-exported copy). Objects the dataset has no model of are not checked."""
+        for obj_id, o in self.objects.items():
+            path = dataset.model_path(obj_id)
+            if not path.is_file() or file_sha256(path) == o.info.model_sha256:
+                continue
+            theirs, ours = load_mesh(path).vertices, o.mesh.vertices
+            gap = float(np.abs(np.r_[theirs.min(0) - ours.min(0), theirs.max(0) - ours.max(0)]).max())
+            if gap > 0.01 * o.info.diameter:
+                raise CheckpointError(f"{path}: object {obj_id}'s network was trained on another model (SHA-256 "
+                                      f"{o.info.model_sha256[:12]}...; bounding boxes differ by {gap:.1f} mm); "
+                                      f"train it on this model or use the matching dataset")
 
     # ------------------------------------------------------------------------------------ stages
     def vote(self, obj_id: int, cloud: np.ndarray, timings: dict[str, float] | None = None) -> tuple[Patches, np.ndarray]:

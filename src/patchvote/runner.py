@@ -128,7 +128,9 @@ def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threa
     if threads:
         torch.set_num_threads(threads)
     dataset = BopDataset(root, split)
-    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset), estimator=build_estimator(spec))
+    estimator = build_estimator(spec)
+    estimator.check_models(dataset)
+    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset), estimator=estimator)
 
 
 def _work(job: tuple[int, int, dict[int, int]]):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from patchvote.bop.results import read_results
-from patchvote.errors import ConfigError
+from patchvote.errors import CheckpointError, ConfigError
 from patchvote.runner import MethodSpec, estimate_dataset
 
 
@@ -70,3 +70,23 @@ def test_cli_estimate_and_errors(part_checkpoints, part_scenes, tmp_path):
     assert nock.returncode == 2 and "no checkpoint folders" in nock.stderr
     with pytest.raises(ConfigError, match="--masks"):
         estimate_dataset(part_scenes, MethodSpec("3dpvnet", str(part_checkpoints)), "nonsense", tmp_path / "y_part-test.csv")
+
+
+def test_estimate_refuses_another_model(part_checkpoints, part_scenes, tmp_path):
+    import shutil
+
+    import trimesh
+
+    spec = MethodSpec("3dpvnet", str(part_checkpoints))
+    resaved = tmp_path / "resaved"  # the same part written again: other bytes, same geometry -> accepted
+    shutil.copytree(part_scenes, resaved)
+    model = resaved / "models" / "obj_000001.ply"
+    trimesh.load(model).export(model, encoding="ascii")
+    assert estimate_dataset(resaved, spec, "gt", tmp_path / "a_part-test.csv", progress=False).images == 6
+    other = tmp_path / "other"  # another object under the same id -> refused before anything is written
+    shutil.copytree(part_scenes, other)
+    trimesh.creation.box(extents=(50, 60, 70)).export(other / "models" / "obj_000001.ply")
+    out = tmp_path / "b_part-test.csv"
+    with pytest.raises(CheckpointError, match="trained on another model"):
+        estimate_dataset(other, spec, "gt", out, progress=False)
+    assert not out.exists()

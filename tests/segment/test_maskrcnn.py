@@ -68,10 +68,15 @@ def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp
                   progress=False)
     assert (state.epoch, state.epoch_images, state.step) == (1, 2, 3)
     assert load_checkpoint(folder)[2] == state
-    state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2), resume=True, progress=False)
+    state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, lr_steps=(1,)), resume=True,
+                  progress=False)
     assert (state.epoch, state.epoch_images, state.step) == (2, 0, 4)
     _, _, _, opt = load_checkpoint(folder, with_optimizer=True)
     assert int(opt["state"][0]["step"]) == 4  # AdamW's step count went on from 2
+    # the rate of the last step: divided by 10 in epoch 2, still in its warm-up (step 4 of 100)
+    assert opt["param_groups"][0]["lr"] == pytest.approx(3e-4 * 0.1 * 4 / 100)
+    with pytest.raises(ConfigError, match="lr_steps"):
+        TrainOptions(epochs=2, lr_steps=(2,))
     after = load_file(str(folder / "weights.safetensors"))
     assert any(not torch.equal(before[k], after[k]) for k in before)
     with pytest.raises(CheckpointError, match="no checkpoint"):
@@ -142,7 +147,7 @@ def test_cli_predict_writes_bop_segmentations(tiny_checkpoint, tiny_dataset, tmp
     assert len(data) > 0
     for d in data:
         assert set(d) == {"scene_id", "image_id", "category_id", "score", "bbox", "segmentation", "time"}
-        assert d["scene_id"] == 1 and d["category_id"] in (1, 2, 3) and 0 <= d["score"] <= 1 and d["time"] > 0
+        assert d["scene_id"] == 0 and d["category_id"] in (1, 2, 3) and 0 <= d["score"] <= 1 and d["time"] > 0
         m = rle_decode(d["segmentation"])
         assert m.shape == (120, 160) and d["bbox"] == mask_bbox(m)
     assert len(read_segmentations(out)) == len(data)
