@@ -234,13 +234,11 @@ def make_datasets(cfg: BenchConfig, obj_ids: tuple[int, ...], available: list[in
 # ------------------------------------------------------------------------------------------ training
 def train_config(cfg: BenchConfig) -> Config:
     """3DPVNet's configuration for the benchmark: the 'fast' preset (TINY_TRAIN with --tiny),
-    ``epochs`` when given."""
+    ``epochs`` when given (Config.with_epochs)."""
     out = Config.preset("fast")
     if cfg.tiny:
         out = out.replace(**TINY_TRAIN)
-    if cfg.epochs:
-        out = out.replace(train={"epochs": cfg.epochs})
-    return out
+    return out.with_epochs(cfg.epochs) if cfg.epochs else out
 
 
 def ablation_configs(base: Config, k_sweep: tuple[int, ...]) -> tuple[dict[str, Config], dict[int, Config]]:

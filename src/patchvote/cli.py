@@ -57,7 +57,7 @@ def _train(sub) -> None:
     p.add_argument("--obj-id", type=int, required=True)
     p.add_argument("--out", required=True, help="checkpoints root folder")
     p.add_argument("--preset", choices=["fast", "paper"], default="fast")
-    p.add_argument("--epochs", type=int)
+    p.add_argument("--epochs", type=int, help="training epochs (the preset's learning-rate steps move in proportion)")
     p.add_argument("--views", type=int, help="rendered training views (data.views)")
     p.add_argument("--source", choices=["views", "model", "both"], help="training patches (data.source)")
     p.add_argument("--fusion", choices=["wnff", "concat", "none"])
@@ -83,10 +83,10 @@ def _run_train(args) -> int:
         raise ConfigError(f"--obj-id {args.obj_id}: not in {models / 'models_info.json'} (known: {sorted(infos)})")
     pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
     cfg = Config.preset(args.preset).replace(
-        train=pick(epochs=args.epochs, seed=args.seed), data=pick(views=args.views, source=args.source),
+        train=pick(seed=args.seed), data=pick(views=args.views, source=args.source),
         net=pick(fusion=args.fusion, rotation=args.rotation), patch=pick(neighbours=args.neighbours))
-    if args.epochs is not None and args.epochs < 1:
-        raise ConfigError(f"--epochs: expected at least 1, got {args.epochs}")
+    if args.epochs is not None:
+        cfg = cfg.with_epochs(args.epochs)
     res = train(models / f"obj_{args.obj_id:06d}.ply", args.obj_id, infos[args.obj_id], args.out, cfg,
                 resume=args.resume, progress=not args.quiet)
     if res.metrics:

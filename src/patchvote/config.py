@@ -118,6 +118,14 @@ class Config:
             out = dataclasses.replace(out, **{name: dataclasses.replace(section, **values)})
         return out
 
+    def with_epochs(self, epochs: int) -> "Config":
+        """A copy trained for ``epochs`` epochs, its lr_steps moved in proportion (the same schedule
+        shape, shorter or longer)."""
+        if epochs < 1:
+            raise ConfigError(f"train.epochs: expected at least 1, got {epochs}")
+        scale = epochs / self.train.epochs
+        return self.replace(train={"epochs": epochs, "lr_steps": tuple(max(1, round(s * scale)) for s in self.train.lr_steps)})
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

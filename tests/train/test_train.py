@@ -37,6 +37,15 @@ def _train(models: Path, out: Path, cfg: Config, **kw):
     return train(models / "obj_000001.ply", 1, info, out, cfg, progress=False, **kw)
 
 
+def test_with_epochs_keeps_the_schedule_shape():
+    fast = Config.preset("fast")  # 60 epochs, rate / 10 at 40 and 52
+    assert fast.with_epochs(15).train.lr_steps == (10, 13) and fast.with_epochs(15).train.epochs == 15
+    assert fast.with_epochs(120).train.lr_steps == (80, 104)
+    assert fast.with_epochs(1).train.lr_steps == (1, 1) and fast.with_epochs(60) == fast
+    with pytest.raises(PatchvoteError, match="epochs"):
+        fast.with_epochs(0)
+
+
 def test_overfits_a_tiny_set(part_models, tmp_path):
     # 48 fixed patches of the complete mesh (the paper's source), seen 150 times each
     cfg = tiny(data={"source": "model", "model_patches": 60, "val_fraction": 0.2},
