@@ -99,8 +99,8 @@ def pose_accuracy(root: Path, checkpoints: Path, segm: Path, obj_ids: list[int],
         csv = out / f"3dpvnet-{name}_synth-test.csv"
         estimate_dataset(root, MethodSpec("3dpvnet", str(checkpoints), tuple(obj_ids)), masks, csv)
         ev = evaluate(dataset, read_results(csv), metrics=("add",), progress=False)
-        res[name] = {"add_mean": ev["mean"]["add"], "per_object": {o: v["add"] for o, v in ev["objects"].items()},
-                     "targets": ev["all"].get("targets", ev["all"].get("n"))}
+        res[name] = {"mean": ev["mean"]["add"]["accuracy"], "pooled": ev["all"]["add"]["accuracy"],
+                     "per_object": {o: v["add"]["accuracy"] for o, v in ev["objects"].items()}, "targets": ev["all"]["n_gt"]}
     return res
 
 

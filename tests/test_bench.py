@@ -71,7 +71,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert bench.format_bench_table(res, markdown=True) in text
     for p in res["plots"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-        assert (md.parent / "img" / Path(p).name).exists() and f"img/{Path(p).name}" in text
+        assert (md.parent / "img" / md.stem / Path(p).name).exists() and f"img/{md.stem}/{Path(p).name}" in text
 
 
 def test_tiny_bench_resumes(tiny_run, capsys):

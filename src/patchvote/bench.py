@@ -501,13 +501,13 @@ def _estimation_threads(results: dict) -> str:
 
 def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     """The RESULTS.md page: command, machine, date, the data, the table, ablations and the figures
-    (copied to PATH's folder/img/)."""
-    img = path.parent / "img"
+    (copied to PATH's folder/img/PAGE/, so that two pages in one folder keep their own figures)."""
+    img = path.parent / "img" / path.stem
     img.mkdir(parents=True, exist_ok=True)
     links = []
     for p in plots:
         shutil.copyfile(p, img / p.name)
-        links.append(f"![{p.stem}](img/{p.name})")
+        links.append(f"![{p.stem}](img/{path.stem}/{p.name})")
     m, c = results["machine"], results["config"]
     lines = [
         "# Results", "",
