@@ -214,10 +214,11 @@ def _segment(sub) -> None:
     t.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
     t.add_argument("--backbone", choices=["mobilenet", "resnet50"], default="mobilenet",
                    help="mobilenet: MobileNetV3-Large-FPN (CPU); resnet50: ResNet-50-FPN (the paper's)")
-    t.add_argument("--epochs", type=int, default=10, help="total epochs (a resumed run continues up to this)")
+    t.add_argument("--epochs", type=int, default=12, help="total epochs (a resumed run continues up to this)")
     t.add_argument("--batch", type=int, default=2, help="images per step")
-    t.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate")
-    t.add_argument("--lr-steps", type=_int_list, default=(), help="comma-separated epochs from which the rate is divided by 10")
+    t.add_argument("--lr", type=float, default=6e-4, help="AdamW learning rate")
+    t.add_argument("--lr-steps", type=_int_list, default=None,
+                   help="comma-separated epochs from which the rate is divided by 10 (default: at 3/4 of --epochs)")
     t.add_argument("--min-size", type=int, default=480, help="short image side the network sees, px")
     t.add_argument("--max-size", type=int, default=None, help="long-side cap, px (default 4/3 of --min-size)")
     t.add_argument("--weights", help="torchvision-compatible Mask R-CNN state dict (.pth/.safetensors) to fine-tune from")
@@ -249,8 +250,9 @@ def _segment_train(args) -> int:
             raise ConfigError(f"{dataset.models_dir / 'models_info.json'}: no objects")
         config = MaskRCNNConfig(args.backbone, obj_ids, args.min_size, args.max_size or args.min_size * 4 // 3,
                                 frozen_bn=bool(args.weights), trainable_layers=3 if args.weights else None)
+    lr_steps = args.lr_steps if args.lr_steps is not None else [round(0.75 * args.epochs)] if args.epochs >= 4 else []
     state = train(dataset, args.out, config, TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                                            lr_steps=tuple(args.lr_steps), seed=args.seed),
+                                                            lr_steps=tuple(lr_steps), seed=args.seed),
                   weights=args.weights, resume=args.resume, scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")
     return 0

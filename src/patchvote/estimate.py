@@ -32,6 +32,8 @@ __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "E
 
 log = logging.getLogger(__name__)
 
+COARSE_SCHEDULE = (0.1,)  # correspondence distance / D of the coarse ICP that ranks the hypotheses
+
 
 @dataclass(frozen=True)
 class Target:
@@ -152,15 +154,18 @@ class PoseEstimator(abc.ABC):
 # ----------------------------------------------------------------------------------------------- 3DPVNet
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """cluster: vote aggregation; hypotheses: cluster centres refined by ICP per expected instance,
-    the best by how much of the segment they explain; inlier: distance / D within which a segment
+    """cluster: vote aggregation; hypotheses: cluster centres per expected instance, the best by how
+    much of the segment they explain, given a coarse ICP (one stage at 0.1 D, coarse_iterations) and
+    scored; refined: the best coarse hypotheses per expected instance then given the full ICP; inlier: distance / D within which a segment
     point counts as explained; check_points: segment points used for that; model_points: dense model
     samples for ICP; score_tolerance: depth agreement / D for the depth-consistency score; duplicate:
     refined poses closer than this (ADD-S / D) are one instance; seed: patch sampling seed
     (estimates are deterministic)."""
 
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
-    hypotheses: int = 3
+    hypotheses: int = 10
+    coarse_iterations: int = 3
+    refined: int = 1
     inlier: float = 0.05
     check_points: int = 200
     model_points: int = 3000
@@ -259,9 +264,14 @@ class Estimator(PoseEstimator):
         """Fraction of ``points`` (S, 3) mm camera frame within ``inlier`` x D of the model surface
         placed at each pose T_m2c (H, 4, 4): a cheap first ranking of hypotheses before ICP.
         Returns: (H,)."""
+        return self.inliers(o, points, T_m2c).mean(axis=-1)
+
+    def inliers(self, o: ObjectModel, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
+        """Which of ``points`` (S, 3) mm lie within ``inlier`` x D of the model at each pose T_m2c
+        (H, 4, 4). Returns: (H, S) bool."""
         tol = self.config.inlier * o.info.diameter
         d, _ = o.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
-        return np.mean(d < tol, axis=-1)
+        return d < tol
 
     def depth_consistency(self, o: ObjectModel, T_m2c: np.ndarray, frame: FrameContext) -> float:
         """Fraction of the model's camera-facing surface points, projected into the image, whose
@@ -294,22 +304,37 @@ class Estimator(PoseEstimator):
         check = cloud[rng.choice(len(cloud), min(len(cloud), self.config.check_points), replace=False)]
         explained = self.explained(o, check, np.array([cl.T_m2c for cl in clusters]).reshape(-1, 4, 4))
         t2 = time.perf_counter()
-        hyps = []
+        coarse = []
         for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
-            cl = clusters[i]
-            res = refine_icp(o.cloud, cloud, cl.T_m2c)
-            score = res.fitness * self.depth_consistency(o, res.T_m2c, frame)
-            hyps.append((score, res.T_m2c, cl.support))
+            res = refine_icp(o.cloud, cloud, clusters[i].T_m2c, schedule=COARSE_SCHEDULE, iterations=self.config.coarse_iterations)
+            coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, clusters[i].support))
+        hyps = []
+        for _, T, support in self._distinct(o, coarse, self.config.refined * max_instances, check):
+            res = refine_icp(o.cloud, cloud, T)
+            hyps.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, support))
         t3 = time.perf_counter()
         timings.update(clustering=t2 - t1, icp=t3 - t2)
-        hyps.sort(key=lambda h: -h[0])
-        out: list[PoseEstimate] = []
-        for score, T, support in hyps:
-            if any(self._same_instance(o, T, e.T_m2c) for e in out):
+        return [PoseEstimate(obj_id, T, score, support, dict(timings))
+                for score, T, support in self._distinct(o, hyps, max_instances, check)]
+
+    def _distinct(self, o: ObjectModel, hyps: list[tuple[float, np.ndarray, int]], n: int,
+                  check: np.ndarray) -> list[tuple[float, np.ndarray, int]]:
+        """Up to ``n`` (score, T_m2c, support) hypotheses of distinct instances, best first: the best
+        score, then each time the best score discounted by the share of its inliers among ``check``
+        (S, 3) mm that the chosen poses already explain (a second instance must explain other points)."""
+        if not hyps:
+            return []
+        inl = self.inliers(o, check, np.array([h[1] for h in hyps]))
+        covered = np.zeros(len(check), bool)
+        out: list[tuple[float, np.ndarray, int]] = []
+        left = list(range(len(hyps)))
+        while left and len(out) < n:
+            gain = [hyps[i][0] * ((inl[i] & ~covered).sum() + 1e-9) / (inl[i].sum() + 1e-9) for i in left]
+            i = left.pop(int(np.argmax(gain)))
+            if any(self._same_instance(o, hyps[i][1], e[1]) for e in out):
                 continue
-            out.append(PoseEstimate(obj_id, T, score, support, dict(timings)))
-            if len(out) == max_instances:
-                break
+            out.append(hyps[i])
+            covered |= inl[i]
         return out
 
     def _same_instance(self, o: ObjectModel, T_a: np.ndarray, T_b: np.ndarray) -> bool:

@@ -74,7 +74,7 @@ def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp
     _, _, _, opt = load_checkpoint(folder, with_optimizer=True)
     assert int(opt["state"][0]["step"]) == 4  # AdamW's step count went on from 2
     # the rate of the last step: divided by 10 in epoch 2, still in its warm-up (step 4 of 100)
-    assert opt["param_groups"][0]["lr"] == pytest.approx(3e-4 * 0.1 * 4 / 100)
+    assert opt["param_groups"][0]["lr"] == pytest.approx(6e-4 * 0.1 * 4 / 100)
     with pytest.raises(ConfigError, match="lr_steps"):
         TrainOptions(epochs=2, lr_steps=(2,))
     after = load_file(str(folder / "weights.safetensors"))

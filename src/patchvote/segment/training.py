@@ -36,9 +36,9 @@ class TrainOptions:
     filter; jitter: colour-jitter strength in [0, 1); flip: horizontal flips; seed; time_limit_s:
     stop (with a checkpoint, resumable mid-epoch) once training has run this long."""
 
-    epochs: int = 10
+    epochs: int = 12
     batch: int = 2
-    lr: float = 3e-4
+    lr: float = 6e-4
     lr_steps: tuple[int, ...] = ()
     weight_decay: float = 1e-4
     warmup_steps: int = 100
