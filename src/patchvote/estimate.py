@@ -306,7 +306,8 @@ class Estimator(PoseEstimator):
         t2 = time.perf_counter()
         coarse = []
         for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
-            res = refine_icp(o.cloud, cloud, clusters[i].T_m2c, schedule=COARSE_SCHEDULE, iterations=self.config.coarse_iterations)
+            res = refine_icp(o.cloud, cloud, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
+                             iterations=self.config.coarse_iterations)
             coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, clusters[i].support))
         hyps = []
         for _, T, support in self._distinct(o, coarse, self.config.refined * max_instances, check):
