@@ -115,10 +115,6 @@ def _hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
-def _file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 # --------------------------------------------------------------------------------------------- data
 def _model_ids(models: Path) -> list[int]:
     return sorted(int(p.stem.split("_")[1]) for p in models.glob("obj_*.ply") if p.stem.split("_")[1].isdigit())
@@ -315,20 +311,16 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     from patchvote import metrics as M
     from patchvote.bop.results import read_results
     from patchvote.runner import MethodSpec, estimate_dataset, read_timings
+    from patchvote.train.checkpoint import file_sha256
 
     import torch
 
     _say(f"estimate {method} on {name} ({', '.join(map(str, obj_ids))}) -> {csv}")
-    threads = torch.get_num_threads()
-    try:  # the runner sets this process's torch threads for estimation; training gets them back
-        s = estimate_dataset(root, MethodSpec(method, source, obj_ids), "gt", csv, workers=workers, progress=True)
-        estimation_threads = torch.get_num_threads()
-    finally:
-        torch.set_num_threads(threads)
+    s = estimate_dataset(root, MethodSpec(method, source, obj_ids), "gt", csv, workers=workers, progress=True)
     if s.skips:
         _say(f"  {len(s.skips)} targets without a pose (e.g. {s.skips[0][2].reason})")
     eval_path = csv.with_name(csv.name + f".eval-{'-'.join(metrics)}.json")
-    sha = _file_sha256(csv)
+    sha = file_sha256(csv)
     result = json.loads(eval_path.read_text()) if eval_path.exists() else None
     if result is None or result.get("csv_sha256") != sha:
         _say(f"evaluate {method} on {name} ({', '.join(metrics)})")
@@ -337,7 +329,7 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
         io.save_json(eval_path, result)
     timings = read_timings(csv)
     wanted = set(obj_ids)
-    result["torch_threads"] = estimation_threads if workers == 1 else None
+    result["torch_threads"] = torch.get_num_threads() if workers == 1 else None  # worker processes use 1
     result["times"] = {str(o): [t["seconds"] for ts in timings.values() for t in ts if t["obj_id"] == o] for o in sorted(wanted)}
     return result
 

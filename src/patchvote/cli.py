@@ -250,9 +250,9 @@ def _segment_train(args) -> int:
             raise ConfigError(f"{dataset.models_dir / 'models_info.json'}: no objects")
         config = MaskRCNNConfig(args.backbone, obj_ids, args.min_size, args.max_size or args.min_size * 4 // 3,
                                 frozen_bn=bool(args.weights), trainable_layers=3 if args.weights else None)
-    lr_steps = args.lr_steps if args.lr_steps is not None else [round(0.75 * args.epochs)] if args.epochs >= 4 else []
+    lr_steps = None if args.lr_steps is None else tuple(args.lr_steps)
     state = train(dataset, args.out, config, TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                                            lr_steps=tuple(lr_steps), seed=args.seed),
+                                                            lr_steps=lr_steps, seed=args.seed),
                   weights=args.weights, resume=args.resume, scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")
     return 0
@@ -461,6 +461,9 @@ def _run_export_onnx(args) -> int:
     sizes = ", ".join(f"P={P} B={B}" for P, B in r.checked)
     print(f"{r.path}: opset 17, ONNX Runtime vs PyTorch max abs diff {r.max_abs_diff:.2e} ({sizes}); "
           f"object {r.metadata['obj_id']}, rotation {r.metadata['rotation']}")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------------ bench
 @command
 def _add_bench(sub) -> None:

@@ -23,7 +23,7 @@ from patchvote.geometry.mesh import Mesh, load_mesh, sample_surface
 from patchvote.geometry.se3 import invert, make_T, transform_points
 from patchvote.model.net import PatchVoteNet
 from patchvote.patches import Patches, cut_patches
-from patchvote.refine import ModelCloud, refine_icp
+from patchvote.refine import ModelCloud, refine_icp, scene_cloud
 from patchvote.segment.masks import object_cloud
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.voting import ClusterConfig, cluster_votes, votes
@@ -156,8 +156,8 @@ class PoseEstimator(abc.ABC):
 class EstimatorConfig:
     """cluster: vote aggregation; hypotheses: cluster centres per expected instance, the best by how
     much of the segment they explain, given a coarse ICP (one stage at 0.1 D, coarse_iterations) and
-    scored; refined: the best coarse hypotheses per expected instance then given the full ICP; inlier: distance / D within which a segment
-    point counts as explained; check_points: segment points used for that; model_points: dense model
+    scored; refined: the best coarse hypotheses per expected instance then given the full ICP;
+    inlier: distance / D within which a segment point counts as explained; check_points: segment points used for that; model_points: dense model
     samples for ICP; score_tolerance: depth agreement / D for the depth-consistency score; duplicate:
     refined poses closer than this (ADD-S / D) are one instance; seed: patch sampling seed
     (estimates are deterministic)."""
@@ -304,14 +304,15 @@ class Estimator(PoseEstimator):
         check = cloud[rng.choice(len(cloud), min(len(cloud), self.config.check_points), replace=False)]
         explained = self.explained(o, check, np.array([cl.T_m2c for cl in clusters]).reshape(-1, 4, 4))
         t2 = time.perf_counter()
+        scene = scene_cloud(cloud, o.info.diameter)
         coarse = []
         for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
-            res = refine_icp(o.cloud, cloud, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
+            res = refine_icp(o.cloud, scene, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
                              iterations=self.config.coarse_iterations)
             coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, clusters[i].support))
         hyps = []
         for _, T, support in self._distinct(o, coarse, self.config.refined * max_instances, check):
-            res = refine_icp(o.cloud, cloud, T)
+            res = refine_icp(o.cloud, scene, T)
             hyps.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, support))
         t3 = time.perf_counter()
         timings.update(clustering=t2 - t1, icp=t3 - t2)

@@ -12,7 +12,7 @@ import open3d as o3d
 
 from patchvote.geometry.se3 import invert
 
-__all__ = ["ModelCloud", "IcpResult", "refine_icp"]
+__all__ = ["ModelCloud", "IcpResult", "scene_cloud", "refine_icp"]
 
 # Correspondence distances of the coarse-to-fine schedule, as fractions of the object diameter.
 SCHEDULE = (0.1, 0.05, 0.025)
@@ -41,18 +41,21 @@ class IcpResult:
     rmse: float
 
 
-def refine_icp(model: ModelCloud, scene_points: np.ndarray, T_m2c: np.ndarray, schedule: tuple[float, ...] = SCHEDULE,
-               iterations: int = 10, voxel: float = 0.05) -> IcpResult:
+def scene_cloud(scene_points: np.ndarray, diameter: float, voxel: float = 0.05) -> o3d.geometry.PointCloud:
+    """A segment prepared once for the ICPs of all its hypotheses. Args: scene_points (N, 3) mm, camera
+    frame; diameter: the object's, mm; voxel: down-sampling size / diameter (0 = none)."""
+    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(scene_points, dtype=np.float64)))
+    return scene.voxel_down_sample(voxel * diameter) if voxel > 0 else scene
+
+
+def refine_icp(model: ModelCloud, scene: o3d.geometry.PointCloud, T_m2c: np.ndarray,
+               schedule: tuple[float, ...] = SCHEDULE, iterations: int = 10) -> IcpResult:
     """Refine a pose.
 
-    Args: model; scene_points (N, 3) mm, camera frame (the object's segment); T_m2c (4, 4) initial
-    pose; schedule: correspondence distances / diameter; iterations per stage; voxel: scene
-    down-sampling size / diameter (0 = none).
+    Args: model; scene: the object's segment (``scene_cloud``); T_m2c (4, 4) initial pose; schedule:
+    correspondence distances / diameter; iterations per stage.
     Returns: IcpResult.
     """
-    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(scene_points, dtype=np.float64)))
-    if voxel > 0:
-        scene = scene.voxel_down_sample(voxel * model.diameter)
     T_c2m = invert(T_m2c)
     result = None
     criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from patchvote.bop.dataset import BopDataset, Frame
-from patchvote.bop.io import atomic_write, save_json
+from patchvote.bop.io import atomic_write, save_json, save_rgb
 from patchvote.bop.results import ResultRow, read_results
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.metrics import add_or_adi, check_rows, match_greedy
@@ -49,16 +49,6 @@ def colormap_depth(depth: np.ndarray) -> np.ndarray:
     img = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
     img[~valid] = 0
     return img
-
-
-def _write_png(path: Path, rgb: np.ndarray) -> None:
-    bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
-
-    def write(tmp: Path) -> None:
-        if not cv2.imwrite(str(tmp), bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-            raise OSError(f"cannot write {path}")
-
-    atomic_write(path, write)
 
 
 # ------------------------------------------------------------------------------------------- overlays
@@ -202,7 +192,7 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
         verdicts = judge(rows_i, frame if has_gt else None, meshes, symmetric, diameters, add_th)
         gt = [(x.obj_id, x.T_m2c) for x in frame.instances if x.obj_id in meshes]
         name = f"{scene_id:06d}_{im_id:06d}.png"
-        _write_png(out / name, overlay(image, frame.K, renderer, rows_i, verdicts, gt))
+        save_rgb(out / name, overlay(image, frame.K, renderer, rows_i, verdicts, gt))
         poses = [{"obj_id": v.obj_id, "score": v.score, "add_over_d": v.error, "gt_id": v.gt_id, "correct": v.correct}
                  for v in verdicts]
         for v in verdicts:

@@ -19,7 +19,7 @@ from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals
 from patchvote.geometry.se3 import invert, transform_points
-from patchvote.refine import refine_icp
+from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["FPFHConfig", "FPFHEstimator"]
 
@@ -158,7 +158,8 @@ class FPFHEstimator(PoseEstimator):
                         reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria)
                     coarse.append(invert(np.asarray(ransac.transformation, dtype=np.float64)))
             mid = time.perf_counter()
-            icp = max((refine_icp(model.icp, rest, T) for T in coarse), key=lambda r: r.fitness)
+            rest_cloud = scene_cloud(rest, model.icp.diameter)
+            icp = max((refine_icp(model.icp, rest_cloud, T) for T in coarse), key=lambda r: r.fitness)
             end = time.perf_counter()
             timings = {"features": features if not out else 0.0, "ransac": mid - start, "icp": end - mid}
             share = icp.fitness * len(rest) / len(cloud)  # ICP fitness as a share of the whole object cloud

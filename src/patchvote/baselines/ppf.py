@@ -19,7 +19,7 @@ from patchvote.baselines.instances import ObjectModel, distinct_instances, fit_m
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
-from patchvote.refine import refine_icp
+from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["PPFConfig", "PPFEstimator"]
 
@@ -106,7 +106,8 @@ class PPFEstimator(PoseEstimator):
             raise EstimationError("the PPF detector returned no hypothesis")
         start = time.perf_counter()
         poses = poses[: cfg.hypotheses * max_instances]
-        refined = [refine_icp(model.icp, cloud, np.asarray(p.pose, dtype=np.float64)) for p in poses]
+        scene = scene_cloud(cloud, model.icp.diameter)
+        refined = [refine_icp(model.icp, scene, np.asarray(p.pose, dtype=np.float64)) for p in poses]
         best = distinct_instances(model, refined, max_instances, cfg.min_separation)
         icp = time.perf_counter() - start
         return [PoseEstimate(obj_id, refined[i].T_m2c, float(np.clip(refined[i].fitness, 0.0, 1.0)), int(poses[i].numVotes),

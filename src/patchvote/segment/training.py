@@ -4,8 +4,9 @@ Targets come from ``mask_visib``: one instance per annotated object whose visibl
 least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; its box is the mask's
 tight box, its label the object's class index. Augmentation: colour jitter (brightness, contrast,
 saturation) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
-learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written (atomically) after every epoch, and when training is interrupted
-(Ctrl-C) or reaches its time limit; ``resume`` continues from it, mid-epoch if need be.
+learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
+(atomically) after every epoch, and when training is interrupted (Ctrl-C) or reaches its time limit;
+``resume`` continues from it, mid-epoch if need be.
 """
 from __future__ import annotations
 
@@ -31,15 +32,16 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TrainOptions:
     """epochs: total epochs (a resumed run continues up to it); batch: images per step; lr: AdamW
-    learning rate; lr_steps: epochs from which lr is divided by 10 (once per step passed);
-    weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance
-    filter; jitter: colour-jitter strength in [0, 1); flip: horizontal flips; seed; time_limit_s:
-    stop (with a checkpoint, resumable mid-epoch) once training has run this long."""
+    learning rate; lr_steps: epochs from which lr is divided by 10 (once per step passed; None: at
+    3/4 of the epochs when there are at least 4, see ``steps``);
+    weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance filter; jitter:
+    colour-jitter strength in [0, 1); flip: horizontal flips; seed; time_limit_s: stop (with a
+    checkpoint, resumable mid-epoch) once training has run this long."""
 
     epochs: int = 12
     batch: int = 2
     lr: float = 6e-4
-    lr_steps: tuple[int, ...] = ()
+    lr_steps: tuple[int, ...] | None = None
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     min_visib: float = 0.1
@@ -54,8 +56,15 @@ class TrainOptions:
             raise ConfigError(f"epochs, batch and lr must be positive, got {self.epochs}, {self.batch}, {self.lr}")
         if not 0 <= self.jitter < 1:
             raise ConfigError(f"jitter: expected a value in [0, 1), got {self.jitter}")
-        if any(not 0 < e < self.epochs for e in self.lr_steps):
+        if any(not 0 < e < self.epochs for e in self.steps):
             raise ConfigError(f"lr_steps: expected epochs between 1 and {self.epochs - 1}, got {self.lr_steps}")
+
+    @property
+    def steps(self) -> tuple[int, ...]:
+        """The epochs from which the learning rate is divided by 10."""
+        if self.lr_steps is not None:
+            return self.lr_steps
+        return (round(0.75 * self.epochs),) if self.epochs >= 4 else ()
 
 
 def frame_targets(frame: Frame, class_of: dict[int, int], min_visib: float = 0.1, min_pixels: int = 32) -> dict[str, torch.Tensor]:
@@ -164,7 +173,7 @@ def train(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, o
                                             gen, opt.jitter, opt.flip)
                     images.append(image)
                     targets.append(target)
-                decay = 0.1 ** sum(epoch >= e for e in opt.lr_steps)
+                decay = 0.1 ** sum(epoch >= e for e in opt.steps)
                 for g in optimizer.param_groups:
                     g["lr"] = opt.lr * decay * min(1.0, (state.step + 1) / max(opt.warmup_steps, 1))
                 losses = model(images, targets)
