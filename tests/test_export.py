@@ -46,9 +46,9 @@ def test_onnx_on_real_patches_gives_the_same_votes(exported):
     with torch.no_grad():
         ref = net(*x)
     got = torch.from_numpy(run_onnx(report.path, x))
-    R_ref, t_ref = net.decode(ref)
-    R_got, t_got = net.decode(got)
+    (R_ref, t_ref, c_ref), (R_got, t_got, c_got) = net.decode(ref), net.decode(got)
     assert torch.allclose(R_got, R_ref, atol=1e-4) and torch.allclose(t_got, t_ref, atol=1e-4)
+    assert torch.allclose(c_got, c_ref, atol=1e-4)
 
 
 def test_onnx_file_declares_names_dynamic_axes_and_decoding(exported):

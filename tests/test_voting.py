@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from patchvote.geometry.rotations import rotation_angle
@@ -65,3 +66,21 @@ def test_min_votes_drops_small_clusters_and_empty_input():
     assert cluster_votes(np.zeros((0, 4, 4)), D, ClusterConfig(), rng) == []
     clusters = cluster_votes(_random(20, rng), D, ClusterConfig(min_votes=3), rng)
     assert all(c.support >= 3 for c in clusters)
+
+
+def test_weights_decide_which_cluster_wins_and_unit_weights_change_nothing():
+    rng = np.random.default_rng(5)
+    a, b = _random(2, rng)
+    P = np.concatenate([_noisy(a, 12, rng), _noisy(b, 8, rng)])
+    plain = cluster_votes(P, D, ClusterConfig(), np.random.default_rng(0))
+    ones = cluster_votes(P, D, ClusterConfig(), np.random.default_rng(0), np.ones(len(P)))
+    assert [c.support for c in plain] == [c.support for c in ones]
+    np.testing.assert_allclose(plain[0].T_m2c, ones[0].T_m2c)
+    # the 8 votes of b made confident (weight 1) and the 12 of a doubtful (0.25): b comes first
+    w = np.r_[np.full(12, 0.25), np.ones(8)]
+    weighted = cluster_votes(P, D, ClusterConfig(), np.random.default_rng(0), w)
+    assert np.linalg.norm(weighted[0].T_m2c[:3, 3] - b[:3, 3]) < 5
+    assert weighted[0].support == pytest.approx(8.0) and weighted[1].support == pytest.approx(3.0)
+    # votes of zero weight support nothing
+    only_b = cluster_votes(P, D, ClusterConfig(), np.random.default_rng(0), np.r_[np.zeros(12), np.ones(8)])
+    assert all(np.linalg.norm(c.T_m2c[:3, 3] - a[:3, 3]) > 5 for c in only_b)

@@ -10,13 +10,19 @@ Stages, each reused when its output is present and complete, so a killed run res
      ``scene_gt.json`` (LM-O test scene 2) when there is one (``--layout lmo-gt``), else a random
      cluttered layout, plus distractors.
    - ``bin``: bin-picking style: ``BIN_INSTANCES`` copies of the first object and two distractors.
+     It is estimated twice: with each instance's own mask (``bin``), and with one mask per object and
+     image, the union of its instances' visible masks (``bin-merged``, ``OUT/data/bin/merged_masks.json``):
+     the paper's semantic segmentation, where the votes must separate the instances.
    The targets (``test_targets_bop19.json``) are restricted to the benchmarked objects; the generator's
    own list is kept as ``test_targets_all.json``.
-2. Training (``OUT/checkpoints/CONFIG_HASH/obj_XXXXXX``): 3DPVNet per object, resumed or reused.
+2. Training (``OUT/checkpoints/CONFIG_HASH/obj_XXXXXX``): 3DPVNet per object, resumed or reused,
+   ``workers`` objects at a time.
 3. Estimation (``OUT/results/DATASET/METHOD-HASH/METHOD_DATASET-test.csv``, GT visible masks), with
    the runner's per-target timings; HASH names the method's configuration.
-4. Evaluation (``…csv.eval.json``, reused while the CSV is unchanged): ADD(-S)@0.1d, F1, BOP19 AR.
-5. Report: one table, ``OUT/results.json`` (every number), PNG plots, and the RESULTS.md page.
+4. Evaluation (``…csv.eval.json``, reused while the CSV is unchanged): ADD(-S)@0.1d, F1, BOP19 AR,
+   each accuracy with its 95 % Wilson interval.
+5. Report: the table pooled over every ground truth, the table per object, ``OUT/results.json``
+   (every number), PNG plots, and the page ``results_md`` when asked for.
 
 Time per object: the wall time of one target (cutting its cloud from the mask and estimating it),
 seconds, from the runner's ``.timings.jsonl``.
@@ -44,8 +50,10 @@ from patchvote.errors import ConfigError
 __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "run_bench", "format_bench_table",
            "dataset_configs", "train_config", "ablation_configs", "machine_info"]
 
-DATASETS = ("lm", "lmo", "bin")
-DATASET_TITLES = {"lm": "LM-style (unoccluded)", "lmo": "LM-O-style (occluded)", "bin": "bin-picking (multi-instance)"}
+# What is estimated: (name, dataset, masks); "merged" = one mask per object and image.
+RUNS = (("lm", "lm", "gt"), ("lmo", "lmo", "gt"), ("bin", "bin", "gt"), ("bin-merged", "bin", "merged"))
+DATASET_TITLES = {"lm": "LM-style (unoccluded)", "lmo": "LM-O-style (occluded)", "bin": "bin-picking (multi-instance)",
+                  "bin-merged": "bin-picking, one mask for all instances"}
 METHODS = ("3dpvnet", "ppf", "fpfh")
 BASELINES = ("ppf", "fpfh")
 LM_MIN_VISIB = 0.9
@@ -227,6 +235,28 @@ def make_datasets(cfg: BenchConfig, obj_ids: tuple[int, ...], available: list[in
     return out
 
 
+def merged_masks(root: Path, obj_ids: tuple[int, ...]) -> Path:
+    """Write (or reuse) ROOT/merged_masks.json: for each target image and object, one segmentation
+    that is the union of the visible masks of all its instances (score 1), as a semantic segmentation
+    network gives. Returns: the file."""
+    from patchvote.segment.coco import Segmentation, write_segmentations
+
+    path = root / "merged_masks.json"
+    if path.exists():
+        return path
+    ds = BopDataset(root)
+    segs = []
+    for t in io.load_test_targets(root / "test_targets_bop19.json"):
+        if t["obj_id"] not in obj_ids:
+            continue
+        frame = ds.frame(t["scene_id"], t["im_id"], load_rgb=False, load_masks=True)
+        masks = [i.mask_visib for i in frame.instances if i.obj_id == t["obj_id"] and i.mask_visib is not None]
+        if masks:
+            segs.append(Segmentation.from_mask(t["scene_id"], t["im_id"], t["obj_id"], 1.0, np.logical_or.reduce(masks)))
+    write_segmentations(path, segs)
+    return path
+
+
 # ------------------------------------------------------------------------------------------ training
 def train_config(cfg: BenchConfig) -> Config:
     """3DPVNet's configuration for the benchmark: the 'fast' preset (TINY_TRAIN with --tiny),
@@ -262,27 +292,32 @@ def _train_seconds(folder: Path) -> float | None:
     return total + prev
 
 
-def ensure_trained(models: Path, obj_id: int, root: Path, tcfg: Config, infos: dict) -> dict:
-    """Train 3DPVNet for one object into ``root`` unless a complete checkpoint of ``tcfg`` is there
-    (an interrupted one is resumed). Returns: {"folder", "epochs", "seconds", "reused"}."""
+def ensure_trained(models: Path, obj_ids: tuple[int, ...], root: Path, tcfg: Config, infos: dict, workers: int = 1) -> dict:
+    """Train 3DPVNet for each object into ``root`` unless a complete checkpoint of ``tcfg`` is there
+    (an interrupted one is resumed), ``workers`` objects at a time.
+    Returns: obj_id (str) -> {"folder", "epochs", "seconds", "reused"}."""
+    from patchvote.train.catalog import train_objects
     from patchvote.train.checkpoint import checkpoint_dir
-    from patchvote.train.loop import train
 
-    folder = checkpoint_dir(root, obj_id)
-    cfg_file = folder / "config.json"
-    reused = False
-    if cfg_file.exists():
-        meta = json.loads(cfg_file.read_text())
-        if Config.from_dict(meta["config"]) != tcfg:
-            raise ConfigError(f"bench: {cfg_file} holds another configuration than the one asked for")
-        reused = meta["epoch"] >= tcfg.train.epochs - 1
-    if reused:
-        _say(f"train obj {obj_id}: reusing {folder}")
-    else:
-        _say(f"train obj {obj_id}: {tcfg.train.epochs} epochs into {folder}")
+    reused = {}
+    for o in obj_ids:
+        cfg_file = checkpoint_dir(root, o) / "config.json"
+        reused[o] = False
+        if cfg_file.exists():
+            meta = json.loads(cfg_file.read_text())
+            if Config.from_dict(meta["config"]) != tcfg:
+                raise ConfigError(f"bench: {cfg_file} holds another configuration than the one asked for")
+            reused[o] = meta["epoch"] >= tcfg.train.epochs - 1
+    todo = [o for o in obj_ids if not reused[o]]
+    for o in obj_ids:
+        _say(f"train obj {o}: " + ("reusing " if reused[o] else f"{tcfg.train.epochs} epochs into ") + str(checkpoint_dir(root, o)))
+    if todo:
         io.save_json(root / "bench_config.json", tcfg.to_dict())
-        train(models / f"obj_{obj_id:06d}.ply", obj_id, infos[obj_id], root, tcfg, resume=True, progress=True)
-    return {"folder": str(folder), "epochs": tcfg.train.epochs, "seconds": _train_seconds(folder), "reused": reused}
+        failed = [r for r in train_objects(models, infos, todo, root, tcfg, workers=workers, resume=True) if r.error]
+        if failed:
+            raise ConfigError(f"bench: training failed for object {failed[0].obj_id}: {failed[0].error}")
+    return {str(o): {"folder": str(checkpoint_dir(root, o)), "epochs": tcfg.train.epochs,
+                     "seconds": _train_seconds(checkpoint_dir(root, o)), "reused": reused[o]} for o in obj_ids}
 
 
 # ---------------------------------------------------------------------------------------- estimation
@@ -305,9 +340,10 @@ def _percentile(x: list[float], q: float) -> float | None:
 
 
 def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_ids: tuple[int, ...], csv: Path,
-                          metrics: tuple[str, ...], workers: int) -> dict:
-    """Estimate (resuming ``csv``) and evaluate (reusing ``csv.eval.json`` while the CSV is unchanged).
-    Returns: the evaluation dict with ``times`` (per-target seconds) added."""
+                          metrics: tuple[str, ...], workers: int, masks: str = "gt") -> dict:
+    """Estimate (resuming ``csv``; ``masks`` as ``patchvote estimate --masks``) and evaluate (reusing
+    ``csv.eval.json`` while the CSV is unchanged). Returns: the evaluation dict with ``times``
+    (per-target seconds) added."""
     from patchvote import metrics as M
     from patchvote.bop.results import read_results
     from patchvote.runner import MethodSpec, estimate_dataset, read_timings
@@ -316,7 +352,7 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     import torch
 
     _say(f"estimate {method} on {name} ({', '.join(map(str, obj_ids))}) -> {csv}")
-    s = estimate_dataset(root, MethodSpec(method, source, obj_ids), "gt", csv, workers=workers, progress=True)
+    s = estimate_dataset(root, MethodSpec(method, source, obj_ids), masks, csv, workers=workers, progress=True)
     if s.skips:
         _say(f"  {len(s.skips)} targets without a pose (e.g. {s.skips[0][2].reason})")
     eval_path = csv.with_name(csv.name + f".eval-{'-'.join(metrics)}.json")
@@ -335,18 +371,24 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
 
 
 def _summary(result: dict) -> dict:
-    """The table's numbers of one (dataset, method): mean over objects, fractions; times in seconds."""
-    mean = result["mean"]
+    """The table's numbers of one (dataset, method), pooled over every ground truth (``all``), with
+    95 % Wilson intervals, and per object; fractions; times in seconds."""
+    pooled = result["all"]
     times = [t for ts in result["times"].values() for t in ts]
-    bop = mean.get("bop") or {}
-    return {"add": (mean.get("add") or {}).get("accuracy"), "add_auc": (mean.get("add") or {}).get("auc"),
-            "f1": (mean.get("f1") or {}).get("f1") if result.get("multi_instance") else None,
+    bop = pooled.get("bop") or {}
+    add, f1 = pooled.get("add") or {}, (pooled.get("f1") or {}) if result.get("multi_instance") else {}
+
+    def obj(v: dict, o: str) -> dict:
+        a, f = v.get("add") or {}, v.get("f1") or {}
+        return {"add": a.get("accuracy"), "add_ci": a.get("ci95"), "ar": (v.get("bop") or {}).get("ar"),
+                "f1": f.get("f1"), "recall": f.get("recall"), "recall_ci": f.get("recall_ci95"),
+                "precision": f.get("precision"), "precision_ci": f.get("precision_ci95"), "n_gt": v["n_gt"], "time_median_s": _percentile(result["times"].get(o, []), 50)}
+
+    return {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "add_auc": add.get("auc"), "n_gt": pooled["n_gt"],
+            "f1": f1.get("f1"), "precision_ci": f1.get("precision_ci95"), "recall_ci": f1.get("recall_ci95"),
             "ar_vsd": bop.get("ar_vsd"), "ar_mssd": bop.get("ar_mssd"), "ar_mspd": bop.get("ar_mspd"), "ar": bop.get("ar"),
             "time_median_s": _percentile(times, 50), "time_p95_s": _percentile(times, 95), "timed_targets": len(times),
-            "per_object": {o: {"add": (v.get("add") or {}).get("accuracy"), "ar": (v.get("bop") or {}).get("ar"),
-                               "f1": (v.get("f1") or {}).get("f1"), "n_gt": v["n_gt"],
-                               "time_median_s": _percentile(result["times"].get(o, []), 50)}
-                           for o, v in result["objects"].items() if o in result["times"]}}
+            "per_object": {o: obj(v, o) for o, v in result["objects"].items() if o in result["times"]}}
 
 
 def _compare(ours: dict, base: dict) -> dict:
@@ -364,6 +406,11 @@ def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 
 
+def _ci(x, ci) -> str:
+    """A percentage and its interval: '83.2 [78.1-87.4]'."""
+    return _pct(x) if x is None or ci is None else f"{100 * x:.1f} [{100 * ci[0]:.1f}-{100 * ci[1]:.1f}]"
+
+
 def _ms(x) -> str:
     return "-" if x is None else f"{1000 * x:.0f}"
 
@@ -373,29 +420,59 @@ def _secs(x) -> str:
 
 
 def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
-    head = ["dataset", "method", "ADD(-S)@0.1d", "F1", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "t med ms", "t p95 ms",
+    head = ["dataset", "method", "ADD(-S)@0.1d [95% CI]", "F1", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "t med ms", "t p95 ms",
             "3DPVNet speed-up", "3DPVNet dADD", "3DPVNet dAR"]
     rows = []
     for ds, methods in results["results"].items():
         for m, s in methods.items():
             c = results["comparison"].get(ds, {}).get(m, {})
             diff = (lambda k: "-" if c.get(k) is None else f"{100 * c[k]:+.1f}")
-            rows.append([ds, m, _pct(s["add"]), _pct(s["f1"]), _pct(s["ar_vsd"]), _pct(s["ar_mssd"]), _pct(s["ar_mspd"]),
+            rows.append([ds, m, _ci(s["add"], s.get("add_ci")), _pct(s["f1"]), _pct(s["ar_vsd"]), _pct(s["ar_mssd"]), _pct(s["ar_mspd"]),
                          _pct(s["ar"]), _ms(s["time_median_s"]), _ms(s["time_p95_s"]),
                          "-" if c.get("speedup") is None else f"{c['speedup']:.1f}x", diff("add_diff"), diff("ar_diff")])
     return head, rows
 
 
-def format_bench_table(results: dict, markdown: bool = False) -> str:
-    """The side-by-side table of a bench ``results`` dict: per dataset and method, accuracies in
-    percent, median and p95 time per object in ms, and on each baseline's row 3DPVNet's speed-up
-    (baseline time / 3DPVNet time) and accuracy differences (3DPVNet - baseline, points)."""
-    head, rows = _table_rows(results)
+def _object_rows(results: dict) -> tuple[list[str], list[list[str]]]:
+    methods = [m for m in METHODS if any(m in r for r in results["results"].values())]
+    head = ["dataset", "object", "n_gt"] + [f"{m} {k}" for m in methods for k in ("ADD(-S) / F1 [95% CI]", "AR")]
+    rows = []
+    for ds, by_method in results["results"].items():
+        objs = sorted({o for s in by_method.values() for o in s["per_object"]}, key=int)
+        for o in objs:
+            cells = [ds, o, str(next(s["per_object"][o]["n_gt"] for s in by_method.values() if o in s["per_object"]))]
+            for m in methods:
+                v = by_method.get(m, {}).get("per_object", {}).get(o)
+                if v is None:
+                    cells += ["-", "-"]
+                elif v["f1"] is not None and ds.startswith("bin"):  # F1, with the recall's interval
+                    cells += [f"F1 {_pct(v['f1'])}, recall {_ci(v['recall'], v['recall_ci'])}", _pct(v["ar"])]
+                else:
+                    cells += [_ci(v["add"], v["add_ci"]), _pct(v["ar"])]
+            rows.append(cells)
+    return head, rows
+
+
+def _format(head: list[str], rows: list[list[str]], markdown: bool) -> str:
     if markdown:
         return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows])
     widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     fmt = lambda r: "  ".join(c.rjust(w) if i > 1 else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
     return "\n".join([fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows])
+
+
+def format_bench_table(results: dict, markdown: bool = False) -> str:
+    """The side-by-side table of a bench ``results`` dict: per dataset and method, accuracies in
+    percent pooled over every ground truth (ADD(-S) with its 95 % Wilson interval), median and p95
+    time per object in ms, and on each baseline's row 3DPVNet's speed-up (baseline time / 3DPVNet
+    time) and accuracy differences (3DPVNet - baseline, points)."""
+    return _format(*_table_rows(results), markdown)
+
+
+def format_object_table(results: dict, markdown: bool = False) -> str:
+    """The per-object table: for each dataset and object, each method's ADD(-S) accuracy (F1 on the
+    bin-picking runs, with the recall's interval) and AR, percent, with 95 % Wilson intervals."""
+    return _format(*_object_rows(results), markdown)
 
 
 def machine_info() -> dict:
@@ -517,7 +594,8 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     how = {"lm": f"objects on a table, 2 distractors, camera 45-85 deg above it; only targets >= {LM_MIN_VISIB:g} visible",
            "lmo": "all models together with the real LM-O test scene 2 poses, 3 distractors"
            if results["datasets"]["lmo"]["synth"]["layout"] == "lmo-gt" else "all models together in a random cluttered layout, 4 distractors",
-           "bin": f"{results['datasets']['bin']['synth']['instances']} instances of object {results['objects'][0]}, 2 distractors, camera 60-90 deg"}
+           "bin": f"{results['datasets']['bin']['synth']['instances']} instances of object {results['objects'][0]}, 2 distractors, "
+                  "camera 60-90 deg; estimated with each instance's mask (bin) and with one mask for all (bin-merged)"}
     for name, d in results["datasets"].items():
         lines.append(f"| {d['title']} | {d['images']} | {d['targets']} | {d['gt']} | {_pct(d['visib_mean'])} % | "
                      f"{_pct(d['visib_min'])} % | {how[name]} |")
@@ -528,7 +606,11 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
               "object: wall time of one target (cloud cut from its mask + estimation), median and 95th percentile. On a "
               "baseline's row: 3DPVNet's speed-up (baseline median time / 3DPVNet's) and its accuracy differences "
               "(3DPVNet − baseline, points).", "",
-              format_bench_table(results, markdown=True), ""]
+              format_bench_table(results, markdown=True), "",
+              "### Per object", "",
+              "ADD(-S) accuracy at 0.1·d with its 95 % Wilson interval (F1 and the recall's interval on the "
+              "bin-picking runs) and BOP19 AR, percent.", "",
+              format_object_table(results, markdown=True), ""]
     if tr.get("main"):
         secs = [t["seconds"] for t in tr["main"].values() if t["seconds"] is not None]
         lines += [f"3DPVNet training: {tr['epochs']} epochs per object, {np.mean(secs) / 60:.1f} min per object on average "
@@ -578,20 +660,21 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     results["training"] = {"epochs": tcfg.train.epochs, "config": tcfg.to_dict()}
     main_root = out / "checkpoints" / _hash(tcfg.to_dict())
     if "3dpvnet" in cfg.methods:
-        results["training"]["main"] = {str(o): ensure_trained(models, o, main_root, tcfg, infos) for o in obj_ids}
+        results["training"]["main"] = ensure_trained(models, obj_ids, main_root, tcfg, infos, cfg.workers)
 
     results["results"], results["comparison"], evals = {}, {}, {}
-    for name in DATASETS:
-        root = Path(results["datasets"][name]["path"])
-        ids = obj_ids[:1] if name == "bin" else obj_ids
+    for name, data, masks in RUNS:
+        root = Path(results["datasets"][data]["path"])
+        ids = obj_ids[:1] if data == "bin" else obj_ids
+        masks_spec = str(merged_masks(root, ids)) if masks == "merged" else masks
         results["results"][name] = {}
         for method in (m for m in METHODS if m in cfg.methods):
             source = str(main_root) if method == "3dpvnet" else str(root / "models")
             folder = out / "results" / name / f"{method}-{_method_hash(method, tcfg)}"
-            ev = estimate_and_evaluate(name, root, method, source, ids, folder / f"{method}_{name}-test.csv",
-                                       ("add", "f1", "bop"), cfg.workers)
+            ev = estimate_and_evaluate(name, root, method, source, ids, folder / f"{method}_{data}-test.csv",
+                                       ("add", "f1", "bop"), cfg.workers, masks_spec)
             evals[(name, method)] = ev
-            results["results"][name][method] = {**_summary(ev), "csv": str(folder / f"{method}_{name}-test.csv"),
+            results["results"][name][method] = {**_summary(ev), "csv": str(folder / f"{method}_{data}-test.csv"),
                                                 "torch_threads": ev["torch_threads"]}
         ours = results["results"][name].get("3dpvnet")
         results["comparison"][name] = {b: _compare(ours, results["results"][name][b])
@@ -602,12 +685,13 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
 
     results["wall_seconds"] = time.perf_counter() - start
     results["table"] = format_bench_table(results)
+    results["object_table"] = format_object_table(results)
     plots = make_plots(results, out)
     results["plots"] = [str(p) for p in plots]
     if cfg.results_md:
         results["results_md"] = str(write_results_md(results, plots, Path(cfg.results_md)))
     io.save_json(out / "results.json", results)
-    print(results["table"], flush=True)
+    print(results["table"] + "\n\n" + results["object_table"], flush=True)
     _say(f"wrote {out / 'results.json'}" + (f" and {cfg.results_md}" if cfg.results_md else "")
          + f"; {results['wall_seconds'] / 60:.1f} min")
     return results
@@ -624,7 +708,7 @@ def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos
         h = _hash(tcfg.to_dict())
         if h not in done:
             root = out / "checkpoints" / h
-            trained = ensure_trained(models, obj_id, root, tcfg, infos)
+            trained = ensure_trained(models, (obj_id,), root, tcfg, infos)[str(obj_id)]
             folder = out / "ablations" / f"3dpvnet-{_method_hash('3dpvnet', tcfg)}"
             ev = estimate_and_evaluate("lmo", lmo, "3dpvnet", str(root), (obj_id,), folder / "3dpvnet_lmo-test.csv",
                                        ("add",), cfg.workers)

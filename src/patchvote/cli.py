@@ -50,21 +50,27 @@ def main(argv: list[str] | None = None) -> int:
 # ------------------------------------------------------------------------------------------------ train
 @command
 def _train(sub) -> None:
-    p = sub.add_parser("train", help="train 3DPVNet for one object from its CAD model",
+    p = sub.add_parser("train", help="train 3DPVNet for one object, or a catalogue, from the CAD models",
                        description="Train 3DPVNet from a BOP models folder (models_info.json + obj_XXXXXX.ply). "
-                                   "Writes CKPTS/obj_XXXXXX/{weights.safetensors, config.json, model.ply, metrics.jsonl}.")
+                                   "Writes CKPTS/obj_XXXXXX/{weights.safetensors, config.json, model.ply, metrics.jsonl} "
+                                   "for each object.")
     p.add_argument("--models", required=True, help="BOP models folder")
-    p.add_argument("--obj-id", type=int, required=True)
+    p.add_argument("--obj-id", required=True, help="an object id, several (1,5,6) or 'all' (every model of the folder)")
     p.add_argument("--out", required=True, help="checkpoints root folder")
     p.add_argument("--preset", choices=["fast", "paper"], default="fast")
     p.add_argument("--epochs", type=int, help="training epochs (the preset's learning-rate steps move in proportion)")
+    p.add_argument("--minutes", type=float, help="wall-clock budget per object: the schedule is scaled to the epochs "
+                                                 "that fit, measured on the first epoch")
     p.add_argument("--views", type=int, help="rendered training views (data.views)")
     p.add_argument("--source", choices=["views", "model", "both"], help="training patches (data.source)")
     p.add_argument("--fusion", choices=["wnff", "concat", "none"])
     p.add_argument("--neighbours", type=int, help="k (paper: 8)")
     p.add_argument("--rotation", choices=["rot6d", "axis-angle"])
+    p.add_argument("--hypotheses", type=int, help="poses each patch votes for, M (paper: 1)")
     p.add_argument("--seed", type=int)
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--workers", type=int, default=1, help="objects trained at once, one process and one thread each")
+    p.add_argument("--ray-address", help="train the objects as tasks of a Ray cluster ('local' starts one here)")
+    p.add_argument("--resume", action="store_true", help="continue interrupted objects; complete ones are kept")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_train)
 
@@ -75,26 +81,41 @@ def _run_train(args) -> int:
     from patchvote.bop.io import load_models_info
     from patchvote.config import Config
     from patchvote.errors import ConfigError
-    from patchvote.train.loop import train
+    from patchvote.train.catalog import train_objects
 
     models = Path(args.models)
     infos = load_models_info(models / "models_info.json")
-    if args.obj_id not in infos:
+    if args.obj_id.strip() == "all":
+        obj_ids = sorted(o for o in infos if (models / f"obj_{o:06d}.ply").is_file())
+    else:
+        try:
+            obj_ids = _int_list(args.obj_id)
+        except argparse.ArgumentTypeError as e:
+            raise ConfigError(f"--obj-id: {e}; or 'all'") from None
+    unknown = [o for o in obj_ids if o not in infos]
+    if not obj_ids or unknown:
         raise ConfigError(f"--obj-id {args.obj_id}: not in {models / 'models_info.json'} (known: {sorted(infos)})")
+    if args.workers < 1:
+        raise ConfigError(f"--workers: expected at least 1, got {args.workers}")
     pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
     cfg = Config.preset(args.preset).replace(
         train=pick(seed=args.seed), data=pick(views=args.views, source=args.source),
-        net=pick(fusion=args.fusion, rotation=args.rotation), patch=pick(neighbours=args.neighbours))
+        net=pick(fusion=args.fusion, rotation=args.rotation, hypotheses=args.hypotheses), patch=pick(neighbours=args.neighbours))
     if args.epochs is not None:
         cfg = cfg.with_epochs(args.epochs)
-    res = train(models / f"obj_{args.obj_id:06d}.ply", args.obj_id, infos[args.obj_id], args.out, cfg,
-                resume=args.resume, progress=not args.quiet)
-    if res.metrics:
-        v = res.metrics.get("val_views") or res.metrics.get("val_model")
-        print(f"obj {args.obj_id}: {res.epochs} epochs in {res.seconds:.0f} s -> {res.folder}; validation votes: "
-              f"median {v['rot_median_deg']:.1f} deg / {v['trans_median_mm']:.1f} mm, "
-              f"{100 * v['within_15deg_0.1d']:.0f}% within 15 deg & 0.1 d")
-    return 0
+    runs = train_objects(models, infos, obj_ids, args.out, cfg, workers=args.workers, ray_address=args.ray_address,
+                         resume=args.resume, minutes=args.minutes, progress=not args.quiet)
+    for r in runs:
+        v = r.metrics.get("val_views") or r.metrics.get("val_model")
+        if r.error:
+            print(f"obj {r.obj_id}: failed: {r.error}", file=sys.stderr)
+        elif v:
+            print(f"obj {r.obj_id}: {r.epochs} epochs in {r.seconds:.0f} s -> {r.folder}; validation votes: "
+                  f"median {v['rot_median_deg']:.1f} deg / {v['trans_median_mm']:.1f} mm, "
+                  f"{100 * v['within_15deg_0.1d']:.0f}% within 15 deg & 0.1 d")
+        else:
+            print(f"obj {r.obj_id}: complete already -> {r.folder}")
+    return 2 if any(r.error for r in runs) else 0
 
 
 def _synth_args(p: argparse.ArgumentParser) -> None:

@@ -37,19 +37,23 @@ class NetConfig:
     """3DPVNet. backbone: PointNet shared-MLP widths, the last being the feature size (paper 2048);
     fusion: 'wnff' | 'concat' | 'none'; geometry: add each neighbour's position and axes in the centre
     patch's LPCF to its feature before fusion; rotation: 'rot6d' | 'axis-angle' (paper); head: PV MLP
-    hidden widths (paper 1024-512-256)."""
+    hidden widths (paper 1024-512-256); hypotheses: poses each patch votes for, M (paper 1), with a
+    confidence each when M > 1."""
 
     backbone: tuple[int, ...] = (64, 128, 256)
     fusion: str = "wnff"
     geometry: bool = True
     rotation: str = "rot6d"
     head: tuple[int, ...] = (512, 256, 128)
+    hypotheses: int = 1
 
     def __post_init__(self):
         if self.fusion not in ("wnff", "concat", "none"):
             raise ConfigError(f"net.fusion: expected 'wnff', 'concat' or 'none', got '{self.fusion}'")
         if self.rotation not in ("rot6d", "axis-angle"):
             raise ConfigError(f"net.rotation: expected 'rot6d' or 'axis-angle', got '{self.rotation}'")
+        if self.hypotheses < 1:
+            raise ConfigError(f"net.hypotheses: expected at least 1, got {self.hypotheses}")
 
 
 @dataclass(frozen=True)
@@ -75,12 +79,16 @@ class DataConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation. lr divided by 10 at each epoch of lr_steps; batch: neighbourhoods per step for
-    the 'model' source (views are one batch each); seed for every random choice."""
+    the 'model' source (views are one batch each); relax: the loss weight the losing hypotheses share
+    (net.hypotheses > 1); confidence_weight: of the confidence cross-entropy; seed for every random
+    choice."""
 
     epochs: int = 60
     lr: float = 2e-3
     lr_steps: tuple[int, ...] = (40, 52)
     batch: int = 32
+    relax: float = 0.05
+    confidence_weight: float = 0.1
     seed: int = 0
 
 

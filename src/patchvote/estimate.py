@@ -22,7 +22,7 @@ from patchvote.geometry.camera import check_K, project
 from patchvote.geometry.mesh import Mesh, load_mesh, sample_surface
 from patchvote.geometry.se3 import invert, make_T, transform_points
 from patchvote.model.net import PatchVoteNet
-from patchvote.patches import Patches, cut_patches
+from patchvote.patches import Patches, cut_patches, occupied_voxels
 from patchvote.refine import ModelCloud, refine_icp, scene_cloud
 from patchvote.segment.masks import object_cloud
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
@@ -33,6 +33,7 @@ __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "E
 log = logging.getLogger(__name__)
 
 COARSE_SCHEDULE = (0.1,)  # correspondence distance / D of the coarse ICP that ranks the hypotheses
+VOXEL = 0.25  # voxel size / r of the surface measure that sizes a segment's patch count
 
 
 @dataclass(frozen=True)
@@ -154,7 +155,11 @@ class PoseEstimator(abc.ABC):
 # ----------------------------------------------------------------------------------------------- 3DPVNet
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """cluster: vote aggregation; hypotheses: cluster centres per expected instance, the best by how
+    """cluster: vote aggregation; votes_per_patch: how many of a patch's M hypotheses vote, the most
+    confident (0: all M), sharing the patch's unit weight by confidence; max_patch_factor: a segment
+    gets m patches (the checkpoint's ``patch.patches``) times the surface it shows over one typical
+    view of the object, at most this many times m per expected instance (the K-means seeds and
+    check points grow with it); hypotheses: cluster centres per expected instance, the best by how
     much of the segment they explain, given a coarse ICP (one stage at 0.1 D, coarse_iterations) and
     scored; refined: the best coarse hypotheses per expected instance then given the full ICP;
     inlier: distance / D within which a segment point counts as explained; check_points: segment points used for that; model_points: dense model
@@ -163,6 +168,8 @@ class EstimatorConfig:
     (estimates are deterministic)."""
 
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
+    votes_per_patch: int = 0
+    max_patch_factor: float = 2.0
     hypotheses: int = 10
     coarse_iterations: int = 3
     refined: int = 1
@@ -178,7 +185,8 @@ class EstimatorConfig:
 class ObjectModel:
     """Everything the estimator holds for one object: the trained network and its configuration,
     the checkpoint's record, the CAD model, its dense cloud (ICP, scoring) with normals and KD-tree,
-    a subset of it for comparing poses, and its symmetries."""
+    a subset of it for comparing poses, its symmetries, and the surface one view of it typically
+    shows (``view_voxels``: occupied voxels of size ``VOXEL`` x r, half those of the whole model)."""
 
     net: PatchVoteNet
     cfg: Config
@@ -189,6 +197,7 @@ class ObjectModel:
     points: np.ndarray
     symmetries: np.ndarray
     tree: cKDTree
+    view_voxels: float
 
 
 class Estimator(PoseEstimator):
@@ -220,8 +229,9 @@ class Estimator(PoseEstimator):
             mesh = load_mesh(folder / "model.ply")
             pts, nrm = sample_surface(mesh, config.model_points, rng)
             symmetries = np.asarray(info.symmetries, dtype=np.float64).reshape(-1, 4, 4)
+            voxel = VOXEL * cfg.patch.radius * info.diameter
             objects[info.obj_id] = ObjectModel(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter), nrm,
-                                               pts[:500], symmetries, cKDTree(pts))
+                                               pts[:500], symmetries, cKDTree(pts), occupied_voxels(pts, voxel) / 2)
         return cls(objects, config)
 
     def check_models(self, dataset) -> None:
@@ -240,25 +250,42 @@ class Estimator(PoseEstimator):
                                       f"train it on this model or use the matching dataset")
 
     # ------------------------------------------------------------------------------------ stages
-    def vote(self, obj_id: int, cloud: np.ndarray, timings: dict[str, float] | None = None) -> tuple[Patches, np.ndarray]:
+    def patch_count(self, o: ObjectModel, cloud: np.ndarray, max_instances: int = 1) -> int:
+        """Patches for a segment (N, 3) mm: m times the surface it shows over one typical view of the
+        object, at least m, at most ``max_patch_factor`` m per expected instance."""
+        m = o.cfg.patch.patches
+        shown = occupied_voxels(cloud, VOXEL * o.cfg.patch.radius * o.info.diameter) / o.view_voxels
+        return int(np.clip(round(m * shown), m, max(m, round(self.config.max_patch_factor * m * max_instances))))
+
+    def vote(self, obj_id: int, cloud: np.ndarray, max_instances: int = 1,
+             timings: dict[str, float] | None = None) -> tuple[Patches, np.ndarray, np.ndarray]:
         """Cut the cloud into patches and let every patch vote. Args: cloud (N, 3) mm camera frame;
-        timings: if given, receives the seconds of 'patches' and 'network'.
-        Returns: the patches and their votes P (m, 4, 4) T_m2c."""
+        max_instances: instances the segment may hold (sizes the patch count); timings: if given,
+        receives the seconds of 'patches' and 'network'.
+        Returns: the patches, their votes P (V, 4, 4) T_m2c (``votes_per_patch`` or M per patch, patch
+        by patch) and the votes' weights (V,), summing to 1 per patch."""
         o = self.objects[obj_id]
         t0 = time.perf_counter()
-        patches = cut_patches(cloud, o.info.diameter, o.cfg.patch, np.random.default_rng(self.config.seed))
+        m = self.patch_count(o, cloud, max_instances)
+        patches = cut_patches(cloud, o.info.diameter, o.cfg.patch, np.random.default_rng(self.config.seed), patches=m)
         t1 = time.perf_counter()
         if len(patches) == 0:
-            return patches, np.zeros((0, 4, 4))
+            return patches, np.zeros((0, 4, 4)), np.zeros(0)
         f = torch.from_numpy
         with torch.inference_mode():
             raw = o.net(f(patches.inputs), torch.arange(len(patches)), f(patches.neighbours), f(patches.omega), f(patches.geometry))
-            R, t = o.net.decode(raw)
-        T_l2o = make_T(R.double().numpy(), t.double().numpy() * o.cfg.patch.radius * o.info.diameter)
-        P = votes(patches.T_g2l, T_l2o)
+            R, t, logits = o.net.decode(raw)
+        M = R.shape[1]
+        h = min(self.config.votes_per_patch or M, M)
+        order = torch.argsort(logits, dim=1, descending=True)[:, :h]
+        R = torch.take_along_dim(R, order[..., None, None], dim=1).double().numpy()
+        t = torch.take_along_dim(t, order[..., None], dim=1).double().numpy()
+        weights = torch.softmax(torch.take_along_dim(logits, order, dim=1).double(), dim=1).numpy()
+        T_l2o = make_T(R.reshape(-1, 3, 3), t.reshape(-1, 3) * o.cfg.patch.radius * o.info.diameter)
+        P = votes(np.repeat(patches.T_g2l, h, axis=0), T_l2o)
         if timings is not None:
             timings.update(patches=t1 - t0, network=time.perf_counter() - t1)
-        return patches, P
+        return patches, P, weights.reshape(-1)
 
     def explained(self, o: ObjectModel, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
         """Fraction of ``points`` (S, 3) mm camera frame within ``inlier`` x D of the model surface
@@ -294,14 +321,20 @@ class Estimator(PoseEstimator):
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
         o = self.objects[obj_id]
         timings: dict[str, float] = {}
-        _, P = self.vote(obj_id, cloud, timings)
+        patches, P, weights = self.vote(obj_id, cloud, max_instances, timings)
         t1 = time.perf_counter()
         if len(P) == 0:
             raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud (too sparse for r = "
                                   f"{o.cfg.patch.radius * o.info.diameter:.0f} mm)")
-        clusters = cluster_votes(P, o.info.diameter, self.config.cluster, np.random.default_rng(self.config.seed))
+        scale = len(patches) / o.cfg.patch.patches  # a segment of many instances: more seeds, more points
+        clusters = cluster_votes(P, o.info.diameter, self.config.cluster, np.random.default_rng(self.config.seed),
+                                 weights, K=max(self.config.cluster.K, round(self.config.cluster.K * scale)))
+        if not clusters:
+            raise EstimationError(f"the votes of {len(patches)} patches formed no cluster of at least "
+                                  f"{self.config.cluster.min_votes} votes (no pose agreed on)")
         rng = np.random.default_rng(self.config.seed)
-        check = cloud[rng.choice(len(cloud), min(len(cloud), self.config.check_points), replace=False)]
+        n_check = max(self.config.check_points, round(self.config.check_points * scale))
+        check = cloud[rng.choice(len(cloud), min(len(cloud), n_check), replace=False)]
         explained = self.explained(o, check, np.array([cl.T_m2c for cl in clusters]).reshape(-1, 4, 4))
         t2 = time.perf_counter()
         scene = scene_cloud(cloud, o.info.diameter)
@@ -309,7 +342,7 @@ class Estimator(PoseEstimator):
         for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
             res = refine_icp(o.cloud, scene, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
                              iterations=self.config.coarse_iterations)
-            coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, clusters[i].support))
+            coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, len(clusters[i].members)))
         hyps = []
         for _, T, support in self._distinct(o, coarse, self.config.refined * max_instances, check):
             res = refine_icp(o.cloud, scene, T)

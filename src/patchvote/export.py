@@ -9,15 +9,17 @@ inputs   points     (P, n, 3) float32  each patch's points in its LPCF, divided 
          omega      (B, k)    float32  WNFF weights of the neighbours, 1 - distance / D
          geometry   (B, k, 9) float32  each neighbour's centroid / r and first and third LPCF axes, in
                                        the centre's LPCF
-output   raw        (B, 6 | 9) float32 the transformation vector of T_l2o
+output   raw        (B, M (6 | 9) [+ M]) float32 the transformation vectors of T_l2o, M hypotheses
 
 Inputs a network does not use are left out of its graph (omega with ``concat`` fusion; all but points
 and centres with fusion ``none``): feed those the graph declares. P and B are dynamic; n and k are those of the checkpoint (metadata ``points``, ``neighbours``). The
 inputs are what :func:`patchvote.patches.cut_patches` produces (``inputs``, ``arange(m)``,
-``neighbours``, ``omega``, ``geometry``). Decoding ``raw`` (metadata ``rotation``): its first 6 values
+``neighbours``, ``omega``, ``geometry``). Decoding ``raw`` (metadata ``rotation``, ``hypotheses`` M): it
+holds M blocks, one per hypothesis, then (M > 1) M confidence logits (softmax: each hypothesis'
+weight). Of each block, the first 6 values
 (``rot6d``: the first two columns of R_l2o, Gram-Schmidt orthonormalised, the third their cross
 product, as :func:`patchvote.geometry.rotations.rotation_6d_to_matrix`) or 3 values (``axis-angle``: a
-rotation vector) give R_l2o; the last 3 are t_l2o in units of r, so t_l2o mm = raw[-3:] · ``radius`` ·
+rotation vector) give R_l2o; the next 3 are t_l2o in units of r, so t_l2o mm = those · ``radius`` ·
 ``diameter`` (metadata, mm). The pose vote of patch i is then ``inv(T_l2o @ T_g2l)`` with T_g2l the
 patch's frame (:func:`patchvote.voting.votes`).
 """
@@ -111,8 +113,9 @@ def export_onnx(checkpoint: str | Path, out: str | Path, patches: int = 96, seed
     g = torch.Generator().manual_seed(seed)
     metadata = {"producer": "patchvote", "obj_id": str(info.obj_id), "diameter": repr(info.diameter),
                 "radius": repr(cfg.patch.radius), "points": str(n), "neighbours": str(k), "rotation": cfg.net.rotation,
-                "model_sha256": info.model_sha256, "epoch": str(info.epoch),
-                "raw": "rotation (6: rot6d, 3: axis-angle) then t_l2o / r (3)"}
+                "hypotheses": str(cfg.net.hypotheses), "model_sha256": info.model_sha256, "epoch": str(info.epoch),
+                "raw": "per hypothesis: rotation (6: rot6d, 3: axis-angle) then t_l2o / r (3); then, if hypotheses > 1, "
+                       "one confidence logit per hypothesis"}
     sizes = ((patches, patches), (2 * patches + 3, patches // 2 + 1))
     out = Path(out)
 

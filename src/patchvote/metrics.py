@@ -41,7 +41,7 @@ from patchvote.synth.render import Renderer
 __all__ = [
     "add", "adi", "add_or_adi", "mssd", "mspd", "vsd", "vsd_from_distances",
     "depth_to_distance", "visibility_masks",
-    "match_greedy", "precision_recall_f1", "auc", "check_rows",
+    "match_greedy", "precision_recall_f1", "wilson_interval", "auc", "check_rows",
     "EvalSettings", "METRICS", "evaluate", "format_table",
 ]
 
@@ -185,6 +185,16 @@ def precision_recall_f1(tp: int, fp: int, fn: int) -> dict[str, float]:
     p = tp / (tp + fp) if tp + fp else 0.0
     r = tp / (tp + fn) if tp + fn else 0.0
     return {"precision": p, "recall": r, "f1": 2 * p * r / (p + r) if p + r else 0.0}
+
+
+def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, float] | None:
+    """The Wilson score interval of a proportion, successes / n (95 % at z = 1.96); None if n = 0."""
+    if n <= 0:
+        return None
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
 def auc(errors: np.ndarray, max_threshold: float) -> float:
@@ -480,12 +490,14 @@ def _scores(t: _Tally, metrics: tuple[str, ...], settings: EvalSettings, info: i
         out.update(diameter=info.diameter, symmetric=info.symmetric)
     if "add" in metrics:
         errors = np.array(t.add_errors)
+        right = int((errors < settings.add_th).sum())
         out["add"] = None if t.n_gt == 0 else {
             **({"error": "ADD-S" if info.symmetric else "ADD"} if info is not None else {}),
-            "accuracy": float((errors < settings.add_th).mean()), "auc": auc(errors, settings.add_th)}
+            "accuracy": right / t.n_gt, "ci95": wilson_interval(right, t.n_gt), "auc": auc(errors, settings.add_th)}
     if "f1" in metrics:
         out["f1"] = None if t.tp + t.fp + t.fn == 0 else {
-            "tp": t.tp, "fp": t.fp, "fn": t.fn, "ignored": t.ignored, **precision_recall_f1(t.tp, t.fp, t.fn)}
+            "tp": t.tp, "fp": t.fp, "fn": t.fn, "ignored": t.ignored, **precision_recall_f1(t.tp, t.fp, t.fn),
+            "precision_ci95": wilson_interval(t.tp, t.tp + t.fp), "recall_ci95": wilson_interval(t.tp, t.tp + t.fn)}
     if "bop" in metrics:
         if t.n_gt == 0:
             out["bop"] = None

@@ -20,7 +20,7 @@ from patchvote.config import PatchConfig
 from patchvote.geometry.lrf import local_frames
 from patchvote.geometry.sampling import farthest_point_sampling
 
-__all__ = ["Patches", "cut_patches", "normalize_patch", "PCA_POINTS"]
+__all__ = ["Patches", "cut_patches", "normalize_patch", "occupied_voxels", "PCA_POINTS"]
 
 # At most this many points of a ball enter its PCA frame (a random subset beyond).
 PCA_POINTS = 256
@@ -55,6 +55,12 @@ def normalize_patch(index: np.ndarray, n: int, rng: np.random.Generator) -> np.n
     if len(index) >= n:
         return rng.choice(index, size=n, replace=False)
     return np.concatenate([index, rng.choice(index, size=n - len(index), replace=True)])
+
+
+def occupied_voxels(points: np.ndarray, size: float) -> int:
+    """How much surface a cloud shows, independent of its density: the number of cubic voxels of
+    edge ``size`` mm holding at least one of ``points`` (N, 3) mm."""
+    return len(np.unique(np.floor(points / size).astype(np.int64), axis=0))
 
 
 def cut_patches(points: np.ndarray, diameter: float, cfg: PatchConfig, rng: np.random.Generator,

@@ -243,10 +243,10 @@ def vote_picture(estimator, obj_id: int, cloud: np.ndarray, out_png: str | Path,
     o = estimator.objects[obj_id]
     d = o.info.diameter
     cloud = np.asarray(cloud, dtype=np.float64)
-    _, P = estimator.vote(obj_id, cloud)
+    _, P, weights = estimator.vote(obj_id, cloud)
     if len(P) == 0:
         raise EstimationError(f"object {obj_id}: no usable patch in the {len(cloud)}-point cloud, no vote to draw")
-    clusters = cluster_votes(P, d, estimator.config.cluster, np.random.default_rng(estimator.config.seed))
+    clusters = cluster_votes(P, d, estimator.config.cluster, np.random.default_rng(estimator.config.seed), weights)
     label = np.full(len(P), -1)
     for j, cl in reversed(list(enumerate(clusters[:coloured]))):  # a vote in several clusters: the largest's
         label[cl.members] = j
@@ -274,7 +274,7 @@ def vote_picture(estimator, obj_id: int, cloud: np.ndarray, out_png: str | Path,
         for j, cl in enumerate(clusters[:coloured]):
             c = cl.T_m2c[:3, 3]
             ax.scatter(c[a], c[b], s=90, marker="P", color=palette[j % 10], edgecolors="k", linewidths=0.8,
-                       label=f"cluster {j + 1}: {cl.support} votes" if a == 0 and b == 1 else None)
+                       label=f"cluster {j + 1}: {cl.support:.0f} votes" if a == 0 and b == 1 else None)
         if estimate is not None:
             ax.scatter(estimate[a, 3], estimate[b, 3], s=260, marker="*", color="gold", edgecolors="k", linewidths=1,
                        label="estimate (after ICP)")
@@ -292,7 +292,7 @@ def vote_picture(estimator, obj_id: int, cloud: np.ndarray, out_png: str | Path,
         rot, trans = vote_errors(P, np.asarray(T_true, dtype=np.float64), o.symmetries)
         rel = trans / d
         basin = (rot < BASIN_DEG) & (rel < BASIN_D)
-        in_basin = float(basin.mean())
+        in_basin = float(np.average(basin, weights=weights))
         ax = axes[3]
         ax.scatter(np.maximum(rel, 1e-3), np.maximum(rot, 0.1), s=9, c=colours, linewidths=0)
         ax.add_patch(Rectangle((1e-3, 0.1), BASIN_D - 1e-3, BASIN_DEG - 0.1, fill=False, ec="k", lw=1.5, ls="--"))

@@ -10,6 +10,8 @@ After Lloyd's iterations each centre is moved to the mean of the votes within un
 mean-shift steps, so that the many outlying votes do not drag it); centres closer than delta are
 merged; clusters with fewer than ``min_votes`` supporting votes are dropped. A centre's rotation is
 the chordal mean (the nearest rotation to the mean matrix), never a component-wise average.
+Votes may carry weights (a patch's M hypotheses share its unit weight by confidence): every mean is
+then weighted and a cluster's support is the sum of its votes' weights.
 """
 from __future__ import annotations
 
@@ -50,10 +52,11 @@ class ClusterConfig:
 
 @dataclass(frozen=True)
 class Cluster:
-    """T_m2c (4, 4) the cluster centre; support: votes within unit distance; members: their indices."""
+    """T_m2c (4, 4) the cluster centre; support: the summed weight of the votes within unit distance
+    (their number when unweighted); members: their indices."""
 
     T_m2c: np.ndarray
-    support: int
+    support: float
     members: np.ndarray
 
 
@@ -76,24 +79,28 @@ def _sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (a * a).sum(1)[:, None] - 2 * a @ b.T + (b * b).sum(1)[None]
 
 
-def cluster_votes(P: np.ndarray, diameter: float, cfg: ClusterConfig, rng: np.random.Generator) -> list[Cluster]:
+def cluster_votes(P: np.ndarray, diameter: float, cfg: ClusterConfig, rng: np.random.Generator,
+                  weights: np.ndarray | None = None, K: int | None = None) -> list[Cluster]:
     """Aggregate pose votes into instance hypotheses.
 
-    Args: P (m, 4, 4) votes T_m2c, mm; diameter D mm; cfg; rng seeded (K-means seeds).
+    Args: P (m, 4, 4) votes T_m2c, mm; diameter D mm; cfg; rng seeded (K-means seeds); weights (m,)
+    non-negative (None: all 1); K: K-means seeds (None: cfg.K; more for a segment of many instances).
     Returns: clusters sorted by decreasing support (several instances give several clusters).
     """
     m = len(P)
     if m == 0:
         return []
+    w = np.ones(m) if weights is None else np.asarray(weights, dtype=np.float64)
     x = _embed(P, diameter, cfg)
-    centres = x[rng.choice(m, size=min(cfg.K, m), replace=False)]
+    seeds = np.nonzero(w > 0)[0]
+    centres = x[rng.choice(seeds, size=min(K or cfg.K, len(seeds)), replace=False)]
     for _ in range(cfg.iterations):  # Lloyd
         label = _sq_dist(x, centres).argmin(1)
-        onehot = np.eye(len(centres))[label]  # (m, K)
+        onehot = np.eye(len(centres))[label] * w[:, None]  # (m, K)
         count = onehot.sum(0)
-        centres = np.where(count[:, None] > 0, onehot.T @ x / np.maximum(count, 1)[:, None], centres)
+        centres = np.where(count[:, None] > 0, onehot.T @ x / np.maximum(count, 1e-12)[:, None], centres)
     for _ in range(cfg.shift_steps):  # mean shift: the proper pose mean of the votes within unit distance
-        near = (_sq_dist(centres, x) <= 1.0).astype(np.float64)  # (K, m)
+        near = (_sq_dist(centres, x) <= 1.0) * w[None]  # (K, m)
         alive = near.sum(1) > 0
         if not alive.any():
             return []
@@ -104,10 +111,10 @@ def cluster_votes(P: np.ndarray, diameter: float, cfg: ClusterConfig, rng: np.ra
         T[:, 3, 3] = 1.0
         centres = _embed(T, diameter, cfg)
     members = _sq_dist(centres, x) <= 1.0
-    support = members.sum(1)
+    support = members @ w
     kept: list[int] = []
     for j in np.argsort(-support, kind="stable"):  # merge: a centre within delta of a better one is the same cluster
         if support[j] < cfg.min_votes or any(((centres[j] - centres[k]) ** 2).sum() < cfg.delta**2 for k in kept):
             continue
         kept.append(j)
-    return [Cluster(T[j], int(support[j]), np.nonzero(members[j])[0]) for j in kept]
+    return [Cluster(T[j], float(support[j]), np.nonzero(members[j])[0]) for j in kept]

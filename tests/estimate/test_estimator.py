@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from patchvote.bop.dataset import BopDataset
-from patchvote.estimate import Estimator, Target
+from patchvote.estimate import Estimator, EstimatorConfig, Target
+from patchvote.voting import ClusterConfig
 from patchvote.metrics import add_or_adi
 
 
@@ -84,3 +85,42 @@ def test_bad_input_is_skipped_with_a_reason(estimator, part_scenes):
     # a bad target does not stop the others
     out = estimator.estimate(fr.depth, fr.K, [Target(7, mask=mask), Target(1, mask=mask)])
     assert len(out) == 1 and len(estimator.skips) == 1
+
+
+def test_patch_count_follows_the_segment_size(estimator, part_scenes):
+    fr, inst = next(_visible(BopDataset(part_scenes)))
+    from patchvote.segment.masks import object_cloud
+
+    o = estimator.objects[1]
+    cloud = object_cloud(fr.depth, fr.K, inst.mask_visib, 50)
+    m = o.cfg.patch.patches
+    one = estimator.patch_count(o, cloud, 1)
+    assert m <= one <= 2 * m  # one view of the part: about the configured m
+    copies = np.concatenate([cloud + [dx, 0.0, 0.0] for dx in (0.0, 3 * o.info.diameter, 6 * o.info.diameter)])
+    three = estimator.patch_count(o, copies, 3)
+    assert 2.6 <= three / one <= 3.4, (one, three)  # three times the surface, three times the patches
+    assert estimator.patch_count(o, copies, 1) <= round(estimator.config.max_patch_factor * m)  # capped per instance
+
+
+def test_votes_carry_each_patch_hypotheses_and_weights(estimator, part_scenes):
+    fr, inst = next(_visible(BopDataset(part_scenes)))
+    from patchvote.segment.masks import object_cloud
+
+    cloud = object_cloud(fr.depth, fr.K, inst.mask_visib, 50)
+    M = estimator.objects[1].cfg.net.hypotheses
+    patches, P, w = estimator.vote(1, cloud)
+    assert P.shape == (len(patches) * M, 4, 4) and w.shape == (len(P),)
+    np.testing.assert_allclose(w.reshape(-1, M).sum(1), 1.0, atol=1e-9)
+    top = Estimator(estimator.objects, EstimatorConfig(votes_per_patch=1))
+    _, P1, w1 = top.vote(1, cloud)
+    assert len(P1) == len(patches) and np.all(w1 == 1.0)
+    # the single vote kept is the most confident of the patch's M
+    best = w.reshape(-1, M).argmax(1)
+    np.testing.assert_allclose(P1, P.reshape(-1, M, 4, 4)[np.arange(len(patches)), best], atol=1e-9)
+
+
+def test_votes_that_agree_on_no_pose_are_a_skip(estimator, part_scenes):
+    fr, inst = next(_visible(BopDataset(part_scenes)))
+    strict = Estimator(estimator.objects, EstimatorConfig(cluster=ClusterConfig(min_votes=10_000)))
+    assert strict.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)]) == []
+    assert len(strict.skips) == 1 and "formed no cluster" in strict.skips[0].reason

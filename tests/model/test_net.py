@@ -21,26 +21,31 @@ def _inputs(p):
     return f(p.inputs), torch.arange(len(p)), f(p.neighbours), f(p.omega), f(p.geometry)
 
 
-@pytest.mark.parametrize("fusion,geometry,rotation", [("wnff", True, "rot6d"), ("wnff", False, "axis-angle"),
-                                                      ("concat", False, "rot6d"), ("none", False, "rot6d")])
-def test_shapes(fusion, geometry, rotation):
+@pytest.mark.parametrize("fusion,geometry,rotation,M", [("wnff", True, "rot6d", 1), ("wnff", False, "axis-angle", 1),
+                                                        ("concat", False, "rot6d", 1), ("none", False, "rot6d", 1),
+                                                        ("wnff", True, "rot6d", 4), ("none", False, "axis-angle", 3)])
+def test_shapes(fusion, geometry, rotation, M):
     torch.manual_seed(0)
     k, n, P, B = 4, 32, 10, 7
-    net = PatchVoteNet(NetConfig(backbone=(16, 32), fusion=fusion, geometry=geometry, rotation=rotation, head=(32, 16)), k).eval()
+    net = PatchVoteNet(NetConfig(backbone=(16, 32), fusion=fusion, geometry=geometry, rotation=rotation, head=(32, 16),
+                                 hypotheses=M), k).eval()
     raw = net(torch.randn(P, n, 3), torch.arange(B), torch.randint(0, P, (B, k)), torch.rand(B, k), torch.randn(B, k, 9))
-    assert raw.shape == (B, 9 if rotation == "rot6d" else 6)
-    R, t = net.decode(raw)
-    assert R.shape == (B, 3, 3) and t.shape == (B, 3)
-    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(B, 3, 3), atol=1e-5)
+    assert raw.shape == (B, M * (9 if rotation == "rot6d" else 6) + (M if M > 1 else 0))
+    R, t, logits = net.decode(raw)
+    assert R.shape == (B, M, 3, 3) and t.shape == (B, M, 3) and logits.shape == (B, M)
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand(B, M, 3, 3), atol=1e-5)
+    if M > 1:  # the logits are the last M outputs, the hypotheses distinct
+        assert torch.equal(logits, raw[:, -M:]) and not torch.allclose(t[:, 0], t[:, 1])
     assert PointNet((8, 24))(torch.randn(5, n, 3)).shape == (5, 24)
 
 
-def test_output_invariant_and_votes_move_with_object(part_models):
+@pytest.mark.parametrize("M", [1, 3])
+def test_output_invariant_and_votes_move_with_object(part_models, M):
     mesh = load_mesh(part_models / "obj_000001.ply")
     pts, nrm = sample_surface(mesh, 6000, np.random.default_rng(0))
     cfg = PatchConfig(radius=0.25, points=32, patches=24, neighbours=4)
     torch.manual_seed(0)
-    net = PatchVoteNet(NetConfig(backbone=(16, 32), head=(32, 16)), 4).eval()
+    net = PatchVoteNet(NetConfig(backbone=(16, 32), head=(32, 16), hypotheses=M), 4).eval()
     T = make_T(axis_angle_to_matrix(np.array([0.3, -1.2, 2.0])), np.array([40.0, -25.0, 700.0]))
     p0 = cut_patches(pts, 100.0, cfg, np.random.default_rng(5), normals=nrm)
     p1 = cut_patches(transform_points(T, pts), 100.0, cfg, np.random.default_rng(5), normals=nrm @ T[:3, :3].T)
@@ -49,9 +54,10 @@ def test_output_invariant_and_votes_move_with_object(part_models):
     with torch.no_grad():
         r0, r1 = net(*_inputs(p0)), net(*_inputs(p1))
     torch.testing.assert_close(r0, r1, atol=1e-4, rtol=1e-4)
-    R, t = net.decode(r0.double())
-    T_l2o = make_T(R.numpy(), t.numpy() * 25.0)
-    np.testing.assert_allclose(votes(p1.T_g2l, T_l2o), T[None] @ votes(p0.T_g2l, T_l2o), atol=1e-6)
+    R, t, _ = net.decode(r0.double())
+    for h in range(M):  # every hypothesis' vote moves exactly with the object
+        T_l2o = make_T(R[:, h].numpy(), t[:, h].numpy() * 25.0)
+        np.testing.assert_allclose(votes(p1.T_g2l, T_l2o), T[None] @ votes(p0.T_g2l, T_l2o), atol=1e-6)
 
 
 def test_wnff_mask_statistics_and_eval_expectation():

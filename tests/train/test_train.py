@@ -1,5 +1,6 @@
 """Training: over-fitting a tiny set, checkpoints (round trip, refusal of foreign or corrupted ones),
-exact resumption after a kill, and a 2-process DDP run."""
+exact resumption after a kill, a 2-process DDP run, a wall-clock budget, and a catalogue trained in
+parallel processes."""
 from __future__ import annotations
 
 import json
@@ -140,3 +141,60 @@ def test_ddp_two_processes(part_models, tmp_path):
     net, loaded, info = load_checkpoint(tmp_path / "obj_000001")
     assert loaded == cfg and info.epoch == 1
     assert len((tmp_path / "obj_000001" / "metrics.jsonl").read_text().splitlines()) == 2
+
+
+def test_minutes_scales_the_schedule_and_stops_within_the_budget(part_models, tmp_path):
+    budget_s = 15.0
+    cfg = tiny(train={"epochs": 1000, "lr_steps": (600, 900)})
+    t0 = time.perf_counter()
+    res = _train(part_models, tmp_path, cfg, minutes=budget_s / 60)
+    wall = time.perf_counter() - t0
+    _, saved, info = load_checkpoint(res.folder)
+    assert 2 <= saved.train.epochs < 1000
+    assert saved == cfg.with_epochs(saved.train.epochs)  # the same schedule shape, scaled to the budget
+    assert info.epoch == res.epochs - 1
+    log = [json.loads(line) for line in (res.folder / "metrics.jsonl").read_text().splitlines()]
+    assert len(log) == res.epochs
+    # the budget holds up to one epoch (the first may overrun it alone on a busy machine)
+    epoch_s = max(b["seconds"] - a["seconds"] for a, b in zip(log, log[1:]))
+    assert wall < max(budget_s, log[0]["seconds"]) + 2 * epoch_s + 1.0, (wall, log[0]["seconds"], epoch_s)
+    with pytest.raises(PatchvoteError, match="minutes"):
+        _train(part_models, tmp_path / "x", cfg, minutes=0)
+
+
+def test_budget_epochs():
+    from patchvote.train.loop import budget_epochs
+
+    assert budget_epochs(600, 20, 10) == 1 + 55  # 580 s left, 95 % of it in 10 s epochs
+    assert budget_epochs(10, 30, 10) == 1  # the first epoch alone overran the budget
+
+
+def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_path):
+    from patchvote.bop.io import save_models_info
+
+    models = tmp_path / "models"
+    models.mkdir()
+    info = load_models_info(part_models / "models_info.json")[1]
+    for o in (1, 2):
+        (models / f"obj_{o:06d}.ply").write_bytes((part_models / "obj_000001.ply").read_bytes())
+    save_models_info(models / "models_info.json", {1: info, 2: info})
+    out = tmp_path / "ckpts"
+    args = ["train", "--models", str(models), "--obj-id", "all", "--out", str(out), "--views", "6", "--epochs", "2",
+            "--workers", "2", "--quiet"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2] / "src"), *sys.path]))
+    run = subprocess.run([sys.executable, "-m", "patchvote", *args], env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    for o in (1, 2):
+        _, cfg, ckpt = load_checkpoint(out / f"obj_{o:06d}")
+        assert ckpt.obj_id == o and ckpt.epoch == 1 and cfg.data.views == 6
+        assert f"obj {o}: 2 epochs" in run.stdout
+    # object 2 interrupted: its checkpoint removed; a resumed run trains it alone and keeps object 1
+    before = (out / "obj_000001" / "weights.safetensors").read_bytes()
+    for f in (out / "obj_000002").iterdir():
+        if f.is_file():
+            f.unlink()
+    run = subprocess.run([sys.executable, "-m", "patchvote", *args, "--resume"], env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "obj 1: complete already" in run.stdout and "obj 2: 2 epochs" in run.stdout
+    assert (out / "obj_000001" / "weights.safetensors").read_bytes() == before
+    assert load_checkpoint(out / "obj_000002")[2].epoch == 1

@@ -22,7 +22,8 @@ class PatchVoteNet(nn.Module):
         points (P, n, 3) float32, each patch in its LPCF / r; centres (B,) int64 index of each
         neighbourhood's centre patch; neighbours (B, k) int64 indices into P; omega (B, k) WNFF
         weights; geometry (B, k, 9) neighbours in the centre's LPCF.
-        -> raw (B, 6|9) transformation vectors; ``decode`` turns them into (R_l2o, t_l2o / r).
+        -> raw (B, pv.raw_size) transformation vectors of M hypotheses; ``decode`` turns them into
+        (R_l2o (B, M, 3, 3), t_l2o / r (B, M, 3), confidence logits (B, M)).
     """
 
     def __init__(self, cfg: NetConfig, k: int):
@@ -33,7 +34,7 @@ class PatchVoteNet(nn.Module):
         self.geometry = NeighbourGeometry(dim) if cfg.geometry and cfg.fusion != "none" and k > 0 else None
         self.wnff = WNFF() if cfg.fusion == "wnff" else None
         fused = dim * (k + 1) if cfg.fusion == "concat" else dim
-        self.pv = PV(fused, cfg.head, cfg.rotation)
+        self.pv = PV(fused, cfg.head, cfg.rotation, cfg.hypotheses)
         self.register_buffer("centre_geometry", torch.tensor(CENTRE_GEOMETRY), persistent=False)
 
     def forward(self, points, centres, neighbours, omega, geometry):
@@ -50,5 +51,5 @@ class PatchVoteNet(nn.Module):
             return self.pv(self.wnff(group, weights))
         return self.pv(group.flatten(1))
 
-    def decode(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def decode(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.pv.decode(raw)

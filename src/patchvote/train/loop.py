@@ -7,12 +7,14 @@ saved, so a run killed at any point and resumed ends exactly where an uninterrup
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -27,10 +29,12 @@ from patchvote.geometry.rotations import rotation_angle
 from patchvote.model.net import PatchVoteNet
 from patchvote.train import data
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_resume, save_checkpoint, save_resume
-from patchvote.train.loss import point_matching_loss
+from patchvote.train.loss import hypotheses_loss, point_matching_distances
 from patchvote.voting import votes
 
-__all__ = ["TrainResult", "train", "vote_errors"]
+__all__ = ["TrainResult", "train", "budget_epochs", "vote_errors"]
+
+log = logging.getLogger(__name__)
 
 LOSS_POINTS = 512
 # Continuous symmetries are discretised more coarsely for the loss than for evaluation.
@@ -123,38 +127,64 @@ class _Trainer:
         raw = net(b.points.to(d), b.centres.to(d), b.neighbours.to(d), b.omega.to(d), b.geometry.to(d))
         return raw
 
+    def loss(self, net: PatchVoteNet, raw: torch.Tensor, b: data.Batch) -> torch.Tensor:
+        R, t, logits = net.decode(raw)
+        dist = point_matching_distances(R, t, b.T_l2o.to(self.device), self.loss_points)
+        return hypotheses_loss(dist, logits, self.cfg.train.relax, self.cfg.train.confidence_weight)
+
     @torch.no_grad()
     def validate(self, net: PatchVoteNet, batches: list[data.Batch]) -> dict:
+        """The votes of held-out patches against the truth: the loss, median errors and the share
+        within 15 deg and 0.1 D of each patch's most confident hypothesis (its vote), and of its best
+        hypothesis (``any_within_15deg_0.1d``: whether some hypothesis is right)."""
         if not batches:
             return {}
         net.eval()
-        rot, trans, losses = [], [], []
+        rot, trans, good_any, losses = [], [], [], []
         for b in batches:
             raw = self.forward(net, b)
-            R, t = net.decode(raw)
-            losses.append(float(point_matching_loss(R, t, b.T_l2o.to(self.device), self.loss_points)))
-            T_l2o = np.tile(np.eye(4), (len(b), 1, 1))
-            T_l2o[:, :3, :3], T_l2o[:, :3, 3] = R.cpu().double().numpy(), t.cpu().double().numpy() * self.r
-            re, te = vote_errors(votes(b.T_g2l.numpy(), T_l2o), b.T_m2c.numpy(), self.symmetries)
-            rot.append(re)
-            trans.append(te)
+            losses.append(float(self.loss(net, raw, b)))
+            R, t, logits = net.decode(raw)
+            B, M = t.shape[:2]
+            T_l2o = np.tile(np.eye(4), (B, M, 1, 1))
+            T_l2o[..., :3, :3], T_l2o[..., :3, 3] = R.cpu().double().numpy(), t.cpu().double().numpy() * self.r
+            T_g2l = np.repeat(b.T_g2l.numpy(), M, axis=0)
+            re, te = vote_errors(votes(T_g2l, T_l2o.reshape(-1, 4, 4)), b.T_m2c.numpy(), self.symmetries)
+            re, te = re.reshape(B, M), te.reshape(B, M)
+            top = logits.argmax(dim=1).cpu().numpy()
+            rot.append(re[np.arange(B), top])
+            trans.append(te[np.arange(B), top])
+            good_any.append(((re < 15) & (te < 0.1 * self.diameter)).any(axis=1))
         rot, trans = np.concatenate(rot), np.concatenate(trans)
         net.train()
         return {"loss": float(np.mean(losses)), "rot_median_deg": float(np.median(rot)),
                 "trans_median_mm": float(np.median(trans)),
-                "within_15deg_0.1d": float(np.mean((rot < 15) & (trans < 0.1 * self.diameter)))}
+                "within_15deg_0.1d": float(np.mean((rot < 15) & (trans < 0.1 * self.diameter))),
+                "any_within_15deg_0.1d": float(np.mean(np.concatenate(good_any)))}
+
+
+def budget_epochs(budget_s: float, elapsed_s: float, epoch_s: float) -> int:
+    """Epochs that fit a wall-clock budget, one of them done: ``elapsed_s`` spent so far (setup and
+    the first epoch), ``epoch_s`` per further epoch, with a 5 % margin. Returns: at least 1."""
+    return 1 + max(0, math.floor(0.95 * (budget_s - elapsed_s) / max(epoch_s, 1e-9)))
 
 
 def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | Path, cfg: Config,
-          resume: bool = False, progress: bool = True) -> TrainResult:
+          resume: bool = False, progress: bool = True, minutes: float | None = None,
+          on_epoch: Callable[[dict], None] | None = None) -> TrainResult:
     """Train 3DPVNet for one object from its mesh alone, into ``out_root/obj_{obj_id:06d}/``.
 
     Args: mesh_path: the object model (PLY, mm); info: its models_info entry (diameter, symmetries);
     cfg: configuration; resume: continue from ``resume.safetensors`` if present (the configuration
-    must equal the saved one); progress: show a progress bar.
+    must equal the saved one); progress: show a progress bar; minutes: a wall-clock budget: after the
+    first epoch the schedule is scaled to the epochs that fit (``Config.with_epochs``, saved with the
+    checkpoint, so ``resume`` goes on with it), and training stops early if epochs slow down;
+    on_epoch: called with each epoch's log line (rank 0).
     Returns: TrainResult. Launched by torchrun (WORLD_SIZE > 1), trains with DDP; rank 0 writes.
     """
     start = time.perf_counter()
+    if minutes is not None and not minutes > 0:
+        raise ConfigError(f"minutes: expected a positive training budget, got {minutes}")
     rank, world = _distributed()
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     folder = checkpoint_dir(out_root, obj_id)
@@ -163,6 +193,8 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
         raise PatchvoteError(f"{folder}: a checkpoint exists already; pass --resume to continue it or choose another --out")
     if resume and cfg_file.exists():
         saved = Config.from_dict(json.loads(cfg_file.read_text())["config"])
+        if minutes is not None:  # the budget fixed the epochs of the saved schedule
+            cfg = cfg.with_epochs(saved.train.epochs)
         if saved != cfg:
             raise ConfigError(f"{cfg_file}: the saved configuration differs from the requested one; resume with the same options")
     torch.manual_seed(cfg.train.seed)
@@ -186,10 +218,11 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     if rank == 0 and log_path.exists():  # drop lines of epochs that were logged but not saved
         kept = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["epoch"] < first]
         log_path.write_text("".join(line + "\n" for line in kept))
-    bar = tqdm(range(first, cfg.train.epochs), desc=f"train obj {obj_id}", disable=not progress or rank != 0,
-               initial=first, total=cfg.train.epochs, unit="epoch")
+    bar = tqdm(desc=f"train obj {obj_id}", disable=not progress or rank != 0, initial=first, total=cfg.train.epochs, unit="epoch")
     last: dict = {}
-    for epoch in bar:
+    epoch, epoch_s = first, 0.0
+    while epoch < cfg.train.epochs:
+        t_epoch = time.perf_counter()
         for g in optimizer.param_groups:
             g["lr"] = _lr(cfg, epoch)
         gen = torch.Generator(device=device).manual_seed(cfg.train.seed * 100_003 + epoch * 1_009 + rank)
@@ -198,34 +231,52 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
         net.train()
         losses = []
         for b in trainer.epoch_batches(epoch):
-            raw = trainer.forward(model, b)
-            R, t = net.decode(raw)
-            loss = point_matching_loss(R, t, b.T_l2o.to(device), trainer.loss_points)
+            loss = trainer.loss(net, trainer.forward(model, b), b)
             if not torch.isfinite(loss):
                 raise PatchvoteError(f"training diverged at epoch {epoch} (non-finite loss); lower --lr")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             losses.append(float(loss.detach()))
-        if rank != 0:
-            continue
-        val = trainer.validate(net, trainer.val_batches)
-        val_model = trainer.validate(net, trainer.val_model)
-        last = {"epoch": epoch, "lr": _lr(cfg, epoch), "train_loss": float(np.mean(losses)) if losses else math.nan,
-                "val_views": val, "val_model": val_model, "seconds": time.perf_counter() - start}
-        with open(log_path, "a") as f:
-            f.write(json.dumps(last) + "\n")
-        save_resume(folder, net, optimizer, epoch)
-        save_checkpoint(folder, net, cfg, CheckpointInfo(ckpt.obj_id, ckpt.diameter, ckpt.model_sha256, ckpt.symmetries, epoch))
-        writer.add_scalar("loss/train", last["train_loss"], epoch)
-        for name, v in (("views", val), ("model", val_model)):
-            for key, x in v.items():
-                writer.add_scalar(f"val_{name}/{key}", x, epoch)
-        shown = val or val_model
-        bar.set_postfix(loss=f"{last['train_loss']:.3f}", rot=f"{shown.get('rot_median_deg', math.nan):.1f}deg",
-                        trans=f"{shown.get('trans_median_mm', math.nan):.1f}mm", ok=f"{shown.get('within_15deg_0.1d', 0):.2f}")
+        if rank == 0:
+            val = trainer.validate(net, trainer.val_batches)
+            val_model = trainer.validate(net, trainer.val_model)
+        epoch_s = time.perf_counter() - t_epoch
+        if minutes is not None and epoch == 0:  # scale the schedule to the budget, the same on every rank
+            E = torch.tensor([budget_epochs(60 * minutes, time.perf_counter() - start, epoch_s)])
+            if world > 1:
+                dist.broadcast(E, 0)
+            cfg = cfg.with_epochs(int(E))
+            bar.total = cfg.train.epochs
+        if rank == 0:
+            last = {"epoch": epoch, "lr": _lr(cfg, epoch), "train_loss": float(np.mean(losses)) if losses else math.nan,
+                    "val_views": val, "val_model": val_model, "seconds": time.perf_counter() - start}
+            with open(log_path, "a") as f:
+                f.write(json.dumps(last) + "\n")
+            save_resume(folder, net, optimizer, epoch)
+            save_checkpoint(folder, net, cfg, CheckpointInfo(ckpt.obj_id, ckpt.diameter, ckpt.model_sha256, ckpt.symmetries, epoch))
+            writer.add_scalar("loss/train", last["train_loss"], epoch)
+            for name, v in (("views", val), ("model", val_model)):
+                for key, x in v.items():
+                    writer.add_scalar(f"val_{name}/{key}", x, epoch)
+            shown = val or val_model
+            bar.update(1)
+            bar.set_postfix(loss=f"{last['train_loss']:.3f}", rot=f"{shown.get('rot_median_deg', math.nan):.1f}deg",
+                            trans=f"{shown.get('trans_median_mm', math.nan):.1f}mm", ok=f"{shown.get('within_15deg_0.1d', 0):.2f}")
+            if on_epoch is not None:
+                on_epoch({**last, "epochs": cfg.train.epochs})
+        epoch += 1
+        out_of_time = minutes is not None and time.perf_counter() - start + epoch_s > 60 * minutes
+        if world > 1:
+            flag = torch.tensor([int(out_of_time)])
+            dist.broadcast(flag, 0)
+            out_of_time = bool(flag)
+        if out_of_time and epoch < cfg.train.epochs:
+            log.warning("obj %d: the %.1f-minute budget is spent after %d of %d epochs", obj_id, minutes, epoch, cfg.train.epochs)
+            break
+    bar.close()
     if writer is not None:
         writer.close()
     if world > 1:
         dist.barrier()
-    return TrainResult(folder, cfg.train.epochs, time.perf_counter() - start, last)
+    return TrainResult(folder, epoch, time.perf_counter() - start, last)
