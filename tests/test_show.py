@@ -130,7 +130,7 @@ def test_vote_picture(dataset, tiny_checkpoints, tmp_path):
     inst = frame.instances[0]
     cloud = object_cloud(frame.depth, frame.K, inst.mask_visib)
     pic = vote_picture(est, 1, cloud, tmp_path / "votes.png", inst.T_m2c, FrameContext(frame.depth, frame.K))
-    _, P = est.vote(1, cloud)
+    _, P, _ = est.vote(1, cloud)
     assert pic.votes == len(P) > 0 and 0.0 <= pic.in_basin <= 1.0 and pic.estimate.shape == (4, 4)
     assert list(pic.clusters) == sorted(pic.clusters, reverse=True)
     img = cv2.imread(str(pic.png))

@@ -16,6 +16,7 @@ from patchvote.bop.dataset import BopDataset
 from patchvote.bop.io import atomic_write, load_models_info, save_json
 from patchvote.bop.results import read_results
 from patchvote.config import Config
+from patchvote.errors import PatchvoteError
 from patchvote.estimate import Estimator, FrameContext
 from patchvote.metrics import evaluate
 from patchvote.runner import MethodSpec, estimate_dataset
@@ -23,8 +24,7 @@ from patchvote.segment.masks import object_cloud
 from patchvote.show import show_results, vote_picture
 from patchvote.synth.objects import write_demo_models
 from patchvote.synth.scenes import SynthConfig, generate_dataset
-from patchvote.train.checkpoint import checkpoint_dir
-from patchvote.train.loop import train
+from patchvote.train.catalog import train_objects
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -35,11 +35,13 @@ DEMO_TRAINING = {"data": {"views": 128}, "train": {"epochs": 32, "lr_steps": (22
 @dataclass(frozen=True)
 class DemoConfig:
     """scenes x images: the synthetic test set; training: Config.replace overrides of the fast preset;
-    methods: what is compared; pictures: overlay images in the report; seed."""
+    workers: parts trained at once (one process and one thread each); methods: what is compared;
+    pictures: overlay images in the report; seed."""
 
     scenes: int = 2
     images: int = 4
     training: dict = field(default_factory=lambda: DEMO_TRAINING)
+    workers: int = 2
     methods: tuple[str, ...] = ("3dpvnet", "ppf")
     pictures: int = 4
     seed: int = 0
@@ -64,16 +66,13 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> Path:
         generate_dataset(models, data, SynthConfig(scenes=config.scenes, images=config.images, distractors=3,
                                                    seed=config.seed, overwrite=True))
 
-    _say(3, steps, f"training 3DPVNet for objects {sorted(infos)} -> checkpoints/")
+    _say(3, steps, f"training 3DPVNet for objects {sorted(infos)}, {config.workers} at a time -> checkpoints/")
     cfg = Config.preset("fast").replace(**config.training)
-    train_seconds = {}
-    for obj_id, info in sorted(infos.items()):
-        folder = checkpoint_dir(out / "checkpoints", obj_id)
-        done = folder / "config.json"
-        if done.exists() and json.loads(done.read_text())["epoch"] == cfg.train.epochs - 1:
-            continue
-        res = train(models / f"obj_{obj_id:06d}.ply", obj_id, info, out / "checkpoints", cfg, resume=True)
-        train_seconds[obj_id] = res.seconds
+    runs = train_objects(models, infos, sorted(infos), out / "checkpoints", cfg, workers=config.workers, resume=True)
+    failed = [r for r in runs if r.error]
+    if failed:
+        raise PatchvoteError(f"demo: training object {failed[0].obj_id} failed: {failed[0].error}")
+    train_seconds = {r.obj_id: r.seconds for r in runs if r.seconds > 0}
 
     _say(4, steps, f"estimating poses with {', '.join(config.methods)} (ground-truth masks) -> results/")
     csvs = {}

@@ -209,13 +209,14 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
 # ---------------------------------------------------------------------------------------- vote picture
 @dataclass(frozen=True)
 class VotePicture:
-    """What :func:`vote_picture` drew. png: its path; votes: m; clusters: supports of the clusters,
-    largest first; estimate: T_m2c (4, 4) of the full pipeline, None when no frame was given;
-    in_basin: fraction of votes within the ICP basin of the truth, None without it."""
+    """What :func:`vote_picture` drew. png: its path; votes: their number (each patch's voting
+    hypotheses); clusters: supports (summed vote weights) of the clusters, largest first; estimate:
+    T_m2c (4, 4) of the full pipeline, None when no frame was given; in_basin: weighted fraction of
+    votes within the ICP basin of the truth, None without it."""
 
     png: Path
     votes: int
-    clusters: tuple[int, ...]
+    clusters: tuple[float, ...]
     estimate: np.ndarray | None
     in_basin: float | None
 
