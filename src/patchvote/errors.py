@@ -13,9 +13,13 @@ class BopFormatError(PatchvoteError):
 
     def __init__(self, path: str | Path, message: str, field: str | None = None):
         self.path = Path(path)
+        self.message = message
         self.field = field
         where = f"{self.path}" + (f": field '{field}'" if field else "")
         super().__init__(f"{where}: {message}")
+
+    def __reduce__(self):  # picklable, so that one raised in a worker process reaches the parent
+        return type(self), (self.path, self.message, self.field)
 
 
 class MeshError(PatchvoteError):
