@@ -188,6 +188,14 @@ def _array(d: dict, key: str, path: Path, where: str, n: int, optional: bool = F
     return a
 
 
+def _depth_scale(d: dict, path: Path, where: str) -> float:
+    scale = _number(d, "depth_scale", path, where, 1.0)
+    if scale <= 0:
+        raise BopFormatError(path, f"expected a positive number (depth PNG value x depth_scale = mm), got {scale:g}",
+                             f"{where}depth_scale")
+    return scale
+
+
 def _floats(a: np.ndarray) -> list[float]:
     return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
 
@@ -200,8 +208,10 @@ def load_camera(path: str | Path) -> Camera:
     if fx <= 0 or fy <= 0:
         raise BopFormatError(path, f"expected positive focal lengths, got fx={fx}, fy={fy}", "fx/fy")
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-    w, h = int(_number(d, "width", path, "")), int(_number(d, "height", path, ""))
-    return Camera(K, w, h, _number(d, "depth_scale", path, "", 1.0))
+    w, h = (_number(d, k, path, "") for k in ("width", "height"))
+    if w != int(w) or h != int(h) or w < 1 or h < 1:
+        raise BopFormatError(path, f"expected positive integer image sizes, got width={w:g}, height={h:g}", "width/height")
+    return Camera(K, int(w), int(h), _depth_scale(d, path, ""))
 
 
 def save_camera(path: str | Path, cam: Camera) -> None:
@@ -264,7 +274,7 @@ def load_scene_camera(path: str | Path) -> dict[int, SceneCamera]:
             raise BopFormatError(path, "expected positive focal lengths", f"{key}.cam_K")
         R = _array(d, "cam_R_w2c", path, f"{key}.", 9, optional=True)
         t = _array(d, "cam_t_w2c", path, f"{key}.", 3, optional=True)
-        out[im_id] = SceneCamera(K, _number(d, "depth_scale", path, f"{key}.", 1.0), None if R is None else R.reshape(3, 3), t)
+        out[im_id] = SceneCamera(K, _depth_scale(d, path, f"{key}."), None if R is None else R.reshape(3, 3), t)
     return out
 
 
@@ -341,7 +351,11 @@ def load_test_targets(path: str | Path) -> list[dict[str, int]]:
     for i, d in enumerate(data):
         if not isinstance(d, dict):
             raise BopFormatError(path, "expected an object", f"[{i}]")
-        out.append({k: int(_number(d, k, path, f"[{i}].")) for k in ("scene_id", "im_id", "obj_id", "inst_count")})
+        t = {k: _number(d, k, path, f"[{i}].") for k in ("scene_id", "im_id", "obj_id", "inst_count")}
+        for k, v in t.items():
+            if v != int(v) or v < (1 if k == "inst_count" else 0):
+                raise BopFormatError(path, f"expected an integer >= {1 if k == 'inst_count' else 0}, got {v:g}", f"[{i}].{k}")
+        out.append({k: int(v) for k, v in t.items()})
     return out
 
 
@@ -372,6 +386,9 @@ def _write_image(path: str | Path, img: np.ndarray) -> None:
 def load_depth(path: str | Path, depth_scale: float, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Returns: (H, W) float32 depth in mm (0 = missing). Checks a 16-bit single-channel PNG of ``shape``."""
     path = Path(path)
+    if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float)) or not depth_scale > 0 \
+            or not np.isfinite(depth_scale):
+        raise BopFormatError(path, f"depth_scale: expected a positive number (PNG value x depth_scale = mm), got {depth_scale!r}")
     img = _read_image(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
     if img.ndim != 2 or img.dtype != np.uint16:
         raise BopFormatError(path, f"expected a single-channel 16-bit depth PNG, got {img.dtype} of shape {img.shape}")
@@ -389,12 +406,17 @@ def save_depth(path: str | Path, depth_mm: np.ndarray, depth_scale: float) -> No
 
 
 def load_mask(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Returns: (H, W) bool."""
+    """A single-channel 8- or 16-bit mask image, non-zero = object (0/1, 0/255 and 0/65535 alike).
+    Returns: (H, W) bool."""
     path = Path(path)
-    img = _read_image(path, cv2.IMREAD_GRAYSCALE)
+    img = _read_image(path, cv2.IMREAD_UNCHANGED)
+    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+        channels = 1 if img.ndim == 2 else img.shape[2]
+        raise BopFormatError(path, f"expected a single-channel 8- or 16-bit mask (non-zero = object), got "
+                                   f"{channels} channel(s) of {img.dtype}")
     if shape is not None and img.shape != tuple(shape):
         raise BopFormatError(path, f"expected a mask of shape {tuple(shape)}, got {img.shape}")
-    return img > 127
+    return img > 0
 
 
 def save_mask(path: str | Path, mask: np.ndarray) -> None:
