@@ -118,9 +118,12 @@ class ResultsAppender:
     """Append one image's rows at a time, so that a killed run loses nothing and a re-run skips the
     images already done (``done``).
 
-    After an image's rows are flushed to disk, the image is recorded in ``RESULTS.csv.done``. On
-    opening, rows of images not recorded there (a run killed mid-image) are dropped, so the file never
-    holds a partial image or a duplicate row.
+    After an image's rows are flushed to disk, the image and its row count are recorded in
+    ``RESULTS.csv.done`` (``SCENE IMAGE ROWS`` per line). On opening, an image counts as done only
+    when the CSV holds exactly its recorded rows; the rows of any other image (a run killed
+    mid-image, a CSV cut short) are dropped, so the file never holds a partial image or a duplicate
+    row and every image it lacks is estimated again. A CSV without its record (another tool's file)
+    is refused rather than rewritten; a record without its CSV is started afresh.
     """
 
     def __init__(self, path: str | Path):
@@ -128,10 +131,8 @@ class ResultsAppender:
         parse_result_name(self.path)
         self.log = self.path.with_name(self.path.name + ".done")
         self.done: set[tuple[int, int]] = set()
-        if self.log.exists():
-            pairs = (line.split() for line in self.log.read_text().splitlines())
-            self.done = {(int(p[0]), int(p[1])) for p in pairs if len(p) == 2}
         if not self.path.exists():
+            atomic_write(self.log, lambda tmp: tmp.write_text(""))
             write_results(self.path, [])
             return
         text = self.path.read_text()
@@ -139,14 +140,48 @@ class ResultsAppender:
             text = text[: text.rfind("\n") + 1]
             atomic_write(self.path, lambda tmp: tmp.write_text(text))
         rows = read_results(self.path)
+        if not self.log.exists():
+            if rows:
+                raise BopFormatError(self.path, f"holds {len(rows)} rows but has no {self.log.name} record of the "
+                                                f"images done (not written by 'patchvote estimate'); move it away "
+                                                f"or choose another --out")
+            atomic_write(self.log, lambda tmp: tmp.write_text(""))
+        counts: dict[tuple[int, int], int] = {}
+        for r in rows:
+            counts[(r.scene_id, r.im_id)] = counts.get((r.scene_id, r.im_id), 0) + 1
+        recorded = {k: counts.get(k, 0) if n is None else n for k, n in self._read_log().items()}
+        self.done = {k for k, n in recorded.items() if counts.get(k, 0) == n}
         kept = [r for r in rows if (r.scene_id, r.im_id) in self.done]
         if len(kept) != len(rows):
             write_results(self.path, kept)
+        if len(self.done) != len(recorded):
+            lines = "".join(f"{s} {i} {recorded[(s, i)]}\n" for s, i in sorted(self.done))
+            atomic_write(self.log, lambda tmp: tmp.write_text(lines))
+
+    def _read_log(self) -> dict[tuple[int, int], int | None]:
+        """(scene_id, im_id) -> rows recorded (None in the older 'SCENE IMAGE' lines); a torn last
+        line is ignored."""
+        text = self.log.read_text()
+        lines = text.splitlines()
+        if lines and not text.endswith("\n"):
+            lines.pop()
+        out = {}
+        for n, line in enumerate(lines, start=1):
+            try:
+                scene_id, im_id, *rows = (int(x) for x in line.split())
+                if len(rows) > 1:
+                    raise ValueError
+            except ValueError:
+                raise BopFormatError(self.log, f"expected 'SCENE IMAGE ROWS' (three integers), got {line!r}; "
+                                               f"delete {self.log.name} and {self.path.name} to start afresh",
+                                     f"line {n}") from None
+            out[(scene_id, im_id)] = rows[0] if rows else None
+        return out
 
     def append(self, scene_id: int, im_id: int, rows: list[ResultRow]) -> None:
         """Write all rows of one image (possibly none), then mark the image done."""
         _check_times(rows, self.path)
-        for f, lines in ((self.path, [",".join(_format(r)) for r in rows]), (self.log, [f"{scene_id} {im_id}"])):
+        for f, lines in ((self.path, [",".join(_format(r)) for r in rows]), (self.log, [f"{scene_id} {im_id} {len(rows)}"])):
             with open(f, "a") as fh:
                 fh.write("".join(line + "\n" for line in lines))
                 fh.flush()
