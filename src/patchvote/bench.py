@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from patchvote.bop import io
-from patchvote.bop.dataset import BopDataset
+from patchvote.bop.dataset import BopDataset, visible_counts
 from patchvote.config import Config
 from patchvote.errors import ConfigError
 
@@ -71,7 +71,7 @@ class BenchConfig:
     ablations: also run Table 4 and the k sweep (on ``lmo``, object ``ablation_object``, default the
     first of ``objects``); k_sweep: the k values (None: K_SWEEP, or 0 and the
     configured k with ``tiny``); tiny: the tiny training configuration
-    (TINY_TRAIN); results_md: the page to write (None: none); scene_gt: a BOP scene_gt.json for the
+    (TINY_TRAIN); results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
     ``lmo`` layout (None: MODELS/../test/000002/scene_gt.json when it exists); workers: estimation
     processes; seed: data seed.
     """
@@ -86,7 +86,7 @@ class BenchConfig:
     k_sweep: tuple[int, ...] | None = None
     ablation_object: int | None = None
     tiny: bool = False
-    results_md: str | None = "docs/RESULTS.md"
+    results_md: str | None = None
     scene_gt: str | None = None
     workers: int = 1
     seed: int = 0
@@ -179,7 +179,7 @@ def _restrict_targets(root: Path, obj_ids: tuple[int, ...], min_visib: float | N
             if s not in cache:
                 cache = {s: (ds.scene_gt(s), ds.scene_gt_info(s))}
             gts, infos = cache[s]
-            n = sum(g.obj_id == t["obj_id"] and i.visib_fract >= min_visib for g, i in zip(gts[t["im_id"]], infos[t["im_id"]]))
+            n = visible_counts(gts[t["im_id"]], infos[t["im_id"]], min_visib).get(t["obj_id"], 0)
             if n == 0:
                 continue
             t = {**t, "inst_count": n}
@@ -604,11 +604,10 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     results["table"] = format_bench_table(results)
     plots = make_plots(results, out)
     results["plots"] = [str(p) for p in plots]
-    if cfg.results_md:
-        results["results_md"] = str(write_results_md(results, plots, Path(cfg.results_md)))
+    results["results_md"] = str(write_results_md(results, plots, Path(cfg.results_md) if cfg.results_md else out / "RESULTS.md"))
     io.save_json(out / "results.json", results)
     print(results["table"], flush=True)
-    _say(f"wrote {out / 'results.json'}" + (f" and {cfg.results_md}" if cfg.results_md else "")
+    _say(f"wrote {out / 'results.json'} and {results['results_md']}"
          + f"; {results['wall_seconds'] / 60:.1f} min")
     return results
 

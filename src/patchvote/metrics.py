@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from patchvote.bop import io
-from patchvote.bop.dataset import BopDataset
+from patchvote.bop.dataset import VISIB_GT_MIN, BopDataset
 from patchvote.bop.results import ResultRow
 from patchvote.errors import BopFormatError, ConfigError
 from patchvote.geometry.se3 import make_T, transform_points
@@ -213,7 +213,7 @@ class EvalSettings:
     vsd_ths: tuple[float, ...] = _BOP19_THS
     mssd_ths: tuple[float, ...] = _BOP19_THS
     mspd_ths: tuple[float, ...] = tuple(float(x) for x in np.arange(5, 51, 5))
-    visib_gt_min: float = 0.1
+    visib_gt_min: float = VISIB_GT_MIN
     max_sym_disc_step: float = 0.01
 
 
@@ -268,24 +268,6 @@ def check_rows(dataset: BopDataset, rows: list[ResultRow], obj_ids: set[int], wh
                                         f"'{dataset.split}'", f"row {i + 1}")
         grouped[(r.scene_id, r.im_id, r.obj_id)].append(r)
     return grouped
-
-
-def _targets(dataset: BopDataset, visib_gt_min: float) -> tuple[list[dict[str, int]], str]:
-    """test_targets_bop19.json, or, without it, every object with a ground truth at least
-    visib_gt_min visible in each image of the split (inst_count = their number)."""
-    path = dataset.root / "test_targets_bop19.json"
-    if path.exists():
-        return dataset.test_targets(), path.name
-    targets = []
-    for scene_id in dataset.scene_ids():
-        gts, infos = dataset.scene_gt(scene_id), dataset.scene_gt_info(scene_id)
-        for im_id in sorted(gts):
-            counts: dict[int, int] = defaultdict(int)
-            for g, info in zip(gts[im_id], infos.get(im_id, [])):
-                counts[g.obj_id] += info.visib_fract >= visib_gt_min
-            targets += [{"scene_id": scene_id, "im_id": im_id, "obj_id": o, "inst_count": n}
-                        for o, n in sorted(counts.items()) if n > 0]
-    return targets, f"derived from scene_gt_info.json (visib_fract >= {visib_gt_min})"
 
 
 def _time_per_image(rows: list[ResultRow]) -> float:
@@ -411,7 +393,7 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
     models = BopDataset(dataset.root, dataset.split, models_dir=models_dir)
     infos = models.models_info
     grouped = check_rows(dataset, rows, set(infos), Path(results_path or "results"))
-    targets, targets_source = _targets(dataset, settings.visib_gt_min)
+    targets, targets_source = dataset.targets(visib_min=settings.visib_gt_min)
     by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
     for t in targets:
         if t["obj_id"] not in infos:

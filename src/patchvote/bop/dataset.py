@@ -17,7 +17,19 @@ from patchvote.bop import io
 from patchvote.errors import BopFormatError
 from patchvote.geometry.mesh import Mesh
 
-__all__ = ["Instance", "Frame", "BopDataset"]
+__all__ = ["VISIB_GT_MIN", "Instance", "Frame", "BopDataset", "visible_counts"]
+
+VISIB_GT_MIN = 0.1  # a ground truth at least this visible is a target (BOP's visib_gt_min)
+
+
+def visible_counts(gts: list[io.GtPose], infos: list[io.GtInfo], visib_min: float = VISIB_GT_MIN) -> dict[int, int]:
+    """One image's targets by the project's one rule: obj_id -> the number of its ground truths at
+    least ``visib_min`` visible (objects with none are left out)."""
+    counts: dict[int, int] = {}
+    for g, info in zip(gts, infos):
+        if info.visib_fract >= visib_min:
+            counts[g.obj_id] = counts.get(g.obj_id, 0) + 1
+    return counts
 
 
 @dataclass(frozen=True)
@@ -74,6 +86,29 @@ class BopDataset:
 
     def test_targets(self) -> list[dict[str, int]]:
         return io.load_test_targets(self.root / "test_targets_bop19.json")
+
+    def targets(self, targets_file: str | Path | None = None, visib_min: float = VISIB_GT_MIN) -> tuple[list[dict[str, int]], str]:
+        """What estimation finds and evaluation scores, one rule for both: ``targets_file``, else the
+        dataset's test_targets_bop19.json, else, image by image, the objects with ground truths at
+        least ``visib_min`` visible (:func:`visible_counts`). Returns: targets {scene_id, im_id,
+        obj_id, inst_count}, and where they came from."""
+        path = Path(targets_file) if targets_file else self.root / "test_targets_bop19.json"
+        if targets_file or path.exists():
+            return io.load_test_targets(path), path.name
+        targets = []
+        for scene_id in self.scene_ids():
+            gts = self.scene_gt(scene_id)
+            if not gts:
+                continue
+            info_path = self.scene_dir(scene_id) / "scene_gt_info.json"
+            if not info_path.exists():
+                raise BopFormatError(info_path, "missing; without test_targets_bop19.json the targets are the ground "
+                                                f"truths at least {visib_min:g} visible (or give a targets file)")
+            infos = self.scene_gt_info(scene_id)
+            for im_id in sorted(gts):
+                counts = visible_counts(gts[im_id], infos.get(im_id, []), visib_min)
+                targets += [{"scene_id": scene_id, "im_id": im_id, "obj_id": o, "inst_count": n} for o, n in sorted(counts.items())]
+        return targets, f"derived from scene_gt_info.json (visib_fract >= {visib_min:g})"
 
     # -------------------------------------------------------------------------------- scene level
     def scene_ids(self) -> list[int]:
