@@ -13,19 +13,22 @@ import logging
 import multiprocessing as mp
 import time
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
 from tqdm import tqdm
 
-from patchvote.bop.dataset import BopDataset
-from patchvote.bop.io import load_test_targets
+from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.results import ResultRow, ResultsAppender
-from patchvote.errors import ConfigError, PatchvoteError
+from patchvote.errors import BopFormatError, ConfigError, EstimationError, PatchvoteError
 from patchvote.estimate import PoseEstimator, Skip, Target
+from patchvote.geometry.camera import check_K
+from patchvote.segment.masks import check_scale, object_cloud
 
-__all__ = ["MethodSpec", "build_estimator", "image_targets", "estimate_frame", "estimate_dataset", "RunSummary",
+__all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "target_cloud", "estimate_frame",
+           "estimate_dataset", "RunSummary",
            "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
@@ -60,34 +63,51 @@ def build_estimator(spec: MethodSpec) -> PoseEstimator:
 
 
 def image_targets(dataset: BopDataset, targets_file: str | Path | None = None) -> dict[tuple[int, int], dict[int, int]]:
-    """(scene_id, im_id) -> {obj_id: instance count}: from ``targets_file``, else the dataset's
-    test_targets_bop19.json, else every annotated instance of the split."""
-    path = Path(targets_file) if targets_file else dataset.root / "test_targets_bop19.json"
+    """(scene_id, im_id) -> {obj_id: instance count}, by :meth:`BopDataset.targets` (the rule the
+    evaluation uses)."""
     out: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
-    if targets_file or path.exists():
-        for t in load_test_targets(path):
-            out[(t["scene_id"], t["im_id"])][t["obj_id"]] = t["inst_count"]
-        return dict(out)
-    for scene_id in dataset.scene_ids():
-        for im_id, gts in dataset.scene_gt(scene_id).items():
-            for g in gts:
-                out[(scene_id, im_id)][g.obj_id] = out[(scene_id, im_id)].get(g.obj_id, 0) + 1
+    for t in dataset.targets(targets_file)[0]:
+        out[(t["scene_id"], t["im_id"])][t["obj_id"]] = t["inst_count"]
     return dict(out)
+
+
+def load_frame(dataset: BopDataset, scene_id: int, im_id: int, load_rgb: bool = False, load_masks: bool = False) -> Frame:
+    """One frame, checked for estimation: its depth image exists and has valid pixels and its K fits
+    it. Raises PatchvoteError naming the file."""
+    frame = dataset.frame(scene_id, im_id, load_rgb=load_rgb, load_masks=load_masks)
+    depth_path = dataset.scene_dir(scene_id) / "depth" / f"{im_id:06d}.png"
+    if frame.depth is None:
+        raise BopFormatError(depth_path, "depth image not found")
+    check_K(frame.K, frame.depth.shape, where=f"{dataset.scene_dir(scene_id) / 'scene_camera.json'}: image {im_id} cam_K")
+    if not (frame.depth > 0).any():
+        raise BopFormatError(depth_path, "no valid depth pixel (all zero)")
+    return frame
+
+
+def target_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, diameter: float, min_points: int,
+                 instances: int = 1) -> np.ndarray:
+    """The cloud under one object's mask, as the estimators cut it, checked against the object's size.
+    Returns: (N, 3) mm. Raises EstimationError (too few points: the target gets no pose) or
+    ConfigError (a size no depth scale in mm can give)."""
+    cloud = object_cloud(depth, K, mask, min_points)
+    check_scale(cloud, diameter, instances)
+    return cloud
 
 
 def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_id: int, im_id: int,
                    wanted: dict[int, int]) -> tuple[list[ResultRow], list[Skip], list[dict]]:
     """Find the wanted objects in one image. Returns: its result rows (one shared time, seconds, for
     the whole image: masks and estimation), the targets skipped, with reasons, and each target's
-    timing ``{"obj_id", "seconds", "estimates", "stages"}`` (targets estimated one at a time)."""
+    timing ``{"obj_id", "seconds", "estimates", "stages"}`` (targets estimated one at a time).
+    Raises PatchvoteError when the image's input cannot be used (unreadable files, wrong K or depth
+    scale): the image is then not done, and a re-run after fixing the input estimates it."""
     start = time.perf_counter()
-    try:
-        frame = dataset.frame(scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
-        if frame.depth is None:
-            raise PatchvoteError(f"scene {scene_id} image {im_id}: no depth image")
-        detections = masks.masks(frame, set(wanted))
-    except PatchvoteError as e:
-        return [], [Skip(o, str(e)) for o in wanted], []
+    frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
+    infos = dataset.models_info
+    unknown = sorted(set(wanted) - set(infos))
+    if unknown:
+        raise BopFormatError(dataset.models_dir / "models_info.json", f"no entry for target object(s) {unknown}")
+    detections = masks.masks(frame, set(wanted))
     by_obj = defaultdict(list)
     for d in detections:
         by_obj[d.obj_id].append(d)
@@ -95,16 +115,24 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
     for obj_id, count in wanted.items():
         dets = by_obj.get(obj_id, [])
         if not dets:
-            skips.append(Skip(obj_id, "no mask/detection"))
+            skips.append(Skip(obj_id, masks.cannot(obj_id) or "no mask/detection"))
         # one detection for several instances: a segment that may hold all of them
         each = count if len(dets) == 1 else 1
-        targets += [Target(obj_id, mask=d.mask, max_instances=each) for d in dets[: max(count * 2, 1)]]
+        for d in dets[: max(count * 2, 1)]:
+            t0 = time.perf_counter()
+            try:
+                cloud = target_cloud(frame.depth, frame.K, d.mask, infos[obj_id].diameter, estimator.min_points, each)
+            except EstimationError as e:
+                skips.append(Skip(obj_id, str(e)))
+                continue
+            targets.append((Target(obj_id, cloud=cloud, max_instances=each), time.perf_counter() - t0))
     estimates, times = [], []
-    for target in targets:
+    for target, cut in targets:
         t0 = time.perf_counter()
         found = estimator.estimate(frame.depth, frame.K, [target])
-        times.append({"obj_id": target.obj_id, "seconds": time.perf_counter() - t0, "estimates": len(found),
-                      "stages": dict(found[0].timings) if found else {}})
+        stages = dict(found[0].timings, cloud=cut) if found else {}
+        times.append({"obj_id": target.obj_id, "seconds": cut + time.perf_counter() - t0, "estimates": len(found),
+                      "stages": stages})
         estimates += found
         skips += estimator.skips
     best = defaultdict(list)
@@ -134,9 +162,14 @@ def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threa
 
 
 def _work(job: tuple[int, int, dict[int, int]]):
+    """One image in a worker: (scene_id, im_id, rows, skips, timings, failure); failure is None, or
+    why the image's input could not be used (then nothing else is returned)."""
     scene_id, im_id, wanted = job
-    rows, skips, times = estimate_frame(_state["dataset"], _state["masks"], _state["estimator"], scene_id, im_id, wanted)
-    return scene_id, im_id, rows, skips, times
+    try:
+        rows, skips, times = estimate_frame(_state["dataset"], _state["masks"], _state["estimator"], scene_id, im_id, wanted)
+    except PatchvoteError as e:
+        return scene_id, im_id, [], [], [], str(e)
+    return scene_id, im_id, rows, skips, times, None
 
 
 class _RayWorker:
@@ -150,13 +183,15 @@ class _RayWorker:
 @dataclass(frozen=True)
 class RunSummary:
     """images: processed in this run; skipped_images: already in the CSV; estimates: rows written
-    in this run; skips: targets without a pose, with reasons; seconds: wall time."""
+    in this run; skips: targets without a pose, with reasons; seconds: wall time; failed: images
+    whose input could not be used (scene_id, im_id, why), not recorded as done."""
 
     images: int
     skipped_images: int
     estimates: int
     skips: list[tuple[int, int, Skip]]
     seconds: float
+    failed: list[tuple[int, int, str]] = field(default_factory=list)
 
 
 def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_csv: str | Path, split: str = "test",
@@ -187,7 +222,13 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     n_rows = 0
     bar = tqdm(total=len(jobs), desc=f"estimate {spec.method}", unit="image", disable=not progress)
     timings = timings_path(out_csv)
-    for scene_id, im_id, rows, sk, times in _run(jobs, init, workers, ray_address):
+    failed: list[tuple[int, int, str]] = []
+    for scene_id, im_id, rows, sk, times, failure in _run(jobs, init, workers, ray_address):
+        bar.update(1)
+        if failure is not None:
+            failed.append((scene_id, im_id, failure))
+            log.warning("scene %d image %d: not estimated: %s", scene_id, im_id, failure)
+            continue
         with open(timings, "a") as fh:
             fh.write(json.dumps({"scene_id": scene_id, "im_id": im_id, "targets": times}) + "\n")
         appender.append(scene_id, im_id, rows)
@@ -195,9 +236,8 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
         skips += [(scene_id, im_id, s) for s in sk]
         for s in sk:
             log.info("scene %d image %d object %d: no pose: %s", scene_id, im_id, s.obj_id, s.reason)
-        bar.update(1)
     bar.close()
-    return RunSummary(len(jobs), len(targets) - len(jobs), n_rows, skips, time.perf_counter() - start)
+    return RunSummary(len(jobs), len(targets) - len(jobs), n_rows, skips, time.perf_counter() - start, failed)
 
 
 def timings_path(out_csv: str | Path) -> Path:

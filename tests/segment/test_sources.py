@@ -60,8 +60,10 @@ def test_maskrcnn_source_format(tiny_checkpoint, tiny_dataset, frames):
     assert all(d.obj_id == 2 for d in src.masks(frames[0], [2]))
     blank = Frame(1, 99, frames[0].K, np.zeros_like(frames[0].rgb), frames[0].depth, ())
     assert MaskRCNNMasks(tiny_checkpoint, score_threshold=1.0).masks(blank, [1, 2, 3]) == []
-    with pytest.raises(ConfigError, match=r"trained for objects \[1, 2, 3\].*\[42\]"):
-        src.masks(frames[0], [1, 42])
+    # an object the checkpoint lacks gets no detection, with the reason; the frame's others still come
+    both = src.masks(frames[0], [1, 42])
+    assert [d.obj_id for d in both] == [d.obj_id for d in dets if d.obj_id == 1]
+    assert src.cannot(1) is None and "trained for objects [1, 2, 3], not 42" in src.cannot(42)
 
 
 def test_bad_specs(tmp_path):

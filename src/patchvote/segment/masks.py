@@ -13,13 +13,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from patchvote.errors import EstimationError
+from patchvote.errors import ConfigError, EstimationError
 from patchvote.geometry.camera import depth_to_cloud
 
-__all__ = ["ERODE_PX", "DEPTH_JUMP_MM", "depth_discontinuities", "erode_mask", "object_cloud"]
+__all__ = ["ERODE_PX", "DEPTH_JUMP_MM", "SCALE_LIMITS", "depth_discontinuities", "erode_mask", "object_cloud", "check_scale"]
 
 ERODE_PX = 2
 DEPTH_JUMP_MM = 20.0
+SCALE_LIMITS = (1 / 30, 4.0)  # the extent a segment of one instance may have, in object diameters
 
 
 def depth_discontinuities(depth: np.ndarray, depth_jump_mm: float = DEPTH_JUMP_MM) -> np.ndarray:
@@ -72,3 +73,19 @@ def object_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_points:
         raise EstimationError(f"only {len(points)} valid depth pixels under the mask ({int(mask.sum())} px), "
                               f"at least {min_points} needed")
     return points
+
+
+def check_scale(cloud: np.ndarray, diameter: float, instances: int = 1) -> None:
+    """Refuse an object cloud whose size no object of ``diameter`` mm can have: its robust extent
+    (the diagonal of the box holding the middle 90 % of the points on each axis) below
+    ``SCALE_LIMITS[0]`` x D, or above ``SCALE_LIMITS[1]`` x D x ``instances``: a depth in other
+    units than the CAD model's (mm). Raises ConfigError saying by how much."""
+    lo, hi = np.percentile(np.asarray(cloud, dtype=np.float64), [5, 95], axis=0)
+    extent = float(np.linalg.norm(hi - lo))
+    small, large = SCALE_LIMITS[0] * diameter, SCALE_LIMITS[1] * diameter * max(1, instances)
+    if small <= extent <= large:
+        return
+    ratio, where = (extent / diameter, "far") if extent > large else (diameter / max(extent, 1e-9), "near")
+    raise ConfigError(f"the object's depth points span {extent:.3g} mm but its CAD model's diameter is {diameter:.3g} mm: "
+                      f"the object would be about {ratio:.0f}x too {where} for its model. Is depth_scale right "
+                      f"(depth PNG value x depth_scale = mm) and is the CAD model in mm?")

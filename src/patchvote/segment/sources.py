@@ -40,6 +40,10 @@ class MaskSource(abc.ABC):
         """Detections of the objects ``obj_ids`` in ``frame``, best score first; [] when none.
         Masks have the frame's image shape. Raises EstimationError when the frame cannot be used."""
 
+    def cannot(self, obj_id: int) -> str | None:
+        """Why this source can never give masks of ``obj_id``; None when it can."""
+        return None
+
 
 def _frame_shape(frame: Frame) -> tuple[int, int]:
     if frame.depth is not None:
@@ -99,8 +103,8 @@ class SegmentationFile(MaskSource):
 
 
 class MaskRCNNMasks(MaskSource):
-    """Our Mask R-CNN run on the frame's RGB image. Asking for an object the checkpoint was not
-    trained on raises ConfigError (its masks can never come)."""
+    """Our Mask R-CNN run on the frame's RGB image. Objects the checkpoint was not trained on get no
+    detection (see ``cannot``); the frame's other objects are segmented as usual."""
 
     name = "maskrcnn"
 
@@ -115,12 +119,15 @@ class MaskRCNNMasks(MaskSource):
     def obj_ids(self) -> tuple[int, ...]:
         return self.config.obj_ids
 
+    def cannot(self, obj_id: int) -> str | None:
+        if obj_id in self.config.obj_ids:
+            return None
+        return f"{self.checkpoint}: the Mask R-CNN was trained for objects {list(self.config.obj_ids)}, not {obj_id}"
+
     def masks(self, frame: Frame, obj_ids) -> list[Detection]:
-        wanted = set(obj_ids)
-        unknown = sorted(wanted - set(self.config.obj_ids))
-        if unknown:
-            raise ConfigError(f"{self.checkpoint}: the network was trained for objects {list(self.config.obj_ids)}; "
-                              f"it cannot segment object(s) {unknown}")
+        wanted = set(obj_ids) & set(self.config.obj_ids)
+        if not wanted:
+            return []
         if frame.rgb is None:
             raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no rgb image for Mask R-CNN")
         dets = predict(self.model, self.config, frame.rgb, self.score_threshold)
