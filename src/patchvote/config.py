@@ -8,12 +8,57 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
 from patchvote.errors import ConfigError
 
 __all__ = ["PatchConfig", "NetConfig", "DataConfig", "TrainConfig", "Config"]
+
+
+def _check_value(where: str, value: Any, hint: Any) -> None:
+    """Raise ConfigError unless ``value`` fits the type hint: bool, int, float (ints accepted), str,
+    tuple[T, ...], tuple[T1, T2] or T | None; numbers finite and >= 0 (every length, count and rate
+    here)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):  # e.g. float | None: the first that fits
+        if value is None and type(None) in args:
+            return
+        errors = []
+        for h in (a for a in args if a is not type(None)):
+            try:
+                return _check_value(where, value, h)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0])
+    if origin is tuple:
+        items = args[:1] * len(value) if len(args) == 2 and args[1] is Ellipsis and isinstance(value, tuple) else args
+        if not isinstance(value, tuple) or len(value) != len(items):
+            n = "any number of" if args[-1:] == (Ellipsis,) else f"{len(args)}"
+            raise ConfigError(f"{where}: expected a list of {n} {args[0].__name__} values, got {value!r}")
+        for i, (v, h) in enumerate(zip(value, items)):
+            _check_value(f"{where}[{i}]", v, h)
+        return
+    check = {bool: lambda v: isinstance(v, bool), str: lambda v: isinstance(v, str),
+             int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+             float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)}.get(hint)
+    if check is None:  # a type this check does not know: left to the section's own __post_init__
+        return
+    if not check(value):
+        raise ConfigError(f"{where}: expected {hint.__name__}, got {value!r} ({type(value).__name__})")
+    if hint in (int, float) and not (math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{where}: expected a finite number >= 0, got {value!r}")
+
+
+def _validate(section: Any) -> None:
+    """Check every field of a configuration section against its declared type (see _check_value)."""
+    hints = typing.get_type_hints(type(section))
+    name = type(section).__name__.removesuffix("Config").lower()
+    for f in dataclasses.fields(section):
+        _check_value(f"{name}.{f.name}", getattr(section, f.name), hints[f.name])
 
 
 @dataclass(frozen=True)
@@ -31,6 +76,11 @@ class PatchConfig:
     neighbours: int = 8
     min_points: int = 12
 
+    def __post_init__(self):
+        _validate(self)
+        if self.radius <= 0 or self.points < 1 or self.patches < 1:
+            raise ConfigError(f"patch: expected radius > 0, points >= 1 and patches >= 1, got {self}")
+
 
 @dataclass(frozen=True)
 class NetConfig:
@@ -46,6 +96,10 @@ class NetConfig:
     head: tuple[int, ...] = (512, 256, 128)
 
     def __post_init__(self):
+        _validate(self)
+        if not self.backbone or min(self.backbone + self.head, default=1) < 1:
+            raise ConfigError(f"net: expected layer widths >= 1 and at least one backbone layer, got "
+                              f"backbone {self.backbone}, head {self.head}")
         if self.fusion not in ("wnff", "concat", "none"):
             raise ConfigError(f"net.fusion: expected 'wnff', 'concat' or 'none', got '{self.fusion}'")
         if self.rotation not in ("rot6d", "axis-angle"):
@@ -68,6 +122,7 @@ class DataConfig:
     val_fraction: float = 0.2
 
     def __post_init__(self):
+        _validate(self)
         if self.source not in ("views", "model", "both"):
             raise ConfigError(f"data.source: expected 'views', 'model' or 'both', got '{self.source}'")
 
@@ -82,6 +137,11 @@ class TrainConfig:
     lr_steps: tuple[int, ...] = (40, 52)
     batch: int = 32
     seed: int = 0
+
+    def __post_init__(self):
+        _validate(self)
+        if self.epochs < 1 or self.lr <= 0 or self.batch < 1:
+            raise ConfigError(f"train: expected epochs >= 1, lr > 0 and batch >= 1, got {self}")
 
 
 @dataclass(frozen=True)
@@ -131,18 +191,24 @@ class Config:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "Config":
-        try:
-            sections = {}
-            for f in dataclasses.fields(Config):
-                cls = {"patch": PatchConfig, "net": NetConfig, "data": DataConfig, "train": TrainConfig}[f.name]
-                values = dict(d.get(f.name, {}))
-                for g in dataclasses.fields(cls):
-                    if g.name in values and isinstance(values[g.name], list):
-                        values[g.name] = tuple(values[g.name])
-                sections[f.name] = cls(**values)
-            return Config(**sections)
-        except TypeError as e:
-            raise ConfigError(f"configuration does not fit this version of patchvote: {e}") from None
+        """The inverse of ``to_dict`` (lists become tuples). Raises ConfigError naming the section and
+        field that is unknown or of the wrong type."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"configuration: expected an object of sections, got {type(d).__name__}")
+        hints = typing.get_type_hints(Config)
+        unknown = set(d) - set(hints)
+        if unknown:
+            raise ConfigError(f"configuration: unknown sections {sorted(unknown)}")
+        sections = {}
+        for name, cls in hints.items():
+            values = d.get(name, {})
+            if not isinstance(values, dict):
+                raise ConfigError(f"{name}: expected an object of fields, got {values!r}")
+            known = {g.name for g in dataclasses.fields(cls)}
+            if set(values) - known:
+                raise ConfigError(f"{name}: unknown fields {sorted(set(values) - known)}")
+            sections[name] = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+        return Config(**sections)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
