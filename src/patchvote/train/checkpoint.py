@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
@@ -70,11 +72,17 @@ def load_checkpoint(folder: str | Path, map_location: str = "cpu") -> tuple[Patc
         raise CheckpointError(f"{cfg_path}: field 'format_version': expected {FORMAT_VERSION}, got {got!r} "
                               "(not a patchvote 3DPVNet checkpoint, or one of another version)")
     try:
-        cfg = Config.from_dict(meta["config"])
-        info = CheckpointInfo(int(meta["obj_id"]), float(meta["diameter"]), str(meta["model_sha256"]),
-                              list(meta["symmetries"]), int(meta["epoch"]))
-    except (KeyError, TypeError, ValueError, ConfigError) as e:
-        raise CheckpointError(f"{cfg_path}: malformed checkpoint configuration ({e})") from None
+        cfg = Config.from_dict(meta.get("config"))
+    except ConfigError as e:
+        raise CheckpointError(f"{cfg_path}: field 'config': {e}") from None
+    info = _info(meta, cfg_path)
+    if folder.name.startswith("obj_") and folder.name != checkpoint_dir("", info.obj_id).name:
+        raise CheckpointError(f"{folder}: the folder holds the checkpoint of object {info.obj_id} ('obj_id' in "
+                              f"config.json); expected it in {checkpoint_dir(folder.parent, info.obj_id)}")
+    model = folder / "model.ply"
+    if model.is_file() and file_sha256(model) != info.model_sha256:
+        raise CheckpointError(f"{model}: not the CAD model the network was trained on (SHA-256 differs from "
+                              f"config.json's 'model_sha256' {info.model_sha256[:12]}...)")
     try:
         state = load_file(str(w_path), device=map_location)
     except (SafetensorError, OSError, ValueError) as e:
@@ -88,6 +96,35 @@ def load_checkpoint(folder: str | Path, map_location: str = "cpu") -> tuple[Patc
         if v.is_floating_point() and not torch.isfinite(v).all():
             raise CheckpointError(f"{w_path}: tensor '{k}' has non-finite values")
     return net.eval(), cfg, info
+
+
+def _info(meta: dict, path: Path) -> CheckpointInfo:
+    """The object record of config.json, each field checked. Raises CheckpointError naming it."""
+
+    def bad(field: str, expected: str):
+        return CheckpointError(f"{path}: field '{field}': expected {expected}, got {meta.get(field)!r}")
+
+    def integer(field: str, low: int) -> int:
+        v = meta.get(field)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise bad(field, f"an integer >= {low}")
+        return v
+
+    d = meta.get("diameter")
+    if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) or d <= 0:
+        raise bad("diameter", "a finite number > 0 (mm)")
+    sha = meta.get("model_sha256")
+    if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        raise bad("model_sha256", "64 hexadecimal digits")
+    syms = meta.get("symmetries")
+    try:
+        ok = isinstance(syms, list) and all(np.asarray(x, dtype=np.float64).shape == (4, 4) for x in syms) \
+            and bool(np.isfinite(np.asarray(syms, dtype=np.float64)).all())
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise bad("symmetries", "a list of finite 4x4 matrices")
+    return CheckpointInfo(integer("obj_id", 1), float(d), sha, syms, integer("epoch", -1))
 
 
 def save_resume(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optimizer, epoch: int) -> None:
@@ -116,10 +153,15 @@ def load_resume(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optim
         net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")}, strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"{path}: resume state does not fit the configured network ({str(e).splitlines()[0]})") from None
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for k, v in tensors.items():
-        if k.startswith("opt."):
-            _, pid, name = k.split(".", 2)
-            state.setdefault(int(pid), {})[name] = v
-    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
-    return int(meta["epoch"])
+    try:
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        for k, v in tensors.items():
+            if k.startswith("opt."):
+                _, pid, name = k.split(".", 2)
+                state.setdefault(int(pid), {})[name] = v
+        optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+        epoch = int(meta["epoch"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:  # json.JSONDecodeError is a ValueError
+        raise CheckpointError(f"{path}: malformed optimiser state or epoch ({type(e).__name__}: {e}); "
+                              "delete it to train from the start") from None
+    return epoch
