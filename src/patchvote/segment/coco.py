@@ -28,6 +28,30 @@ def rle_encode(mask: np.ndarray) -> dict:
     return {"size": [int(rle["size"][0]), int(rle["size"][1])], "counts": rle["counts"].decode("ascii")}
 
 
+def _compressed_counts(s: bytes) -> list[int]:
+    """The run lengths of COCO's compressed RLE string (pycocotools' rleFrString). Raises ValueError."""
+    counts, p = [], 0
+    while p < len(s):
+        x = k = 0
+        more = True
+        while more:
+            if p >= len(s):
+                raise ValueError("compressed RLE 'counts' ends inside a number")
+            c = s[p] - 48
+            if not 0 <= c < 64:
+                raise ValueError(f"compressed RLE 'counts' has an invalid character {chr(s[p])!r}")
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p += 1
+            k += 1
+            if not more and c & 0x10:
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
+
+
 def _checked_rle(rle) -> dict:
     """A valid compressed RLE {"size": [H, W], "counts": str} from any RLE form; raises ValueError."""
     if not isinstance(rle, dict) or "size" not in rle or "counts" not in rle:
@@ -41,11 +65,16 @@ def _checked_rle(rle) -> dict:
             raise ValueError(f"uncompressed RLE counts must be non-negative integers summing to H*W = {size[0] * size[1]}")
         obj = mask_utils.frPyObjects({"size": size, "counts": counts}, *size)
     elif isinstance(counts, (str, bytes)):
-        obj = {"size": size, "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
+        try:
+            obj = {"size": size, "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
+        except UnicodeEncodeError:
+            raise ValueError("compressed RLE 'counts' must be ASCII") from None
+        runs = _compressed_counts(obj["counts"])
+        if any(c < 0 for c in runs) or sum(runs) != size[0] * size[1]:
+            raise ValueError(f"compressed RLE 'counts' must decode to non-negative runs summing to H*W = "
+                             f"{size[0] * size[1]}, got {len(runs)} runs summing to {sum(runs)}")
     else:
         raise ValueError(f"expected 'counts' as a string or a list of integers, got {type(counts).__name__}")
-    if not 0 <= int(mask_utils.area(obj)) <= size[0] * size[1]:
-        raise ValueError("RLE counts do not fit its size")
     return {"size": list(size), "counts": obj["counts"].decode("ascii")}
 
 
