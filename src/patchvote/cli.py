@@ -1,5 +1,6 @@
 """The command line: ``patchvote SUBCOMMAND`` (also ``python -m patchvote``). Thin: it parses, calls the
-library and prints. Errors of the PatchvoteError family are printed without a traceback (exit 2)."""
+library and prints. Errors of the PatchvoteError family, and the system's (OSError: permissions, a
+full disk), are printed without a traceback (exit 2)."""
 from __future__ import annotations
 
 import argparse
@@ -42,6 +43,10 @@ def main(argv: list[str] | None = None) -> int:
     except PatchvoteError as e:
         print(f"patchvote {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a read-only or full disk, a folder where a file should be, ...
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"patchvote {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"patchvote {args.command}: interrupted", file=sys.stderr)
         return 130
@@ -75,8 +80,12 @@ def _run_train(args) -> int:
     from patchvote.bop.io import load_models_info
     from patchvote.config import Config
     from patchvote.errors import ConfigError
+    from patchvote.train.checkpoint import checkpoint_dir
     from patchvote.train.loop import train
 
+    folder = checkpoint_dir(args.out, args.obj_id)
+    if (folder / "config.json").exists() and not args.resume:  # here, so that every DDP rank stops
+        raise ConfigError(f"{folder}: a checkpoint exists already; pass --resume to continue it or choose another --out")
     models = Path(args.models)
     infos = load_models_info(models / "models_info.json")
     if args.obj_id not in infos:
@@ -307,28 +316,35 @@ def _run_estimate(args) -> int:
     spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None)
     s = estimate_dataset(args.dataset, spec, args.masks, args.out, args.split, args.targets, args.workers,
                          args.ray_address, progress=not args.quiet)
-    print(f"{args.out}: {s.images} images estimated ({s.skipped_images} already done), {s.estimates} poses, "
-          f"{len(s.skips)} targets without a pose, {s.seconds:.1f} s")
+    print(f"{args.out}: {s.images - len(s.failed)} images estimated ({s.skipped_images} already done), {s.estimates} "
+          f"poses, {len(s.skips)} targets without a pose, {s.seconds:.1f} s")
     reasons: dict[str, int] = {}
     for _, _, sk in s.skips:
         reasons[sk.reason] = reasons.get(sk.reason, 0) + 1
     for reason, n in sorted(reasons.items(), key=lambda x: -x[1])[:5]:
         print(f"  {n} x {reason}")
+    if s.failed:
+        print(f"patchvote estimate: error: {len(s.failed)} images not estimated (their input could not be used; "
+              f"fix it and re-run to estimate them):", file=sys.stderr)
+        for scene_id, im_id, why in s.failed[:5]:
+            print(f"  scene {scene_id} image {im_id}: {why}", file=sys.stderr)
+        return 1
     return 0
 
 
 @command
 def _add_estimate_frame(sub) -> None:
     p = sub.add_parser("estimate-frame", help="estimate poses in one RGB-D frame of your own camera",
-                       description="One frame: depth PNG (x depth_scale = mm), camera JSON (BOP camera.json or "
-                                   "scene_camera entry with cam_K), one mask PNG per object. Prints poses as JSON.")
+                       description="One frame: depth PNG (x depth_scale = mm), camera JSON (BOP camera.json: fx, fy, "
+                                   "cx, cy, width, height, depth_scale), one mask PNG per object (non-zero = object). "
+                                   "Prints poses as JSON.")
     p.add_argument("--depth", required=True, help="16-bit depth PNG")
-    p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, depth_scale)")
+    p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
     p.add_argument("--mask", action="append", required=True, metavar="OBJ_ID:MASK.png",
                    help="an object's mask, e.g. 1:mask_1.png (repeatable)")
     p.add_argument("--checkpoints", required=True)
     p.add_argument("--rgb", help="RGB image (only checked for size)")
-    p.add_argument("--instances", type=int, default=1, help="instances to look for per mask")
+    p.add_argument("--instances", type=int, default=1, help="instances to look for per mask (at least 1)")
     p.add_argument("--out", help="also write the poses to this JSON file")
     p.set_defaults(run=_run_estimate_frame)
 
@@ -337,30 +353,44 @@ def _run_estimate_frame(args) -> int:
     import json
 
     from patchvote.bop import io
-    from patchvote.errors import ConfigError
+    from patchvote.errors import ConfigError, EstimationError
     from patchvote.estimate import Estimator, Target
+    from patchvote.geometry.camera import check_K
+    from patchvote.runner import target_cloud
 
+    if args.instances < 1:
+        raise ConfigError(f"--instances: expected at least 1, got {args.instances}")
+    masks = []
+    for item in args.mask:
+        obj, _, path = item.partition(":")
+        if not obj.isdigit() or int(obj) < 1 or not path:
+            raise ConfigError(f"--mask: expected OBJ_ID:MASK.png with OBJ_ID >= 1, got '{item}'")
+        masks.append((int(obj), path))
     cam = io.load_camera(args.camera)
     depth = io.load_depth(args.depth, cam.depth_scale, (cam.height, cam.width))
+    K = check_K(cam.K, depth.shape, where=f"{args.camera}: cx/cy")
     if args.rgb:
         rgb = io.load_rgb(args.rgb)
         if rgb.shape[:2] != depth.shape:
             raise ConfigError(f"--rgb {args.rgb}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the depth image's")
+    estimator = Estimator.load(args.checkpoints, sorted({o for o, _ in masks}))
     targets = []
-    for item in args.mask:
-        obj, _, path = item.partition(":")
-        if not obj.isdigit() or not path:
-            raise ConfigError(f"--mask: expected OBJ_ID:MASK.png, got '{item}'")
-        targets.append(Target(int(obj), mask=io.load_mask(path, depth.shape), max_instances=args.instances))
-    estimator = Estimator.load(args.checkpoints, sorted({t.obj_id for t in targets}))
-    estimates = estimator.estimate(depth, cam.K, targets)
+    for obj_id, path in masks:
+        o = estimator.objects[obj_id]
+        try:
+            cloud = target_cloud(depth, K, io.load_mask(path, depth.shape), o.info.diameter, estimator.min_points,
+                                 args.instances)
+        except (EstimationError, ConfigError) as e:
+            raise ConfigError(f"--mask {obj_id}:{path}: {e}") from None
+        targets.append(Target(obj_id, cloud=cloud, max_instances=args.instances))
+    estimates = estimator.estimate(depth, K, targets)
     out = {"poses": [{"obj_id": e.obj_id, "score": e.score, "votes": e.votes, "cam_R_m2c": e.R.reshape(-1).tolist(),
                       "cam_t_m2c": e.t.tolist(), "timings_s": e.timings} for e in estimates],
            "skipped": [{"obj_id": s.obj_id, "reason": s.reason} for s in estimator.skips]}
     text = json.dumps(out, indent=2)
-    print(text)
     if args.out:
         io.save_json(args.out, out)
+    print(text)
     return 0
 
 
@@ -416,25 +446,24 @@ def _run_show_votes(args) -> int:
     from patchvote.bop.dataset import BopDataset
     from patchvote.errors import BopFormatError
     from patchvote.estimate import Estimator, FrameContext
-    from patchvote.segment.masks import object_cloud
+    from patchvote.runner import load_frame, target_cloud
     from patchvote.show import vote_picture
 
     dataset = BopDataset(args.dataset, args.split)
-    frame = dataset.frame(args.scene, args.image)
+    frame = load_frame(dataset, args.scene, args.image, load_masks=True)
     gt = dataset.scene_dir(args.scene) / "scene_gt.json"
     insts = [x for x in frame.instances if x.obj_id == args.obj_id]
     if not 0 <= args.instance < len(insts):
         raise BopFormatError(gt, f"image {args.image} has {len(insts)} instances of object {args.obj_id}; "
                                  f"--instance {args.instance} asked")
     inst = insts[args.instance]
-    mask_path = dataset.scene_dir(args.scene) / "mask_visib" / f"{args.image:06d}_{inst.gt_id:06d}.png"
     if inst.mask_visib is None:
+        mask_path = dataset.scene_dir(args.scene) / "mask_visib" / f"{args.image:06d}_{inst.gt_id:06d}.png"
         raise BopFormatError(mask_path, "mask_visib not found")
-    if frame.depth is None:
-        raise BopFormatError(dataset.scene_dir(args.scene) / "depth" / f"{args.image:06d}.png", "depth image not found")
     estimator = Estimator.load(args.checkpoints, [args.obj_id])
     estimator.check_models(dataset)
-    cloud = object_cloud(frame.depth, frame.K, inst.mask_visib, estimator.min_points)
+    diameter = estimator.objects[args.obj_id].info.diameter
+    cloud = target_cloud(frame.depth, frame.K, inst.mask_visib, diameter, estimator.min_points)
     pic = vote_picture(estimator, args.obj_id, cloud, args.out, inst.T_m2c, FrameContext(frame.depth, frame.K))
     basin = f", {100 * pic.in_basin:.0f}% within 15 deg & 0.1 d of the truth" if pic.in_basin is not None else ""
     print(f"{pic.png}: {pic.votes} votes, {len(pic.clusters)} clusters (largest {pic.clusters[:3]}){basin}")
@@ -470,7 +499,7 @@ def _add_bench(sub) -> None:
     p = sub.add_parser("bench", help="3DPVNet vs PPF vs FPFH on the same synthetic frames, and the paper's ablations",
                        description="Generate LM-style (unoccluded), LM-O-style (occluded) and bin-picking datasets from "
                                    "the models, train 3DPVNet (or reuse its checkpoints), run every method with GT masks, "
-                                   "evaluate, print one side-by-side table, write OUT/results.json, plots and RESULTS.md. "
+                                   "evaluate, print one side-by-side table, write OUT/results.json, plots and OUT/RESULTS.md. "
                                    "Every stage is reused when complete: re-run the same command to resume.")
     p.add_argument("--models", required=True, help="BOP models folder (obj_XXXXXX.ply + models_info.json)")
     p.add_argument("--out", required=True, help="work folder (datasets, checkpoints, results, plots)")
@@ -484,7 +513,8 @@ def _add_bench(sub) -> None:
     p.add_argument("--scene-gt", help="BOP scene_gt.json whose poses lay out the occluded dataset "
                                       "(default: MODELS/../test/000002/scene_gt.json when present)")
     p.add_argument("--tiny", action="store_true", help="tiny configuration (1 object, tiny network, 1 epoch): a smoke test")
-    p.add_argument("--results-md", default="docs/RESULTS.md", help="the results page to write ('' for none)")
+    p.add_argument("--results-md", default=None,
+                   help="the results page to write (default OUT/RESULTS.md; e.g. docs/RESULTS.md to publish)")
     p.add_argument("--workers", type=int, default=1, help="estimation processes")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run=_run_bench)
