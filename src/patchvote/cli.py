@@ -350,7 +350,9 @@ def _add_estimate_frame(sub) -> None:
 
 
 def _run_estimate_frame(args) -> int:
+    import dataclasses
     import json
+    import time
 
     from patchvote.bop import io
     from patchvote.errors import ConfigError, EstimationError
@@ -376,17 +378,21 @@ def _run_estimate_frame(args) -> int:
     estimator = Estimator.load(args.checkpoints, sorted({o for o, _ in masks}))
     targets = []
     for obj_id, path in masks:
-        o = estimator.objects[obj_id]
+        start = time.perf_counter()
         try:
-            cloud = target_cloud(depth, K, io.load_mask(path, depth.shape), o.info.diameter, estimator.min_points,
-                                 args.instances)
+            cloud = target_cloud(depth, K, io.load_mask(path, depth.shape), estimator.objects[obj_id].info.diameter,
+                                 estimator.min_points, args.instances)
         except (EstimationError, ConfigError) as e:
             raise ConfigError(f"--mask {obj_id}:{path}: {e}") from None
-        targets.append(Target(obj_id, cloud=cloud, max_instances=args.instances))
-    estimates = estimator.estimate(depth, K, targets)
+        targets.append((Target(obj_id, cloud=cloud, max_instances=args.instances), time.perf_counter() - start))
+    estimates, skips = [], []
+    for target, cut in targets:
+        for e in estimator.estimate(depth, K, [target]):
+            estimates.append(dataclasses.replace(e, timings={**e.timings, "cloud": cut}))
+        skips += estimator.skips
     out = {"poses": [{"obj_id": e.obj_id, "score": e.score, "votes": e.votes, "cam_R_m2c": e.R.reshape(-1).tolist(),
                       "cam_t_m2c": e.t.tolist(), "timings_s": e.timings} for e in estimates],
-           "skipped": [{"obj_id": s.obj_id, "reason": s.reason} for s in estimator.skips]}
+           "skipped": [{"obj_id": s.obj_id, "reason": s.reason} for s in skips]}
     text = json.dumps(out, indent=2)
     if args.out:
         io.save_json(args.out, out)

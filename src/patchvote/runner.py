@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from patchvote.bop.dataset import BopDataset, Frame
-from patchvote.bop.results import ResultRow, ResultsAppender
+from patchvote.bop.results import ResultRow, ResultsAppender, parse_result_name
 from patchvote.errors import BopFormatError, ConfigError, EstimationError, PatchvoteError
 from patchvote.estimate import PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
@@ -104,9 +104,6 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
     start = time.perf_counter()
     frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
     infos = dataset.models_info
-    unknown = sorted(set(wanted) - set(infos))
-    if unknown:
-        raise BopFormatError(dataset.models_dir / "models_info.json", f"no entry for target object(s) {unknown}")
     detections = masks.masks(frame, set(wanted))
     by_obj = defaultdict(list)
     for d in detections:
@@ -205,10 +202,10 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     ('local' starts one here), overriding workers.
     """
     start = time.perf_counter()
+    parse_result_name(out_csv)
     init = (str(Path(root)), split, spec, masks_spec)
-    _init_worker(*init)  # refuse a bad method, checkpoint or --masks before writing anything
+    _init_worker(*init)  # refuse a bad method, checkpoint, --masks or targets before writing anything
     dataset = _state["dataset"]
-    appender = ResultsAppender(out_csv)
     targets = image_targets(dataset, targets_file)
     if spec.obj_ids is not None:
         keep = set(spec.obj_ids)
@@ -217,6 +214,10 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     missing = sorted(set(targets) - known)
     if missing:
         raise ConfigError(f"targets name images that are not in {dataset.root / split}: e.g. scene {missing[0][0]} image {missing[0][1]}")
+    unknown = sorted({o for v in targets.values() for o in v} - set(dataset.models_info))
+    if unknown:
+        raise BopFormatError(dataset.models_dir / "models_info.json", f"no entry for target object(s) {unknown}")
+    appender = ResultsAppender(out_csv)
     jobs = [(s, i, targets[(s, i)]) for (s, i) in sorted(targets) if (s, i) not in appender.done]
     skips: list[tuple[int, int, Skip]] = []
     n_rows = 0
