@@ -49,11 +49,10 @@ def tiny_checkpoints(part_models, tmp_path_factory) -> Path:
     """A checkpoints root holding obj_000001/, the part trained for 2 epochs with the tiny network of
     the training tests (seconds; its votes are poor, its shapes and files are real)."""
     from patchvote.bop.io import load_models_info
-    from patchvote.config import Config
     from patchvote.train.loop import train
-    from tests.train.test_train import TINY
+    from tests.tiny import tiny
 
     root = tmp_path_factory.mktemp("checkpoints")
-    cfg = Config.preset("fast").replace(**TINY).replace(train={"epochs": 2})
+    cfg = tiny(train={"epochs": 2})
     train(part_models / "obj_000001.ply", 1, load_models_info(part_models / "models_info.json")[1], root, cfg, progress=False)
     return root

@@ -5,10 +5,9 @@ from __future__ import annotations
 import re
 
 from patchvote.demo import DemoConfig, run_demo
+from tests.tiny import TINY
 
-SMALL = DemoConfig(scenes=1, images=2, pictures=2, training={
-    "patch": {"points": 32, "patches": 32, "neighbours": 4}, "net": {"backbone": (16, 32), "head": (64, 32)},
-    "data": {"views": 8}, "train": {"epochs": 2, "lr_steps": (100,)}})
+SMALL = DemoConfig(scenes=1, images=2, pictures=2, training={**TINY, "data": {"views": 8}, "train": {"epochs": 2}})
 
 
 def test_demo_end_to_end_and_rerun(tmp_path, capsys):

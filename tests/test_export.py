@@ -88,12 +88,11 @@ def test_cli_prints_the_difference(tiny_checkpoints, tmp_path, capsys):
 
 @pytest.mark.parametrize("net", [{"fusion": "concat", "rotation": "axis-angle"}, {"fusion": "none", "geometry": False}])
 def test_other_architectures_export(net, tmp_path):
-    from patchvote.config import Config
     from patchvote.model.net import PatchVoteNet
     from patchvote.train.checkpoint import CheckpointInfo, save_checkpoint
-    from tests.train.test_train import TINY
+    from tests.tiny import tiny
 
-    cfg = Config.preset("fast").replace(**TINY).replace(net=net)
+    cfg = tiny(net=net)
     torch.manual_seed(0)
     save_checkpoint(tmp_path, PatchVoteNet(cfg.net, cfg.patch.neighbours), cfg, CheckpointInfo(3, 80.0, "0" * 64, [], 0))
     report = export_onnx(tmp_path, tmp_path / "m.onnx", patches=12)

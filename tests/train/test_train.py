@@ -20,17 +20,7 @@ from patchvote.config import Config
 from patchvote.errors import CheckpointError, PatchvoteError
 from patchvote.train.checkpoint import load_checkpoint
 from patchvote.train.loop import train
-
-TINY = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours": 4},
-            net={"backbone": (16, 32), "head": (64, 32)},
-            data={"views": 10, "distance_mm": (500.0, 700.0)},
-            train={"epochs": 3, "lr_steps": (100,)})
-
-
-def tiny(**over) -> Config:
-    cfg = Config.preset("fast").replace(**TINY)
-    return cfg.replace(**over)
-
+from tests.tiny import tiny
 
 def _train(models: Path, out: Path, cfg: Config, **kw):
     info = load_models_info(models / "models_info.json")[1]
@@ -101,7 +91,7 @@ def test_resume_after_kill_equals_uninterrupted(part_models, tmp_path):
     cfg = tiny(train={"epochs": 4})
     ref = _train(part_models, tmp_path / "ref", cfg)
     # the same run in a subprocess, killed once its second epoch is saved, then resumed
-    script = (f"import sys; from tests.train.test_train import _train, tiny; from pathlib import Path; "
+    script = (f"import sys; from tests.train.test_train import _train; from tests.tiny import tiny; from pathlib import Path; "
               f"_train(Path({str(part_models)!r}), Path({str(tmp_path / 'cut')!r}), tiny(train={{'epochs': 4}}))")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2]), *sys.path]))
     proc = subprocess.Popen([sys.executable, "-c", script], env=env, cwd=Path(__file__).parents[2])
@@ -125,18 +115,40 @@ def test_resume_after_kill_equals_uninterrupted(part_models, tmp_path):
 
 
 def test_ddp_two_processes(part_models, tmp_path):
+    """Both ranks end with identical weights (rank 0's are the checkpoint; BatchNorm running statistics,
+    buffers that each rank updates from its own last batch, are not compared); a second run into the
+    same folder stops every rank with the error instead of leaving one blocked in an all-reduce."""
     torchrun = Path(sys.executable).with_name("torchrun")
     cfg = tiny(train={"epochs": 2})
-    # the CLI builds the fast preset; pass the tiny sizes through a config override file is not offered,
-    # so run the library entry point under torchrun via a small module invocation
-    code = (f"from tests.train.test_train import _train, tiny; from pathlib import Path; "
-            f"_train(Path({str(part_models)!r}), Path({str(tmp_path)!r}), tiny(train={{'epochs': 2}}))")
+    # the library entry point under torchrun (the CLI offers no tiny sizes); each rank also saves the
+    # weights of the network it trained (the loop builds it from PatchVoteNet)
+    code = (f"import os; from pathlib import Path; import patchvote.train.loop as loop\n"
+            f"from safetensors.torch import save_file\n"
+            f"from tests.train.test_train import _train; from tests.tiny import tiny\n"
+            f"nets = []\n"
+            f"class Net(loop.PatchVoteNet):\n"
+            f"    def __init__(self, *a, **k):\n"
+            f"        super().__init__(*a, **k); nets.append(self)\n"
+            f"loop.PatchVoteNet = Net\n"
+            f"_train(Path({str(part_models)!r}), Path({str(tmp_path)!r}), tiny(train={{'epochs': 2}}))\n"
+            f"save_file({{k: v.detach().contiguous() for k, v in nets[-1].named_parameters()}}, "
+            f"str(Path({str(tmp_path)!r}) / f\"rank{{os.environ['RANK']}}.safetensors\"))\n")
     script = tmp_path / "ddp_entry.py"
     script.write_text(code)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2]), *sys.path]), OMP_NUM_THREADS="1")
-    out = subprocess.run([str(torchrun), "--nproc_per_node=2", "--master_port=29533", str(script)], env=env,
-                         cwd=Path(__file__).parents[2], capture_output=True, text=True, timeout=600)
+    run = [str(torchrun), "--nproc_per_node=2", "--master_port=29533"]
+    out = subprocess.run(run + [str(script)], env=env, cwd=Path(__file__).parents[2], capture_output=True, text=True,
+                         timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     net, loaded, info = load_checkpoint(tmp_path / "obj_000001")
     assert loaded == cfg and info.epoch == 1
     assert len((tmp_path / "obj_000001" / "metrics.jsonl").read_text().splitlines()) == 2
+    ranks = [load_file(str(tmp_path / f"rank{r}.safetensors")) for r in (0, 1)]
+    saved = load_file(str(tmp_path / "obj_000001" / "weights.safetensors"))
+    assert ranks[0].keys() == ranks[1].keys() and len(ranks[0]) > 10 and set(ranks[0]) <= set(saved)
+    for k in ranks[0]:
+        assert torch.equal(ranks[0][k], ranks[1][k]) and torch.equal(ranks[0][k], saved[k]), k
+    again = subprocess.run(run + ["-m", "patchvote", *_tiny_args(part_models, tmp_path, 1)], env=env,
+                           cwd=Path(__file__).parents[2], capture_output=True, text=True, timeout=300)
+    assert again.returncode != 0 and again.stderr.count("a checkpoint exists already") == 2, again.stderr[-3000:]
+    assert "patchvote/train" not in again.stderr  # torchrun reports the exit codes; no traceback of ours

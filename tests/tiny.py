@@ -1,0 +1,15 @@
+"""The tiny 3DPVNet configuration of the test suite: a small network trained for a moment (seconds;
+its votes are poor, its shapes and files are real)."""
+from __future__ import annotations
+
+from patchvote.config import Config
+
+TINY = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours": 4},
+            net={"backbone": (16, 32), "head": (64, 32)},
+            data={"views": 10, "distance_mm": (500.0, 700.0)},
+            train={"epochs": 3, "lr_steps": (100,)})
+
+
+def tiny(**over) -> Config:
+    """The fast preset with TINY's sizes, then ``over`` (as Config.replace)."""
+    return Config.preset("fast").replace(**TINY).replace(**over)
