@@ -32,10 +32,10 @@ from patchvote.bop.results import read_results
 from patchvote.errors import EstimationError
 from patchvote.metrics import evaluate
 from patchvote.runner import MethodSpec, estimate_dataset
-from patchvote.segment.maskrcnn import MaskRCNNConfig, load_checkpoint, predict_dataset
+from patchvote.segment.maskrcnn import MaskRCNNConfig, load_segmenter, predict_dataset
 from patchvote.segment.masks import object_cloud
 from patchvote.segment.sources import SegmentationFile
-from patchvote.segment.training import TrainOptions, train
+from patchvote.segment.training import TrainOptions, train_segmenter
 from patchvote.synth.scenes import SynthConfig, generate_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -134,7 +134,7 @@ def main() -> None:
     opt = TrainOptions(epochs=a.epochs, batch=a.batch, lr=a.lr, lr_steps=tuple(int(x) for x in a.lr_steps.split(",") if x),
                        time_limit_s=a.budget_min * 60)
     start = time.time()
-    state = train(BopDataset(a.work / "train"), ckpt, config, opt, resume=(ckpt / "config.json").exists())
+    state = train_segmenter(BopDataset(a.work / "train"), ckpt, config, opt, resume=(ckpt / "config.json").exists())
     wall = time.time() - start
     test = BopDataset(a.work / "test")
     segm = a.work / "segm_test.json"
@@ -147,7 +147,7 @@ def main() -> None:
     if a.checkpoints:
         res["add_0.1d"] = pose_accuracy(a.work / "test", a.checkpoints, segm, obj_ids, a.work)
     res["settings"] = {**vars(a), "work": str(a.work), "checkpoints": str(a.checkpoints), "train_images": 4 * a.train_scenes,
-                       "test_images": n_images, "network": load_checkpoint(ckpt)[1].__dict__ | {"obj_ids": obj_ids}}
+                       "test_images": n_images, "network": load_segmenter(ckpt)[1].__dict__ | {"obj_ids": obj_ids}}
     (a.work / "results.json").write_text(json.dumps(res, indent=2, default=str))
     print(json.dumps(res, indent=2, default=str))
 

@@ -249,7 +249,7 @@ def _segment_train(args) -> int:
     from patchvote.bop.dataset import BopDataset
     from patchvote.errors import ConfigError
     from patchvote.segment.maskrcnn import MaskRCNNConfig
-    from patchvote.segment.training import TrainOptions, train
+    from patchvote.segment.training import TrainOptions, train_segmenter
 
     dataset = BopDataset(args.dataset, args.split)
     config = None
@@ -260,7 +260,7 @@ def _segment_train(args) -> int:
         config = MaskRCNNConfig(args.backbone, obj_ids, args.min_size, args.max_size or args.min_size * 4 // 3,
                                 frozen_bn=bool(args.weights), trainable_layers=3 if args.weights else None)
     lr_steps = None if args.lr_steps is None else tuple(args.lr_steps)
-    state = train(dataset, args.out, config, TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr,
+    state = train_segmenter(dataset, args.out, config, TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr,
                                                             lr_steps=lr_steps, seed=args.seed),
                   weights=args.weights, resume=args.resume, scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")

@@ -2,9 +2,8 @@ import numpy as np
 import pytest
 
 from patchvote.errors import PatchvoteError
-from patchvote.geometry.camera import check_K, depth_to_cloud, mask_to_cloud, pixel_rays, project
-
-K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
+from patchvote.geometry.camera import LM_K as K
+from patchvote.geometry.camera import check_K, depth_to_cloud, pixel_rays, project
 
 
 def test_depth_cloud_pixels_round_trip():
@@ -20,13 +19,14 @@ def test_depth_cloud_pixels_round_trip():
     assert np.allclose(points, rays[pixels[:, 1], pixels[:, 0]] * points[:, 2:], rtol=1e-6)
 
 
-def test_mask_to_cloud_and_shape_errors():
+def test_masked_cloud_and_shape_errors():
     depth = np.full((4, 5), 1000.0)
     mask = np.zeros((4, 5), bool)
     mask[1, 2] = True
-    assert mask_to_cloud(depth, K, mask).shape == (1, 3)
+    points, pixels = depth_to_cloud(depth, K, mask)
+    assert points.shape == (1, 3) and pixels.tolist() == [[2, 1]]
     with pytest.raises(PatchvoteError, match=r"mask: expected shape \(4, 5\)"):
-        mask_to_cloud(depth, K, np.ones((5, 4), bool))
+        depth_to_cloud(depth, K, np.ones((5, 4), bool))
     with pytest.raises(PatchvoteError, match=r"depth: expected an \(H, W\) image"):
         depth_to_cloud(np.zeros((4, 5, 1)), K)
 

@@ -9,9 +9,9 @@ from patchvote.bop.dataset import BopDataset
 from patchvote.cli import main
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.coco import mask_bbox, read_segmentations, rle_decode
-from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, build_model, load_checkpoint, load_weights_file, predict,
-                                        save_checkpoint)
-from patchvote.segment.training import TrainOptions, augment, frame_targets, train
+from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, build_model, load_segmenter, load_weights_file, predict,
+                                        save_segmenter)
+from patchvote.segment.training import TrainOptions, augment, frame_targets, train_segmenter
 
 SMALL = dict(min_size=120, max_size=160)
 
@@ -43,14 +43,14 @@ def test_flip_moves_boxes_with_masks(tiny_dataset):
 
 
 def test_checkpoint_round_trip(tiny_checkpoint, tiny_dataset):
-    model, config, state, _ = load_checkpoint(tiny_checkpoint)
+    model, config, state, _ = load_segmenter(tiny_checkpoint)
     assert config.backbone == "mobilenet" and config.obj_ids == (1, 2, 3) and config.min_size == 120
     assert (state.epoch, state.step) == (1, 2)
     saved = load_file(str(tiny_checkpoint / "weights.safetensors"))
     for k, v in model.state_dict().items():
         torch.testing.assert_close(v, saved[k])
     frame = next(BopDataset(tiny_dataset).frames())
-    model2, _, _, _ = load_checkpoint(tiny_checkpoint)
+    model2, _, _, _ = load_segmenter(tiny_checkpoint)
     a, b = predict(model, config, frame.rgb, 0.0), predict(model2, config, frame.rgb, 0.0)
     assert [(o, s) for o, s, _ in a] == [(o, s) for o, s, _ in b]
 
@@ -62,16 +62,16 @@ def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp
         (folder / f.name).write_bytes(f.read_bytes())
     before = load_file(str(folder / "weights.safetensors"))
     with pytest.raises(ConfigError, match="--resume"):
-        train(BopDataset(tiny_dataset), folder, MaskRCNNConfig("mobilenet", (1, 2, 3), **SMALL), TrainOptions(epochs=2))
+        train_segmenter(BopDataset(tiny_dataset), folder, MaskRCNNConfig("mobilenet", (1, 2, 3), **SMALL), TrainOptions(epochs=2))
     # a time limit stops mid-epoch with a checkpoint; resuming goes on with the images not yet seen
-    state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, time_limit_s=0), resume=True,
+    state = train_segmenter(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, time_limit_s=0), resume=True,
                   progress=False)
     assert (state.epoch, state.epoch_images, state.step) == (1, 2, 3)
-    assert load_checkpoint(folder)[2] == state
-    state = train(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, lr_steps=(1,)), resume=True,
+    assert load_segmenter(folder)[2] == state
+    state = train_segmenter(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, lr_steps=(1,)), resume=True,
                   progress=False)
     assert (state.epoch, state.epoch_images, state.step) == (2, 0, 4)
-    _, _, _, opt = load_checkpoint(folder, with_optimizer=True)
+    _, _, _, opt = load_segmenter(folder, with_optimizer=True)
     assert int(opt["state"][0]["step"]) == 4  # AdamW's step count went on from 2
     # the rate of the last step: divided by 10 in epoch 2, still in its warm-up (step 4 of 100)
     assert opt["param_groups"][0]["lr"] == pytest.approx(6e-4 * 0.1 * 4 / 100)
@@ -80,7 +80,7 @@ def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp
     after = load_file(str(folder / "weights.safetensors"))
     assert any(not torch.equal(before[k], after[k]) for k in before)
     with pytest.raises(CheckpointError, match="no checkpoint"):
-        train(BopDataset(tiny_dataset), tmp_path / "none", None, TrainOptions(), resume=True)
+        train_segmenter(BopDataset(tiny_dataset), tmp_path / "none", None, TrainOptions(), resume=True)
 
 
 def test_half_written_checkpoint_is_detected(tiny_checkpoint, tmp_path):
@@ -92,13 +92,13 @@ def test_half_written_checkpoint_is_detected(tiny_checkpoint, tmp_path):
     cfg["train"]["step"] = 99
     (folder / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="interrupted"):
-        load_checkpoint(folder)
+        load_segmenter(folder)
     cfg["format_version"] = 0
     (folder / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="format_version"):
-        load_checkpoint(folder)
+        load_segmenter(folder)
     with pytest.raises(CheckpointError, match="no config.json"):
-        load_checkpoint(tmp_path)
+        load_segmenter(tmp_path)
 
 
 def test_fine_tuning_reinitialises_the_class_heads_only(tmp_path):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from patchvote.errors import EstimationError
-from patchvote.geometry.camera import mask_to_cloud
+from patchvote.geometry.camera import depth_to_cloud
 from patchvote.segment.masks import depth_discontinuities, erode_mask, object_cloud
 
 K = np.array([[500.0, 0, 40], [0, 500.0, 30], [0, 0, 1]])
@@ -49,7 +49,7 @@ def test_too_large_mask_drops_the_background_it_covers():
 
 def test_no_erosion_is_the_plain_back_projection():
     depth, obj = scene()
-    np.testing.assert_array_equal(object_cloud(depth, K, obj, erode_px=0), mask_to_cloud(depth, K, obj))
+    np.testing.assert_array_equal(object_cloud(depth, K, obj, erode_px=0), depth_to_cloud(depth, K, obj)[0])
 
 
 def test_object_cut_by_the_image_border_keeps_its_border_pixels():

@@ -8,7 +8,12 @@ import numpy as np
 
 from patchvote.errors import PatchvoteError
 
-__all__ = ["check_K", "depth_to_cloud", "project", "mask_to_cloud", "pixel_rays"]
+__all__ = ["LM_K", "LM_SIZE", "check_K", "depth_to_cloud", "project", "pixel_rays"]
+
+# The LineMOD / LM-O camera (BOP ``camera.json`` of lm and lmo): intrinsics and image size (W, H).
+LM_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+LM_K.flags.writeable = False
+LM_SIZE = (640, 480)
 
 
 def check_K(K: np.ndarray, image_shape: tuple[int, int] | None = None, where: str = "K") -> np.ndarray:
@@ -49,12 +54,6 @@ def depth_to_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = N
     x = (u - K[0, 2]) * z / K[0, 0]
     y = (v - K[1, 2]) * z / K[1, 1]
     return np.stack([x, y, z], axis=1), np.stack([u, v], axis=1)
-
-
-def mask_to_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The object cloud under a mask. Args: depth (H, W) mm, K (3, 3), mask (H, W) bool.
-    Returns: (N, 3) mm, camera frame."""
-    return depth_to_cloud(depth, K, mask)[0]
 
 
 def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -37,11 +37,11 @@ from patchvote.bop.dataset import BopDataset
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.segment.coco import Segmentation, write_segmentations
 
-__all__ = ["BACKBONES", "FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "load_weights_file",
-           "save_checkpoint", "load_checkpoint", "rgb_to_tensor", "predict", "predict_dataset"]
+__all__ = ["BACKBONES", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "load_weights_file",
+           "save_segmenter", "load_segmenter", "rgb_to_tensor", "predict", "predict_dataset"]
 
 BACKBONES = ("mobilenet", "resnet50")
-FORMAT_VERSION = 1
+SEGMENTER_FORMAT_VERSION = 1
 # Parameters whose shape depends on the number of classes: re-initialised when fine-tuning.
 # The light (mobilenet) model's RoI heads: box MLP width, mask-head conv channels (torchvision: 1024, 4 x 256).
 LIGHT_BOX_FEATURES = 512
@@ -170,19 +170,19 @@ def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tens
     return tensors, sd["param_groups"]
 
 
-def save_checkpoint(folder: str | Path, model: MaskRCNN, config: MaskRCNNConfig, state: TrainState,
+def save_segmenter(folder: str | Path, model: MaskRCNN, config: MaskRCNNConfig, state: TrainState,
                     optimizer: torch.optim.Optimizer | None = None) -> None:
     """Write the checkpoint folder; each file atomically, config.json last. The weights and optimizer
     files carry the step in their metadata, so a folder left half-written by a kill is detected."""
     folder = Path(folder)
-    meta = {"format_version": str(FORMAT_VERSION), "step": str(state.step)}
+    meta = {"format_version": str(SEGMENTER_FORMAT_VERSION), "step": str(state.step)}
     groups = None
     if optimizer is not None:
         tensors, groups = _optimizer_tensors(optimizer)
         io.atomic_write(folder / "optimizer.safetensors", lambda tmp: save_file(tensors, str(tmp), metadata=meta))
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     io.atomic_write(folder / "weights.safetensors", lambda tmp: save_file(weights, str(tmp), metadata=meta))
-    io.save_json(folder / "config.json", {"format_version": FORMAT_VERSION, "model": "maskrcnn",
+    io.save_json(folder / "config.json", {"format_version": SEGMENTER_FORMAT_VERSION, "model": "maskrcnn",
                                           "config": asdict(config), "train": asdict(state), "optimizer_param_groups": groups})
 
 
@@ -195,7 +195,7 @@ def _metadata(path: Path) -> dict:
         raise CheckpointError(f"{path}: not a readable safetensors file: {e}") from None
 
 
-def load_checkpoint(folder: str | Path, with_optimizer: bool = False) -> tuple[MaskRCNN, MaskRCNNConfig, TrainState, dict | None]:
+def load_segmenter(folder: str | Path, with_optimizer: bool = False) -> tuple[MaskRCNN, MaskRCNNConfig, TrainState, dict | None]:
     """Read a checkpoint folder. Returns: (model in eval mode, config, train state, optimizer state
     dict or None). The optimizer state is read only ``with_optimizer`` (resuming).
     Raises CheckpointError for a missing/corrupted/other-version folder."""
@@ -209,8 +209,8 @@ def load_checkpoint(folder: str | Path, with_optimizer: bool = False) -> tuple[M
         raise CheckpointError(str(e)) from None
     if not isinstance(data, dict) or data.get("model") != "maskrcnn":
         raise CheckpointError(f"{cfg_path}: not a Mask R-CNN checkpoint ('model' must be 'maskrcnn')")
-    if data.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{cfg_path}: field 'format_version': expected {FORMAT_VERSION}, got {data.get('format_version')!r}")
+    if data.get("format_version") != SEGMENTER_FORMAT_VERSION:
+        raise CheckpointError(f"{cfg_path}: field 'format_version': expected {SEGMENTER_FORMAT_VERSION}, got {data.get('format_version')!r}")
     try:
         c = dict(data["config"])
         c["obj_ids"] = tuple(int(o) for o in c["obj_ids"])
@@ -281,7 +281,7 @@ def predict_dataset(dataset: BopDataset, checkpoint: str | Path, out: str | Path
     """Segment every frame of ``dataset`` with the checkpoint's network and write the detections as
     a BOP/COCO segmentation results file ``out`` (atomically; ``time``: seconds for that image).
     Returns: the number of detections written."""
-    model, config, _, _ = load_checkpoint(checkpoint)
+    model, config, _, _ = load_segmenter(checkpoint)
     segs = []
     frames = dataset.frames(scene_ids, load_masks=False)
     for frame in tqdm(frames, desc="segmenting", unit="image", disable=not progress):

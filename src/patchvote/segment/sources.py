@@ -15,7 +15,7 @@ import numpy as np
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.segment.coco import Segmentation, read_segmentations
-from patchvote.segment.maskrcnn import load_checkpoint, predict
+from patchvote.segment.maskrcnn import load_segmenter, predict
 
 __all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "open_mask_source"]
 
@@ -110,7 +110,7 @@ class MaskRCNNMasks(MaskSource):
 
     def __init__(self, checkpoint: str | Path, score_threshold: float = 0.5, device: str = "cpu"):
         self.checkpoint = Path(checkpoint)
-        self.model, self.config, _, _ = load_checkpoint(self.checkpoint)
+        self.model, self.config, _, _ = load_segmenter(self.checkpoint)
         self.model.to(device)
         self.device = device
         self.score_threshold = score_threshold

@@ -21,10 +21,10 @@ from tqdm import tqdm
 
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import CheckpointError, ConfigError
-from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, load_checkpoint, load_weights_file,
-                                        rgb_to_tensor, save_checkpoint)
+from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, load_segmenter, load_weights_file,
+                                        rgb_to_tensor, save_segmenter)
 
-__all__ = ["TrainOptions", "frame_targets", "augment", "train"]
+__all__ = ["TrainOptions", "frame_targets", "augment", "train_segmenter"]
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +114,7 @@ def _optimizer(model: torch.nn.Module, opt: TrainOptions) -> torch.optim.Optimiz
     return torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=opt.lr, weight_decay=opt.weight_decay)
 
 
-def train(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, opt: TrainOptions,
+def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, opt: TrainOptions,
           weights: str | Path | None = None, resume: bool = False, scene_ids: list[int] | None = None,
           progress: bool = True) -> TrainState:
     """Train (or resume training) a Mask R-CNN on the frames of ``dataset`` and checkpoint it to ``out``.
@@ -131,7 +131,7 @@ def train(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, o
     if resume and not exists:
         raise CheckpointError(f"{out}: no checkpoint to resume (no config.json)")
     if resume:
-        model, config, state, opt_state = load_checkpoint(out, with_optimizer=True)
+        model, config, state, opt_state = load_segmenter(out, with_optimizer=True)
         optimizer = _optimizer(model, opt)
         optimizer.load_state_dict(opt_state)
         state = replace(state, lr=opt.lr, batch=opt.batch)
@@ -189,14 +189,14 @@ def train(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, o
                 bar.set_postfix(loss=f"{running:.3f}", mask=f"{losses['loss_mask'].item():.3f}")
                 if opt.time_limit_s is not None and time.monotonic() - start > opt.time_limit_s:
                     bar.close()
-                    save_checkpoint(out, model, config, state, optimizer)
+                    save_segmenter(out, model, config, state, optimizer)
                     log.info("time limit reached in epoch %d after %d images; checkpoint %s", epoch + 1, state.epoch_images, out)
                     return state
         except KeyboardInterrupt:
             bar.close()
-            save_checkpoint(out, model, config, state, optimizer)
+            save_segmenter(out, model, config, state, optimizer)
             raise
         state = replace(state, epoch=epoch + 1, epoch_images=0)
-        save_checkpoint(out, model, config, state, optimizer)
+        save_segmenter(out, model, config, state, optimizer)
         log.info("epoch %d: loss %.4f, checkpoint %s", epoch + 1, running, out)
     return state

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from patchvote.bop import io
 from patchvote.errors import ConfigError
-from patchvote.geometry.camera import check_K, pixel_rays
+from patchvote.geometry.camera import LM_K, LM_SIZE, check_K, pixel_rays
 from patchvote.geometry.mesh import Mesh
 from patchvote.geometry.se3 import compose, invert, make_T, transform_points
 from patchvote.synth import appearance
@@ -41,7 +41,7 @@ __all__ = ["SynthConfig", "generate_dataset", "LM_CAMERA", "Placement", "Resting
            "visib_mask", "gt_info"]
 
 # LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
-LM_CAMERA = io.Camera(np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]), 640, 480)
+LM_CAMERA = io.Camera(LM_K, *LM_SIZE)
 VISIB_DELTA_MM = 15.0  # bop_toolkit's tolerance for the visible-mask test
 TARGET_MIN_VISIB = 0.1  # BOP19 targets: instances at least this visible
 _N_DISTRACTOR_SHAPES = 24

@@ -19,7 +19,8 @@ from scipy.cluster.vq import kmeans2
 from scipy.spatial.transform import Rotation
 
 from patchvote.config import Config
-from patchvote.geometry.camera import depth_to_cloud
+from patchvote.geometry.camera import LM_K, depth_to_cloud
+from patchvote.geometry.camera import LM_SIZE as IMAGE_SIZE
 from patchvote.geometry.mesh import Mesh, sample_surface
 from patchvote.geometry.se3 import invert, make_T
 from patchvote.patches import Patches, cut_patches
@@ -27,10 +28,6 @@ from patchvote.synth.noise import DepthNoise, apply_depth_noise
 from patchvote.synth.render import Renderer
 
 __all__ = ["Batch", "ViewCloud", "render_views", "view_batch", "model_batches", "LM_K", "IMAGE_SIZE"]
-
-# The LineMOD camera, used for training renders (640 x 480).
-LM_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
-IMAGE_SIZE = (640, 480)
 
 
 @dataclass(frozen=True)
