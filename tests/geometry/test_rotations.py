@@ -13,25 +13,20 @@ def _random_rotvecs(rng, n):
     return axis * angle[:, None]
 
 
-def test_axis_angle_matches_scipy_and_round_trips():
+def test_axis_angle_matches_scipy():
     rv = _random_rotvecs(np.random.default_rng(0), 200)
     R = rot.axis_angle_to_matrix(rv)
     assert np.allclose(R, Rotation.from_rotvec(rv).as_matrix(), atol=1e-10)
-    back = rot.axis_angle_to_matrix(rot.matrix_to_axis_angle(R))
-    assert np.allclose(back, R, atol=1e-7)
-    angles = np.linalg.norm(rot.matrix_to_axis_angle(R), axis=1)
-    assert np.allclose(angles, np.linalg.norm(rv, axis=1), atol=1e-6)
+    assert np.allclose(rot.rotation_angle(R), np.linalg.norm(rv, axis=1), atol=1e-6)
 
 
-def test_quaternion_and_6d_round_trip():
-    R = rot.axis_angle_to_matrix(_random_rotvecs(np.random.default_rng(1), 200))
-    q = rot.matrix_to_quaternion(R)
-    assert np.all(q[:, 0] >= 0) and np.allclose(np.linalg.norm(q, axis=1), 1)
-    assert np.allclose(rot.quaternion_to_matrix(q), R, atol=1e-9)
-    assert np.allclose(rot.rotation_6d_to_matrix(rot.matrix_to_rotation_6d(R)), R, atol=1e-9)
-    scipy_q = Rotation.from_matrix(R).as_quat(scalar_first=True)
-    scipy_q *= np.where(scipy_q[:, :1] < 0, -1, 1)
-    assert np.allclose(q, scipy_q, atol=1e-7)
+def test_6d_gives_back_the_matrix_of_its_two_columns():
+    R = Rotation.from_rotvec(_random_rotvecs(np.random.default_rng(1), 200)).as_matrix()
+    d6 = np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
+    assert np.allclose(rot.rotation_6d_to_matrix(d6), R, atol=1e-9)
+    # any two independent columns: Gram-Schmidt gives a rotation
+    out = rot.rotation_6d_to_matrix(np.random.default_rng(2).normal(size=(50, 6)))
+    assert np.allclose(out @ np.swapaxes(out, -1, -2), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(out), 1)
 
 
 def test_torch_matches_numpy_and_batches():
@@ -51,13 +46,10 @@ def test_gradients_finite_at_zero_and_pi():
     x = torch.tensor([1.0, 0.2, -0.3, 0.1, 1.0, 0.4], dtype=torch.float64, requires_grad=True)
     rot.rotation_6d_to_matrix(x).sum().backward()
     assert torch.all(torch.isfinite(x.grad))
-    R = torch.eye(3, dtype=torch.float64, requires_grad=True)
-    rot.matrix_to_axis_angle(R).sum().backward()
-    assert torch.all(torch.isfinite(R.grad))
 
 
 def test_shape_errors():
     with pytest.raises(ValueError, match=r"expected shape \(\.\.\., 3, 3\)"):
-        rot.matrix_to_quaternion(np.zeros((3, 4)))
+        rot.rotation_angle(np.zeros((3, 4)))
     with pytest.raises(ValueError, match=r"expected shape \(\.\.\., 6\)"):
         rot.rotation_6d_to_matrix(np.zeros(5))

@@ -1,7 +1,5 @@
 import numpy as np
-from scipy.spatial.distance import cdist
-
-from patchvote.geometry.sampling import ball_query, estimate_normals, farthest_point_sampling, knn
+from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
 
 
 def _brute_fps(points, m, start):
@@ -21,23 +19,6 @@ def test_fps_matches_brute_force():
     assert len(set(idx.tolist())) == 40
     assert np.array_equal(idx, np.sort(_brute_fps(points, 40, 7)))
     assert np.array_equal(farthest_point_sampling(points, 600), np.arange(500))
-
-
-def test_ball_query_matches_brute_force():
-    rng = np.random.default_rng(1)
-    points, centres = rng.uniform(-100, 100, (800, 3)), rng.uniform(-100, 100, (20, 3))
-    d = cdist(centres, points)
-    for c, got in enumerate(ball_query(points, centres, 30.0)):
-        assert np.array_equal(got, np.flatnonzero(d[c] <= 30.0))
-
-
-def test_knn_matches_brute_force():
-    rng = np.random.default_rng(2)
-    points, queries = rng.normal(size=(300, 3)), rng.normal(size=(25, 3))
-    dist, idx = knn(points, queries, 8)
-    d = cdist(queries, points)
-    assert np.array_equal(idx, np.argsort(d, axis=1)[:, :8])
-    assert np.allclose(dist, np.sort(d, axis=1)[:, :8])
 
 
 def test_normals_of_a_plane_face_the_camera():

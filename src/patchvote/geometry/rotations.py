@@ -1,9 +1,9 @@
-"""Rotation conversions, batched, for numpy arrays and torch tensors alike.
+"""Rotations, batched, for numpy arrays and torch tensors alike: the network's two output
+representations to matrices, and the angle of a rotation.
 
-Conventions, stated once: rotation matrices act on column vectors (``p' = R @ p``); quaternions are
-``(w, x, y, z)``, real part first, with ``w >= 0``; an axis-angle (rotation vector) is ``angle * axis``
-in radians; the 6D-continuous representation (Zhou et al. 2019) is the first two *columns* of ``R``
-stacked as ``(r11, r21, r31, r12, r22, r32)``.
+Conventions, stated once: rotation matrices act on column vectors (``p' = R @ p``); an axis-angle
+(rotation vector) is ``angle * axis`` in radians; the 6D-continuous representation (Zhou et al. 2019)
+is the first two *columns* of ``R`` stacked as ``(r11, r21, r31, r12, r22, r32)``.
 
 Every function takes ``(..., k)`` inputs and returns the same batch shape. A numpy input gives a numpy
 output (computed in float64); a torch input stays a torch tensor with its dtype, device and gradient.
@@ -15,15 +15,7 @@ import functools
 import numpy as np
 import torch
 
-__all__ = [
-    "axis_angle_to_matrix",
-    "matrix_to_axis_angle",
-    "quaternion_to_matrix",
-    "matrix_to_quaternion",
-    "rotation_6d_to_matrix",
-    "matrix_to_rotation_6d",
-    "rotation_angle",
-]
+__all__ = ["axis_angle_to_matrix", "rotation_6d_to_matrix", "rotation_angle"]
 
 _EPS = 1e-8
 
@@ -68,59 +60,6 @@ def axis_angle_to_matrix(axis_angle):
     return eye + a[..., None] * K + b[..., None] * (K @ K)
 
 
-@_numpy_or_torch(3, 3)
-def matrix_to_quaternion(matrix):
-    """Args: matrix (..., 3, 3) rotation. Returns: (..., 4) unit quaternion (w, x, y, z), w >= 0."""
-    m = matrix
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
-    # Four candidates, each well conditioned where its own component is largest (Shepperd's method).
-    q_abs = torch.sqrt(
-        torch.stack(
-            [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], dim=-1
-        ).clamp_min(0.0)
-        + 1e-12
-    )
-    cands = torch.stack(
-        [
-            torch.stack([q_abs[..., 0] ** 2, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            torch.stack([m[..., 2, 1] - m[..., 1, 2], q_abs[..., 1] ** 2, m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0]], -1),
-            torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] + m[..., 0, 1], q_abs[..., 2] ** 2, m[..., 2, 1] + m[..., 1, 2]], -1),
-            torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2], q_abs[..., 3] ** 2], -1),
-        ],
-        dim=-2,
-    ) / (2 * q_abs[..., None].clamp_min(0.1))
-    best = q_abs.argmax(-1)
-    q = torch.gather(cands, -2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True)
-    return torch.where(q[..., :1] < 0, -q, q)
-
-
-@_numpy_or_torch(4)
-def quaternion_to_matrix(quaternion):
-    """Args: quaternion (..., 4) (w, x, y, z), normalised here. Returns: (..., 3, 3)."""
-    q = quaternion / quaternion.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
-
-
-@_numpy_or_torch(3, 3)
-def matrix_to_axis_angle(matrix):
-    """Args: matrix (..., 3, 3). Returns: (..., 3) rotation vector, angle in [0, pi]."""
-    q = matrix_to_quaternion(matrix)
-    v = q[..., 1:]
-    s = v.norm(dim=-1, keepdim=True)
-    angle = 2 * torch.atan2(s, q[..., :1])
-    scale = torch.where(s < 1e-6, 2 / q[..., :1].clamp_min(_EPS), angle / s.clamp_min(_EPS))
-    return v * scale
-
-
 @_numpy_or_torch(6)
 def rotation_6d_to_matrix(d6):
     """Gram-Schmidt on two predicted columns. Args: d6 (..., 6). Returns: (..., 3, 3)."""
@@ -130,12 +69,6 @@ def rotation_6d_to_matrix(d6):
     b2 = b2 / b2.norm(dim=-1, keepdim=True).clamp_min(_EPS)
     b3 = torch.cross(b1, b2, dim=-1)
     return torch.stack([b1, b2, b3], dim=-1)
-
-
-@_numpy_or_torch(3, 3)
-def matrix_to_rotation_6d(matrix):
-    """Args: matrix (..., 3, 3). Returns: (..., 6) its first two columns."""
-    return torch.cat([matrix[..., :, 0], matrix[..., :, 1]], dim=-1)
 
 
 @_numpy_or_torch(3, 3)
