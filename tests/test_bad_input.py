@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 import pickle
 import shutil
@@ -22,10 +21,10 @@ import pytest
 from patchvote import errors
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
-from patchvote.bop.results import ResultsAppender, read_results
+from patchvote.bop.results import read_results
 from patchvote.cli import main
 from patchvote.config import Config
-from patchvote.errors import BopFormatError, CheckpointError, ConfigError, PatchvoteError
+from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.estimate import Estimator, Target
 from patchvote.runner import MethodSpec, estimate_dataset, image_targets
 

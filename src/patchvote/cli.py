@@ -260,9 +260,9 @@ def _segment_train(args) -> int:
         config = MaskRCNNConfig(args.backbone, obj_ids, args.min_size, args.max_size or args.min_size * 4 // 3,
                                 frozen_bn=bool(args.weights), trainable_layers=3 if args.weights else None)
     lr_steps = None if args.lr_steps is None else tuple(args.lr_steps)
-    state = train_segmenter(dataset, args.out, config, TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                                            lr_steps=lr_steps, seed=args.seed),
-                  weights=args.weights, resume=args.resume, scene_ids=args.scenes)
+    opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed)
+    state = train_segmenter(dataset, args.out, config, opts, weights=args.weights, resume=args.resume,
+                            scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")
     return 0
 

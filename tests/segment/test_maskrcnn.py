@@ -9,8 +9,8 @@ from patchvote.bop.dataset import BopDataset
 from patchvote.cli import main
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.coco import mask_bbox, read_segmentations, rle_decode
-from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, build_model, load_segmenter, load_weights_file, predict,
-                                        save_segmenter)
+from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, build_model, load_segmenter, load_weights_file,
+                                        predict)
 from patchvote.segment.training import TrainOptions, augment, frame_targets, train_segmenter
 
 SMALL = dict(min_size=120, max_size=160)
