@@ -185,12 +185,12 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     start = time.perf_counter()
     if minutes is not None and not minutes > 0:
         raise ConfigError(f"minutes: expected a positive training budget, got {minutes}")
-    rank, world = _distributed()
-    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     folder = checkpoint_dir(out_root, obj_id)
     cfg_file = folder / "config.json"
-    if cfg_file.exists() and not resume and rank == 0:
+    if cfg_file.exists() and not resume:  # before the process group: every DDP rank stops here
         raise PatchvoteError(f"{folder}: a checkpoint exists already; pass --resume to continue it or choose another --out")
+    rank, world = _distributed()
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     if resume and cfg_file.exists():
         saved = Config.from_dict(json.loads(cfg_file.read_text())["config"])
         if minutes is not None:  # the budget fixed the epochs of the saved schedule
