@@ -36,16 +36,21 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
         assert key in res, key
     assert res["objects"] == [1]
     assert res["command"].startswith("patchvote bench --models")
-    assert set(res["results"]) == {"lm", "lmo", "bin"}
+    assert set(res["results"]) == {"lm", "lmo", "bin", "bin-merged"}
     for name, methods in res["results"].items():
         assert set(methods) == {"3dpvnet", "ppf", "fpfh"}
         for m, s in methods.items():
             assert 0 <= s["add"] <= 1 and 0 <= s["ar"] <= 1, (name, m)
             assert s["ar"] == pytest.approx(np.mean([s["ar_vsd"], s["ar_mssd"], s["ar_mspd"]]))
             assert 0 < s["time_median_s"] <= s["time_p95_s"]
-            # every GT mask of the targets (one per instance) was estimated and timed
-            assert s["timed_targets"] == res["datasets"][name]["instances"]
-            assert (s["f1"] is not None) == (name == "bin")
+            lo, hi = s["add_ci"]  # the pooled accuracy's 95 % Wilson interval holds it
+            assert 0 <= lo <= s["add"] <= hi <= 1 and hi - lo > 0
+            assert set(s["per_object"]) == {"1"} and s["per_object"]["1"]["add"] == pytest.approx(s["add"])
+            # every GT mask of the targets (one per instance) was estimated and timed; merged: one per target
+            data = "bin" if name == "bin-merged" else name
+            expected = res["datasets"][data]["targets" if name == "bin-merged" else "instances"]
+            assert s["timed_targets"] == expected
+            assert (s["f1"] is not None) == name.startswith("bin")
         for b in ("ppf", "fpfh"):
             c = res["comparison"][name][b]
             assert c["speedup"] == pytest.approx(methods[b]["time_median_s"] / methods["3dpvnet"]["time_median_s"])
@@ -57,10 +62,13 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     table = res["table"]
     assert table in printed
     rows = [line.split() for line in table.splitlines()[2:]]
-    assert [(r[0], r[1]) for r in rows] == [(d, m) for d in ("lm", "lmo", "bin") for m in ("3dpvnet", "ppf", "fpfh")]
+    assert [(r[0], r[1]) for r in rows] == [(d, m) for d in ("lm", "lmo", "bin", "bin-merged") for m in ("3dpvnet", "ppf", "fpfh")]
+    assert res["object_table"] in printed and len(res["object_table"].splitlines()) == 2 + 4  # one object, 4 runs
     # ablations: the three variants and the k sweep, k = 0 being the no-fusion variant itself
     abl = res["ablations"]
-    assert list(abl["variants"]) == ["k = 0 (no neighbouring patches)", "concatenation", "WNFF"]
+    assert list(abl["variants"])[:3] == ["k = 0 (no neighbouring patches)", "concatenation", "WNFF"]
+    assert list(abl["variants"])[3:6] == [n + bench.PAPER_SUFFIX for n in list(abl["variants"])[:3]]
+    assert len({v["checkpoint"] for v in abl["variants"].values()}) == len(abl["variants"])  # each its own network
     assert [r["k"] for r in abl["k_sweep"]] == [0, 4]
     assert abl["k_sweep"][0]["checkpoint"] == abl["variants"]["k = 0 (no neighbouring patches)"]["checkpoint"]
     assert abl["variants"]["WNFF"]["checkpoint"] == res["training"]["main"]["1"]["folder"]

@@ -62,6 +62,10 @@ IMAGES_PER_SCENE = 4
 K_SWEEP = (0, 4, 8, 12)
 # The paper's Table 4 (ADD on LineMOD, real images, 600 epochs), for the page's comparison.
 PAPER_TABLE4 = {"k = 0 (no neighbouring patches)": 0.634, "concatenation": 0.846, "WNFF": 0.955}
+# The paper's network at the fast preset's sizes and budget: no neighbour geometry, one axis-angle
+# vote per patch, k = 8.
+PAPER_NETWORK = {"net": {"geometry": False, "hypotheses": 1, "rotation": "axis-angle"}, "patch": {"neighbours": 8}}
+PAPER_SUFFIX = ", paper's network"
 # The tiny configuration of --tiny (the test suite): a small network trained for a moment.
 TINY_TRAIN = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours": 4},
                   net={"backbone": (16, 32), "head": (64, 32)},
@@ -269,10 +273,17 @@ def train_config(cfg: BenchConfig) -> Config:
 
 def ablation_configs(base: Config, k_sweep: tuple[int, ...]) -> tuple[dict[str, Config], dict[int, Config]]:
     """Table 4's variants (no neighbouring patches: k = 0 without fusion; concatenation; WNFF, with
-    ``base``'s k) and the k sweep (WNFF with k neighbours; k = 0 is the no-fusion variant)."""
-    none = base.replace(net={"fusion": "none"}, patch={"neighbours": 0})
-    variants = {"k = 0 (no neighbouring patches)": none, "concatenation": base.replace(net={"fusion": "concat"}),
-                "WNFF": base.replace(net={"fusion": "wnff"})}
+    ``base``'s k), on ``base`` and on the paper's network at base's sizes and budget (``PAPER_NETWORK``);
+    base without each of its additions to the paper (one vote per patch, no neighbour geometry); and
+    the k sweep on base (WNFF with k neighbours; k = 0 is the no-fusion variant)."""
+    def table4(cfg: Config, suffix: str) -> dict[str, Config]:
+        return {f"k = 0 (no neighbouring patches){suffix}": cfg.replace(net={"fusion": "none"}, patch={"neighbours": 0}),
+                f"concatenation{suffix}": cfg.replace(net={"fusion": "concat"}), f"WNFF{suffix}": cfg.replace(net={"fusion": "wnff"})}
+
+    variants = {**table4(base, ""), **table4(base.replace(**PAPER_NETWORK), PAPER_SUFFIX),
+                "WNFF, one vote per patch (M = 1)": base.replace(net={"fusion": "wnff", "hypotheses": 1}),
+                "WNFF, no neighbour geometry": base.replace(net={"fusion": "wnff", "geometry": False})}
+    none = variants["k = 0 (no neighbouring patches)"]
     sweep = {k: none if k == 0 else base.replace(net={"fusion": "wnff"}, patch={"neighbours": k}) for k in k_sweep}
     return variants, sweep
 
@@ -619,13 +630,16 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     if abl:
         lines += ["## Ablations (paper Table 4 and Fig. 5)", "",
                   f"Object {abl['object']} on the {DATASET_TITLES[abl['dataset']]} dataset; each variant trained as above. "
+                  "Table 4's three variants on this project's default network and on the paper's network (no neighbour "
+                  "geometry, one axis-angle vote per patch, at the same sizes and training budget), and the default "
+                  "without each of its additions. ADD(-S) with its 95 % Wilson interval. "
                   "The paper's figures (Table 4) are the mean ADD over the 13 LineMOD objects on real images after 600 "
                   "epochs: a different dataset, object set and training budget, given for the trend only.", "",
-                  "| variant | ADD(-S)@0.1d | training s | paper ADD |", "|---|---|---|---|"]
-        lines += [f"| {n} | {_pct(v['add'])} | {_secs(v['train_seconds'])} | {_pct(PAPER_TABLE4.get(n))} |"
-                  for n, v in abl["variants"].items()]
+                  "| variant | ADD(-S)@0.1d [95% CI] | training s | paper ADD |", "|---|---|---|---|"]
+        lines += [f"| {n} | {_ci(v['add'], v.get('add_ci'))} | {_secs(v['train_seconds'])} | "
+                  f"{_pct(PAPER_TABLE4.get(n.removesuffix(PAPER_SUFFIX)))} |" for n, v in abl["variants"].items()]
         lines += ["", "| k | ADD(-S)@0.1d | training s |", "|---|---|---|"]
-        lines += [f"| {r['k']} | {_pct(r['add'])} | {_secs(r['train_seconds'])} |" for r in abl["k_sweep"]]
+        lines += [f"| {r['k']} | {_ci(r['add'], r.get('add_ci'))} | {_secs(r['train_seconds'])} |" for r in abl["k_sweep"]]
         lines += [""]
     lines += ["## Figures", ""] + [f"{link}\n" for link in links]
     lines += ["Every number is in `results.json` of the bench output folder.", ""]
@@ -711,8 +725,8 @@ def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos
             folder = out / "ablations" / f"3dpvnet-{_method_hash('3dpvnet', tcfg)}"
             ev = estimate_and_evaluate("lmo", lmo, "3dpvnet", str(root), (obj_id,), folder / "3dpvnet_lmo-test.csv",
                                        ("add",), cfg.workers)
-            add = (ev["objects"].get(str(obj_id), {}).get("add") or {}).get("accuracy")
-            done[h] = {"add": add, "train_seconds": trained["seconds"], "fusion": tcfg.net.fusion,
+            add = ev["objects"].get(str(obj_id), {}).get("add") or {}
+            done[h] = {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "train_seconds": trained["seconds"], "fusion": tcfg.net.fusion,
                        "k": tcfg.patch.neighbours, "checkpoint": trained["folder"]}
         return done[h]
 

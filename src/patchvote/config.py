@@ -73,7 +73,7 @@ class PatchConfig:
     radius: float = 0.25
     points: int = 32
     patches: int = 64
-    neighbours: int = 8
+    neighbours: int = 12
     min_points: int = 12
 
     def __post_init__(self):
@@ -95,7 +95,7 @@ class NetConfig:
     geometry: bool = True
     rotation: str = "rot6d"
     head: tuple[int, ...] = (512, 256, 128)
-    hypotheses: int = 1
+    hypotheses: int = 4
 
     def __post_init__(self):
         _validate(self)
@@ -115,14 +115,15 @@ class DataConfig:
     """Training patches. source: 'views' (patches cut from rendered, noisy partial views of the
     model), 'model' (the paper's patches of the complete mesh) or 'both'; views: rendered views (split
     4:1 into train/val); model_patches: FPS centres on the complete mesh; distance_mm: camera distance
-    range; noise: synth depth-noise preset; point_dropout: max fraction of points dropped per view."""
+    range; noise: synth depth-noise preset; occlusion: the largest fraction of a view's points that a
+    random planar occluder removes."""
 
     source: str = "views"
     views: int = 240
     model_patches: int = 3000
     distance_mm: tuple[float, float] = (400.0, 1500.0)
     noise: str = "structured-light"
-    point_dropout: float = 0.2
+    occlusion: float = 0.5
     val_fraction: float = 0.2
 
     def __post_init__(self):
@@ -166,8 +167,8 @@ class Config:
         if name == "paper":
             return Config(
                 net=NetConfig(backbone=(64, 128, 256, 2048), fusion="wnff", geometry=False, rotation="axis-angle",
-                              head=(1024, 512, 256)),
-                patch=PatchConfig(points=64),
+                              head=(1024, 512, 256), hypotheses=1),
+                patch=PatchConfig(points=64, neighbours=8),
                 data=DataConfig(source="model"),
                 train=TrainConfig(epochs=600, lr=1e-3, lr_steps=(80, 120), batch=32),
             )

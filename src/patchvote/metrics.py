@@ -194,7 +194,7 @@ def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, f
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+    return float(min(p, max(0.0, centre - half))), float(max(p, min(1.0, centre + half)))  # p inside, despite rounding
 
 
 def auc(errors: np.ndarray, max_threshold: float) -> float:

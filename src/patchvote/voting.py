@@ -34,15 +34,15 @@ def votes(T_g2l: np.ndarray, T_l2o: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class ClusterConfig:
     """K: K-means seeds; iterations: Lloyd steps; tau_t: translation unit / D; tau_R: rotation unit,
-    degrees; delta: merge distance (pose units); min_votes: smallest cluster kept; shift_steps:
-    mean-shift steps refining each centre."""
+    degrees; delta: merge distance (pose units); min_votes: smallest support (summed vote weight) of
+    a cluster kept; shift_steps: mean-shift steps refining each centre."""
 
     K: int = 24
     iterations: int = 6
     tau_t: float = 0.1
     tau_R: float = 15.0
     delta: float = 1.0
-    min_votes: int = 2
+    min_votes: float = 1.0
     shift_steps: int = 3
 
     def __post_init__(self):

@@ -110,7 +110,7 @@ def occlude(points: np.ndarray, max_fraction: float, rng: np.random.Generator) -
 def view_batch(view: ViewCloud, diameter: float, cfg: Config, rng: np.random.Generator) -> Batch | None:
     """Cut one view into patches as a test segment is cut (after a random occlusion); None if no
     patch survives."""
-    points = occlude(view.points, cfg.data.point_dropout, rng)
+    points = occlude(view.points, cfg.data.occlusion, rng)
     p = cut_patches(points, diameter, cfg.patch, rng)
     if len(p) == 0:
         return None

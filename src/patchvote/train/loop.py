@@ -103,7 +103,7 @@ class _Trainer:
             self.model_val, self.model_train = np.sort(order[:n_val]), np.sort(order[n_val:])
         # Validation batches are cut once, with a fixed seed, so epochs are comparable.
         vrng = np.random.default_rng([cfg.train.seed, 5])
-        self.val_batches = [b for v in self.views_val if (b := data.view_batch(v, self.diameter, cfg.replace(data={"point_dropout": 0.0}), vrng))]
+        self.val_batches = [b for v in self.views_val if (b := data.view_batch(v, self.diameter, cfg.replace(data={"occlusion": 0.0}), vrng))]
         self.val_model = data.model_batches(self.model, self.model_val, self.r, 256, vrng) if self.model is not None else []
 
     def epoch_batches(self, epoch: int) -> list[data.Batch]:
