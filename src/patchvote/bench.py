@@ -589,8 +589,11 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         shutil.copyfile(p, img / p.name)
         links.append(f"![{p.stem}](img/{path.stem}/{p.name})")
     m, c = results["machine"], results["config"]
+    ablations_only = results.get("ablations") and list(results["config"]["methods"]) == ["3dpvnet"]
+    title = ("Ablations: the paper's Table 4 and Fig. 5, and this project's additions" if ablations_only
+             else "Results: 3DPVNet against the PPF and FPFH baselines")
     lines = [
-        "# Results", "",
+        f"# {title}", "",
         f"Measured by `patchvote bench` on {results['date']}.", "",
         "```", results["command"], "```", "",
         f"Machine: {m['cpu']}, {m['cores']} logical cores, torch {m['torch']} with {m['torch_threads']} threads, "
