@@ -17,7 +17,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from patchvote.config import Config
-from patchvote.errors import CheckpointError, EstimationError, PatchvoteError
+from patchvote.errors import CheckpointError, ConfigError, EstimationError, PatchvoteError
 from patchvote.geometry.camera import check_K, project
 from patchvote.geometry.mesh import Mesh, load_mesh, sample_surface
 from patchvote.geometry.se3 import invert, make_T, transform_points
@@ -45,6 +45,10 @@ class Target:
     mask: np.ndarray | None = None
     cloud: np.ndarray | None = None
     max_instances: int = 1
+
+    def __post_init__(self):
+        if not isinstance(self.max_instances, (int, np.integer)) or self.max_instances < 1:
+            raise ConfigError(f"Target.max_instances: expected an integer of at least 1, got {self.max_instances!r}")
 
 
 @dataclass(frozen=True)
@@ -324,8 +328,9 @@ class Estimator(PoseEstimator):
         patches, P, weights = self.vote(obj_id, cloud, max_instances, timings)
         t1 = time.perf_counter()
         if len(P) == 0:
-            raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud (too sparse for r = "
-                                  f"{o.cfg.patch.radius * o.info.diameter:.0f} mm)")
+            raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud: every ball of r = "
+                                  f"{o.cfg.patch.radius * o.info.diameter:.0f} mm held fewer than {o.cfg.patch.min_points} "
+                                  f"points or was degenerate (its points on a line or at one spot)")
         scale = len(patches) / o.cfg.patch.patches  # a segment of many instances: more seeds, more points
         clusters = cluster_votes(P, o.info.diameter, self.config.cluster, np.random.default_rng(self.config.seed),
                                  weights, K=max(self.config.cluster.K, round(self.config.cluster.K * scale)))

@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from patchvote.bop.dataset import BopDataset
+from patchvote.errors import ConfigError
 from patchvote.estimate import Estimator, EstimatorConfig, Target
-from patchvote.voting import ClusterConfig
 from patchvote.metrics import add_or_adi
+from patchvote.voting import ClusterConfig
 
 
 @pytest.fixture(scope="module")
@@ -124,3 +125,9 @@ def test_votes_that_agree_on_no_pose_are_a_skip(estimator, part_scenes):
     strict = Estimator(estimator.objects, EstimatorConfig(cluster=ClusterConfig(min_votes=10_000)))
     assert strict.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)]) == []
     assert len(strict.skips) == 1 and "formed no cluster" in strict.skips[0].reason
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, "2"])
+def test_target_refuses_a_bad_instance_count(bad):
+    with pytest.raises(ConfigError, match="max_instances: expected an integer of at least 1"):
+        Target(1, cloud=np.zeros((100, 3)), max_instances=bad)
