@@ -311,8 +311,10 @@ def test_evaluate_one_miss_and_the_top_n_rule(tiny):
     assert res["objects"]["1"]["bop"]["ar"] == 0.5 and res["objects"]["1"]["add"]["accuracy"] == 0.5
     assert res["objects"]["2"]["bop"]["ar"] == 1.0
     assert res["all"]["bop"]["ar"] == pytest.approx(0.8) and res["mean"]["bop"]["ar"] == pytest.approx(0.75)
-    assert res["all"]["f1"] == pytest.approx({"tp": 4, "fp": 1, "fn": 1, "ignored": 1, "precision": 0.8,
-                                              "recall": 0.8, "f1": 0.8})
+    f1 = dict(res["all"]["f1"])
+    p_ci, r_ci = f1.pop("precision_ci95"), f1.pop("recall_ci95")
+    assert f1 == pytest.approx({"tp": 4, "fp": 1, "fn": 1, "ignored": 1, "precision": 0.8, "recall": 0.8, "f1": 0.8})
+    assert p_ci == r_ci == pytest.approx(metrics.wilson_interval(4, 5))
     # Image 1 has inst_count 2 for the boxes: only the 2 best-scored estimates count. A wrong estimate
     # scored above both pushes one correct estimate out of the top 2.
     rows = gt_rows() + [ResultRow(1, 1, 2, 5.0, I3, np.array([0.0, 0, 900]), 1.25)]
@@ -411,3 +413,11 @@ def test_evaluate_needs_depth_for_vsd_only(tiny, tmp_path):
         metrics.evaluate(BopDataset(copy), gt_rows(), progress=False)
     res = metrics.evaluate(BopDataset(copy), gt_rows(), metrics=("add", "f1"), progress=False)
     assert res["all"]["add"]["accuracy"] == 1.0 and "bop" not in res["all"]
+
+
+def test_wilson_interval_against_known_values():
+    # Wilson's 95 % score interval: 8 of 10 -> [0.490, 0.943]; 0 of 20 -> [0, 0.161]; 20 of 20 -> [0.839, 1]
+    assert metrics.wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)
+    assert metrics.wilson_interval(0, 20) == pytest.approx((0.0, 0.1611), abs=1e-4)
+    assert metrics.wilson_interval(20, 20) == pytest.approx((0.8389, 1.0), abs=1e-4)
+    assert metrics.wilson_interval(3, 0) is None
