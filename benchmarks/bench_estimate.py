@@ -15,11 +15,11 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from patchvote.bop.dataset import BopDataset
-from patchvote.estimate import Estimator, Target
+from patchvote.estimate import PatchVoteEstimator, Target
 from patchvote.segment.masks import object_cloud
 
 
-def network_gflops(est: Estimator, obj_id: int, cloud: np.ndarray, repeats: int = 30) -> tuple[float, float, float]:
+def network_gflops(est: PatchVoteEstimator, obj_id: int, cloud: np.ndarray, repeats: int = 30) -> tuple[float, float, float]:
     """(GFLOP per pass, achieved GFLOP/s, seconds per pass) of one network pass on a segment's patches."""
     from patchvote.patches import cut_patches
 
@@ -56,7 +56,7 @@ def main() -> None:
     ap.add_argument("--max-targets", type=int, default=60, help="per object")
     a = ap.parse_args()
     ids = [int(x) for x in a.objects.split(",")] if a.objects else None
-    est = Estimator.load(a.checkpoints, ids)
+    est = PatchVoteEstimator.load(a.checkpoints, ids)
     ds = BopDataset(a.dataset)
     stages = ("cloud", "patches", "network", "clustering", "icp")
     per: dict[int, list[dict]] = {o: [] for o in est.obj_ids}

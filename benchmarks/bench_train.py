@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from patchvote.bop.dataset import BopDataset
-from patchvote.estimate import Estimator, EstimatorConfig
+from patchvote.estimate import EstimatorConfig, PatchVoteEstimator
 from patchvote.geometry.mesh import sample_surface
 from patchvote.geometry.se3 import make_T
 from patchvote.patches import cut_patches
@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--dataset", required=True, help="synthetic BOP dataset with GT masks")
     ap.add_argument("--objects", default=None)
     a = ap.parse_args()
-    est = Estimator.load(a.checkpoints, [int(x) for x in a.objects.split(",")] if a.objects else None,
+    est = PatchVoteEstimator.load(a.checkpoints, [int(x) for x in a.objects.split(",")] if a.objects else None,
                          EstimatorConfig(votes_per_patch=1))  # each patch's most confident hypothesis
     ds = BopDataset(a.dataset)
     for obj_id, o in sorted(est.objects.items()):

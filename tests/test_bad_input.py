@@ -25,7 +25,7 @@ from patchvote.bop.results import read_results
 from patchvote.cli import main
 from patchvote.config import Config
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
-from patchvote.estimate import Estimator, Target
+from patchvote.estimate import PatchVoteEstimator, Target
 from patchvote.runner import MethodSpec, estimate_dataset, image_targets
 
 REPO = Path(__file__).resolve().parents[1]
@@ -207,7 +207,7 @@ def test_estimate_frame_bad_camera(data, tiny_checkpoints, tmp_path, capsys, cam
 
 
 def test_depth_nan_inf_zero_and_degenerate_clouds(data, tiny_checkpoints):
-    est = Estimator.load(tiny_checkpoints)
+    est = PatchVoteEstimator.load(tiny_checkpoints)
     frame = BopDataset(data).frame(0, 0)
     mask = frame.instances[0].mask_visib
     depth = frame.depth.copy()
@@ -254,7 +254,7 @@ def _tampered(tiny_checkpoints: Path, tmp_path: Path, edit) -> Path:
 def test_tampered_checkpoint_config(tiny_checkpoints, tmp_path, edit, says):
     root = _tampered(tiny_checkpoints, tmp_path, edit)
     with pytest.raises(CheckpointError) as e:
-        Estimator.load(root)
+        PatchVoteEstimator.load(root)
     msg = str(e.value)
     assert says in msg and ("config.json" in msg or "model.ply" in msg), msg
 
@@ -273,12 +273,12 @@ def test_checkpoint_folders_must_match_their_object(tiny_checkpoints, tmp_path):
     shutil.copytree(tiny_checkpoints, root)
     shutil.copytree(root / "obj_000001", root / "obj_1")  # two folders of one id
     with pytest.raises(CheckpointError, match=r"obj_1: the folder holds the checkpoint of object 1.*obj_000001"):
-        Estimator.load(root)
+        PatchVoteEstimator.load(root)
     shutil.rmtree(root / "obj_1")
     with open(root / "obj_000001" / "model.ply", "ab") as fh:  # a model swapped after training
         fh.write(b"\n")
     with pytest.raises(CheckpointError, match="model.ply: not the CAD model"):
-        Estimator.load(root)
+        PatchVoteEstimator.load(root)
 
 
 def test_corrupt_resume_file(tiny_checkpoints, tmp_path):

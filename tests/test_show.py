@@ -15,7 +15,7 @@ from patchvote import cli
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.results import ResultRow, write_results
 from patchvote.errors import EstimationError, PatchvoteError
-from patchvote.estimate import Estimator, FrameContext
+from patchvote.estimate import FrameContext, PatchVoteEstimator
 from patchvote.segment.masks import object_cloud
 from patchvote.show import CORRECT, UNKNOWN, WRONG, show_results, vote_picture
 from patchvote.synth.scenes import SynthConfig, generate_dataset
@@ -125,7 +125,7 @@ def _is_png(path) -> bool:
 
 
 def test_vote_picture(dataset, tiny_checkpoints, tmp_path):
-    est = Estimator.load(tiny_checkpoints)
+    est = PatchVoteEstimator.load(tiny_checkpoints)
     frame = BopDataset(dataset).frame(0, 0)
     inst = frame.instances[0]
     cloud = object_cloud(frame.depth, frame.K, inst.mask_visib)

@@ -373,7 +373,7 @@ def _run_estimate_frame(args) -> int:
 
     from patchvote.bop import io
     from patchvote.errors import ConfigError, EstimationError
-    from patchvote.estimate import Estimator, Target
+    from patchvote.estimate import PatchVoteEstimator, Target
     from patchvote.geometry.camera import check_K
     from patchvote.runner import target_cloud
 
@@ -392,7 +392,7 @@ def _run_estimate_frame(args) -> int:
         rgb = io.load_rgb(args.rgb)
         if rgb.shape[:2] != depth.shape:
             raise ConfigError(f"--rgb {args.rgb}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the depth image's")
-    estimator = Estimator.load(args.checkpoints, sorted({o for o, _ in masks}))
+    estimator = PatchVoteEstimator.load(args.checkpoints, sorted({o for o, _ in masks}))
     targets = []
     for obj_id, path in masks:
         start = time.perf_counter()
@@ -468,7 +468,7 @@ def _add_show_votes(sub) -> None:
 def _run_show_votes(args) -> int:
     from patchvote.bop.dataset import BopDataset
     from patchvote.errors import BopFormatError
-    from patchvote.estimate import Estimator, FrameContext
+    from patchvote.estimate import FrameContext, PatchVoteEstimator
     from patchvote.runner import load_frame, target_cloud
     from patchvote.show import vote_picture
 
@@ -483,7 +483,7 @@ def _run_show_votes(args) -> int:
     if inst.mask_visib is None:
         mask_path = dataset.scene_dir(args.scene) / "mask_visib" / f"{args.image:06d}_{inst.gt_id:06d}.png"
         raise BopFormatError(mask_path, "mask_visib not found")
-    estimator = Estimator.load(args.checkpoints, [args.obj_id])
+    estimator = PatchVoteEstimator.load(args.checkpoints, [args.obj_id])
     estimator.check_models(dataset)
     diameter = estimator.objects[args.obj_id].info.diameter
     cloud = target_cloud(frame.depth, frame.K, inst.mask_visib, diameter, estimator.min_points)

@@ -10,14 +10,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.io import atomic_write, load_models_info, save_json
 from patchvote.bop.results import read_results
 from patchvote.config import Config
 from patchvote.errors import PatchvoteError
-from patchvote.estimate import Estimator, FrameContext
+from patchvote.estimate import FrameContext, PatchVoteEstimator
 from patchvote.metrics import evaluate
 from patchvote.runner import MethodSpec, estimate_dataset
 from patchvote.segment.masks import object_cloud
@@ -100,7 +98,7 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> Path:
 
 
 def _votes_picture(out: Path, dataset: BopDataset) -> Path:
-    estimator = Estimator.load(out / "checkpoints")
+    estimator = PatchVoteEstimator.load(out / "checkpoints")
     frame = next(iter(dataset.frames()))
     inst = max(frame.instances, key=lambda i: i.info.visib_fract)
     cloud = object_cloud(frame.depth, frame.K, inst.mask_visib)

@@ -28,7 +28,7 @@ from patchvote.segment.masks import object_cloud
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
-__all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "EstimatorConfig", "Estimator"]
+__all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "EstimatorConfig", "PatchVoteEstimator"]
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +186,7 @@ class EstimatorConfig:
 
 
 @dataclass
-class ObjectModel:
+class TrainedObject:
     """Everything the estimator holds for one object: the trained network and its configuration,
     the checkpoint's record, the CAD model, its dense cloud (ICP, scoring) with normals and KD-tree,
     a subset of it for comparing poses, its symmetries, and the surface one view of it typically
@@ -204,12 +204,12 @@ class ObjectModel:
     view_voxels: float
 
 
-class Estimator(PoseEstimator):
-    """3DPVNet: patches -> votes -> clustering -> ICP -> scored poses. Build with ``Estimator.load``."""
+class PatchVoteEstimator(PoseEstimator):
+    """3DPVNet: patches -> votes -> clustering -> ICP -> scored poses. Build with ``PatchVoteEstimator.load``."""
 
     method = "3dpvnet"
 
-    def __init__(self, objects: dict[int, ObjectModel], config: EstimatorConfig = EstimatorConfig()):
+    def __init__(self, objects: dict[int, TrainedObject], config: EstimatorConfig = EstimatorConfig()):
         super().__init__()
         self.objects = objects
         self.obj_ids = frozenset(objects)
@@ -217,7 +217,7 @@ class Estimator(PoseEstimator):
         self.min_points = min((o.cfg.patch.min_points * 4 for o in objects.values()), default=50)
 
     @classmethod
-    def load(cls, checkpoints: str | Path, obj_ids: list[int] | None = None, config: EstimatorConfig = EstimatorConfig()) -> "Estimator":
+    def load(cls, checkpoints: str | Path, obj_ids: list[int] | None = None, config: EstimatorConfig = EstimatorConfig()) -> "PatchVoteEstimator":
         """Load ``checkpoints/obj_XXXXXX/`` folders (all of them, or those of ``obj_ids``)."""
         root = Path(checkpoints)
         if obj_ids is None:
@@ -234,7 +234,7 @@ class Estimator(PoseEstimator):
             pts, nrm = sample_surface(mesh, config.model_points, rng)
             symmetries = np.asarray(info.symmetries, dtype=np.float64).reshape(-1, 4, 4)
             voxel = VOXEL * cfg.patch.radius * info.diameter
-            objects[info.obj_id] = ObjectModel(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter), nrm,
+            objects[info.obj_id] = TrainedObject(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter), nrm,
                                                pts[:500], symmetries, cKDTree(pts), occupied_voxels(pts, voxel) / 2)
         return cls(objects, config)
 
@@ -254,7 +254,7 @@ class Estimator(PoseEstimator):
                                       f"train it on this model or use the matching dataset")
 
     # ------------------------------------------------------------------------------------ stages
-    def patch_count(self, o: ObjectModel, cloud: np.ndarray, max_instances: int = 1) -> int:
+    def patch_count(self, o: TrainedObject, cloud: np.ndarray, max_instances: int = 1) -> int:
         """Patches for a segment (N, 3) mm: m times the surface it shows over one typical view of the
         object, at least m, at most ``max_patch_factor`` m per expected instance."""
         m = o.cfg.patch.patches
@@ -291,20 +291,20 @@ class Estimator(PoseEstimator):
             timings.update(patches=t1 - t0, network=time.perf_counter() - t1)
         return patches, P, weights.reshape(-1)
 
-    def explained(self, o: ObjectModel, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
+    def explained(self, o: TrainedObject, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
         """Fraction of ``points`` (S, 3) mm camera frame within ``inlier`` x D of the model surface
         placed at each pose T_m2c (H, 4, 4): a cheap first ranking of hypotheses before ICP.
         Returns: (H,)."""
         return self.inliers(o, points, T_m2c).mean(axis=-1)
 
-    def inliers(self, o: ObjectModel, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
+    def inliers(self, o: TrainedObject, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
         """Which of ``points`` (S, 3) mm lie within ``inlier`` x D of the model at each pose T_m2c
         (H, 4, 4). Returns: (H, S) bool."""
         tol = self.config.inlier * o.info.diameter
         d, _ = o.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
         return d < tol
 
-    def depth_consistency(self, o: ObjectModel, T_m2c: np.ndarray, frame: FrameContext) -> float:
+    def depth_consistency(self, o: TrainedObject, T_m2c: np.ndarray, frame: FrameContext) -> float:
         """Fraction of the model's camera-facing surface points, projected into the image, whose
         observed depth agrees with them or lies in front of them (an occluder): a pose whose model
         would hide what the camera sees behind it scores low. Returns: [0, 1]."""
@@ -357,7 +357,7 @@ class Estimator(PoseEstimator):
         return [PoseEstimate(obj_id, T, score, support, dict(timings))
                 for score, T, support in self._distinct(o, hyps, max_instances, check)]
 
-    def _distinct(self, o: ObjectModel, hyps: list[tuple[float, np.ndarray, int]], n: int,
+    def _distinct(self, o: TrainedObject, hyps: list[tuple[float, np.ndarray, int]], n: int,
                   check: np.ndarray) -> list[tuple[float, np.ndarray, int]]:
         """Up to ``n`` (score, T_m2c, support) hypotheses of distinct instances, best first: the best
         score, then each time the best score discounted by the share of its inliers among ``check``
@@ -377,7 +377,7 @@ class Estimator(PoseEstimator):
             covered |= inl[i]
         return out
 
-    def _same_instance(self, o: ObjectModel, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+    def _same_instance(self, o: TrainedObject, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         a = transform_points(T_a, o.points)
         b = transform_points(T_b, o.points)
         d, _ = cKDTree(b).query(a)

@@ -48,9 +48,9 @@ class MethodSpec:
 def build_estimator(spec: MethodSpec) -> PoseEstimator:
     ids = list(spec.obj_ids) if spec.obj_ids is not None else None
     if spec.method == "3dpvnet":
-        from patchvote.estimate import Estimator
+        from patchvote.estimate import PatchVoteEstimator
 
-        return Estimator.load(spec.source, ids)
+        return PatchVoteEstimator.load(spec.source, ids)
     if spec.method == "ppf":
         from patchvote.baselines.ppf import PPFEstimator
 

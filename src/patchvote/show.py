@@ -225,7 +225,7 @@ def vote_picture(estimator, obj_id: int, cloud: np.ndarray, out_png: str | Path,
                  frame=None, coloured: int = 6) -> VotePicture:
     """Draw the pose votes of one object's segment.
 
-    Args: estimator: a :class:`patchvote.estimate.Estimator` knowing obj_id; cloud (N, 3) mm, camera
+    Args: estimator: a :class:`patchvote.estimate.PatchVoteEstimator` knowing obj_id; cloud (N, 3) mm, camera
     frame: the object's segment; out_png: the PNG to write; T_true (4, 4) mm: the true pose, to mark and
     to measure each vote's error against; frame: a :class:`patchvote.estimate.FrameContext` (depth, K)
     to run the whole pipeline and mark its final estimate; coloured: the largest clusters drawn in

@@ -6,14 +6,14 @@ import pytest
 
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
-from patchvote.estimate import Estimator, EstimatorConfig, Target
+from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, Target
 from patchvote.metrics import add_or_adi
 from patchvote.voting import ClusterConfig
 
 
 @pytest.fixture(scope="module")
 def estimator(part_checkpoints):
-    return Estimator.load(part_checkpoints)
+    return PatchVoteEstimator.load(part_checkpoints)
 
 
 def _visible(ds):
@@ -112,7 +112,7 @@ def test_votes_carry_each_patch_hypotheses_and_weights(estimator, part_scenes):
     patches, P, w = estimator.vote(1, cloud)
     assert P.shape == (len(patches) * M, 4, 4) and w.shape == (len(P),)
     np.testing.assert_allclose(w.reshape(-1, M).sum(1), 1.0, atol=1e-9)
-    top = Estimator(estimator.objects, EstimatorConfig(votes_per_patch=1))
+    top = PatchVoteEstimator(estimator.objects, EstimatorConfig(votes_per_patch=1))
     _, P1, w1 = top.vote(1, cloud)
     assert len(P1) == len(patches) and np.all(w1 == 1.0)
     # the single vote kept is the most confident of the patch's M
@@ -122,7 +122,7 @@ def test_votes_carry_each_patch_hypotheses_and_weights(estimator, part_scenes):
 
 def test_votes_that_agree_on_no_pose_are_a_skip(estimator, part_scenes):
     fr, inst = next(_visible(BopDataset(part_scenes)))
-    strict = Estimator(estimator.objects, EstimatorConfig(cluster=ClusterConfig(min_votes=10_000)))
+    strict = PatchVoteEstimator(estimator.objects, EstimatorConfig(cluster=ClusterConfig(min_votes=10_000)))
     assert strict.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)]) == []
     assert len(strict.skips) == 1 and "formed no cluster" in strict.skips[0].reason
 

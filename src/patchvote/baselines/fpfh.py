@@ -14,7 +14,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from patchvote.baselines.instances import ObjectModel, fit_models
+from patchvote.baselines.instances import SampledModel, fit_models
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals
@@ -77,7 +77,7 @@ def fpfh_cloud(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: i
     return pcd, np.asarray(feature.data).T.copy()
 
 
-def model_features(model: ObjectModel, config: FPFHConfig) -> tuple[o3d.geometry.PointCloud, np.ndarray]:
+def model_features(model: SampledModel, config: FPFHConfig) -> tuple[o3d.geometry.PointCloud, np.ndarray]:
     """The voxel-sampled model (with its exact, outward normals) and its FPFH features."""
     voxel = config.voxel * model.diameter
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
@@ -106,12 +106,12 @@ def _feature(data: np.ndarray) -> reg.Feature:
 
 
 class FPFHEstimator(PoseEstimator):
-    """FPFH + RANSAC + ICP. ``models``: obj_id -> (ObjectModel, (sampled model cloud, its FPFH
+    """FPFH + RANSAC + ICP. ``models``: obj_id -> (SampledModel, (sampled model cloud, its FPFH
     (M, 33))); build with ``from_models``."""
 
     method = "fpfh"
 
-    def __init__(self, models: dict[int, tuple[ObjectModel, tuple[o3d.geometry.PointCloud, np.ndarray]]], config: FPFHConfig):
+    def __init__(self, models: dict[int, tuple[SampledModel, tuple[o3d.geometry.PointCloud, np.ndarray]]], config: FPFHConfig):
         super().__init__()
         self.models = models
         self.config = config

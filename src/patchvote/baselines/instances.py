@@ -15,13 +15,13 @@ from patchvote.geometry.mesh import Mesh, sample_surface
 from patchvote.geometry.se3 import transform_points
 from patchvote.refine import IcpResult, ModelCloud
 
-__all__ = ["ObjectModel", "object_model", "fit_models", "distinct_instances"]
+__all__ = ["SampledModel", "sampled_model", "fit_models", "distinct_instances"]
 
 F = TypeVar("F")
 
 
 @dataclass(frozen=True)
-class ObjectModel:
+class SampledModel:
     """One object as the baselines use it: obj_id; info (models_info.json entry); points (N, 3) mm and
     normals (N, 3) unit, a dense surface sampling in the model frame; icp: the same as a ModelCloud;
     centre (3,) mm: centroid of the sampling, model frame."""
@@ -38,20 +38,20 @@ class ObjectModel:
         return self.info.diameter
 
 
-def object_model(obj_id: int, mesh: Mesh, info: ModelInfo, dense_points: int, seed: int) -> ObjectModel:
-    """Sample ``dense_points`` points of the mesh surface (seeded) into an ObjectModel."""
+def sampled_model(obj_id: int, mesh: Mesh, info: ModelInfo, dense_points: int, seed: int) -> SampledModel:
+    """Sample ``dense_points`` points of the mesh surface (seeded) into an SampledModel."""
     points, normals = sample_surface(mesh, dense_points, np.random.default_rng(seed))
-    return ObjectModel(obj_id, info, points, normals, ModelCloud(points, normals, info.diameter), points.mean(axis=0))
+    return SampledModel(obj_id, info, points, normals, ModelCloud(points, normals, info.diameter), points.mean(axis=0))
 
 
 def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: int, seed: int,
-               fit: Callable[[ObjectModel], F], desc: str) -> dict[int, tuple[ObjectModel, F]]:
-    """Build the ObjectModel of each object of a BOP models folder and fit a method to it, once.
+               fit: Callable[[SampledModel], F], desc: str) -> dict[int, tuple[SampledModel, F]]:
+    """Build the SampledModel of each object of a BOP models folder and fit a method to it, once.
 
     Args: models_dir: folder with models_info.json and obj_XXXXXX.ply; obj_ids: objects to prepare
     (None = all in models_info.json); dense_points, seed: the surface sampling; fit: method-specific
     preparation of one model (e.g. PPF training); desc: progress bar label.
-    Returns: obj_id -> (ObjectModel, fit's result). Raises BopFormatError for unknown ids or files.
+    Returns: obj_id -> (SampledModel, fit's result). Raises BopFormatError for unknown ids or files.
     """
     models_dir = Path(models_dir)
     infos = load_models_info(models_dir / "models_info.json")
@@ -62,12 +62,12 @@ def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: 
     out = {}
     for obj_id in tqdm(ids, desc=desc, unit="obj"):
         mesh = load_model(models_dir / f"obj_{obj_id:06d}.ply")
-        model = object_model(obj_id, mesh, infos[obj_id], dense_points, seed)
+        model = sampled_model(obj_id, mesh, infos[obj_id], dense_points, seed)
         out[obj_id] = (model, fit(model))
     return out
 
 
-def distinct_instances(model: ObjectModel, results: list[IcpResult], max_instances: int, min_separation: float) -> list[int]:
+def distinct_instances(model: SampledModel, results: list[IcpResult], max_instances: int, min_separation: float) -> list[int]:
     """The best refined hypotheses of distinct instances, best (highest ICP fitness) first.
 
     Two hypotheses are one instance when their object centres lie closer than ``min_separation``

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from patchvote.baselines.instances import ObjectModel, distinct_instances, fit_models
+from patchvote.baselines.instances import SampledModel, distinct_instances, fit_models
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
@@ -61,7 +61,7 @@ class PPFConfig:
                 raise ConfigError(f"PPFConfig.{name}: expected >= 1, got {getattr(self, name)}")
 
 
-def train_detector(model: ObjectModel, config: PPFConfig) -> cv2.ppf_match_3d.PPF3DDetector:
+def train_detector(model: SampledModel, config: PPFConfig) -> cv2.ppf_match_3d.PPF3DDetector:
     """A PPF3DDetector trained on ``config.model_points`` farthest points of the model with normals."""
     idx = farthest_point_sampling(model.points, config.model_points)
     detector = cv2.ppf_match_3d.PPF3DDetector(config.sampling_step, config.distance_step, config.num_angles)
@@ -70,11 +70,11 @@ def train_detector(model: ObjectModel, config: PPFConfig) -> cv2.ppf_match_3d.PP
 
 
 class PPFEstimator(PoseEstimator):
-    """PPF + ICP. ``models``: obj_id -> (ObjectModel, trained detector); build with ``from_models``."""
+    """PPF + ICP. ``models``: obj_id -> (SampledModel, trained detector); build with ``from_models``."""
 
     method = "ppf"
 
-    def __init__(self, models: dict[int, tuple[ObjectModel, cv2.ppf_match_3d.PPF3DDetector]], config: PPFConfig):
+    def __init__(self, models: dict[int, tuple[SampledModel, cv2.ppf_match_3d.PPF3DDetector]], config: PPFConfig):
         super().__init__()
         self.models = models
         self.config = config
