@@ -26,7 +26,7 @@ from patchvote.bop.io import load_camera, load_model, load_models_info
 from patchvote.estimate import Target
 from patchvote.geometry.mesh import Mesh
 from patchvote.geometry.se3 import make_T
-from patchvote.metrics import add_or_adi
+from patchvote.pose_error import add_or_adi
 from patchvote.synth.render import Renderer
 
 LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"

@@ -99,8 +99,8 @@ def test_train_seconds_adds_resumed_segments(tmp_path):
     lines = [{"epoch": 0, "seconds": 5.0}, {"epoch": 1, "seconds": 9.0},  # first call, killed
              {"epoch": 2, "seconds": 4.0}, {"epoch": 3, "seconds": 7.5}]  # resumed call
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
-    assert bench._train_seconds(tmp_path) == pytest.approx(16.5)
-    assert bench._train_seconds(tmp_path / "none") is None
+    assert bench.train_seconds(tmp_path) == pytest.approx(16.5)
+    assert bench.train_seconds(tmp_path / "none") is None
 
 
 def test_ablation_configs():
@@ -116,7 +116,7 @@ def test_ablation_configs():
 def test_compare_and_table():
     ours = {"add": 0.8, "f1": None, "ar": 0.7, "time_median_s": 0.05}
     ppf = {"add": 0.6, "f1": None, "ar": 0.75, "time_median_s": 1.0}
-    c = bench._compare(ours, ppf)
+    c = bench.compare(ours, ppf)
     assert c["speedup"] == pytest.approx(20.0) and c["add_diff"] == pytest.approx(0.2)
     assert c["ar_diff"] == pytest.approx(-0.05) and c["f1_diff"] is None
     blank = {"ar_vsd": None, "ar_mssd": None, "ar_mspd": None, "time_p95_s": None}
@@ -136,8 +136,8 @@ def test_restrict_targets_keeps_objects_and_visible(tmp_path):
     targets = [{"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 1}, {"scene_id": 0, "im_id": 0, "obj_id": 2, "inst_count": 1},
                {"scene_id": 0, "im_id": 1, "obj_id": 1, "inst_count": 1}]
     io.save_test_targets(root / "test_targets_bop19.json", targets)
-    assert bench._restrict_targets(root, (1,), None) == [targets[0], targets[2]]
-    assert bench._restrict_targets(root, (1, 2), 0.9) == targets[:2]
+    assert bench.restrict_targets(root, (1,), None) == [targets[0], targets[2]]
+    assert bench.restrict_targets(root, (1, 2), 0.9) == targets[:2]
     assert io.load_test_targets(root / "test_targets_all.json") == targets  # the full list is kept
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from patchvote import metrics
+from patchvote import metrics, pose_error
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.results import ResultRow, write_results
@@ -46,11 +46,11 @@ def flips() -> tuple[np.ndarray, ...]:
 # ------------------------------------------------------------------------------------------ ADD, ADD-S
 def test_add_of_identity_is_zero_and_of_a_translation_is_its_length():
     pts = np.random.default_rng(0).normal(size=(200, 3)) * 30
-    assert metrics.add(I3, O3, I3, O3, pts) == 0.0
-    assert metrics.adi(I3, O3, I3, O3, pts) == 0.0
+    assert pose_error.add(I3, O3, I3, O3, pts) == 0.0
+    assert pose_error.adi(I3, O3, I3, O3, pts) == 0.0
     t = np.array([3.0, -4.0, 12.0])
-    assert metrics.add(I3, t, I3, O3, pts) == pytest.approx(13.0, abs=1e-12)
-    assert metrics.add(rot([1, 2, 3], 40), [10, 20, 500] + t, rot([1, 2, 3], 40), [10, 20, 500], pts) == pytest.approx(13.0)
+    assert pose_error.add(I3, t, I3, O3, pts) == pytest.approx(13.0, abs=1e-12)
+    assert pose_error.add(rot([1, 2, 3], 40), [10, 20, 500] + t, rot([1, 2, 3], 40), [10, 20, 500], pts) == pytest.approx(13.0)
 
 
 def test_add_of_a_rotation_of_a_ring_is_its_chord():
@@ -60,16 +60,16 @@ def test_add_of_a_rotation_of_a_ring_is_its_chord():
     ring = np.stack([50 * np.cos(ang), 50 * np.sin(ang), np.zeros(12)], 1)
     pts = np.vstack([ring, [[0, 0, 30], [0, 0, -30]]])
     expected = 12 / 14 * 2 * 50 * np.sin(np.radians(30) / 2)
-    assert metrics.add(rot([0, 0, 1], 30), O3, I3, O3, pts) == pytest.approx(expected, rel=1e-12)
+    assert pose_error.add(rot([0, 0, 1], 30), O3, I3, O3, pts) == pytest.approx(expected, rel=1e-12)
 
 
 def test_adds_of_a_symmetric_flip_is_zero_while_add_is_large():
     pts = box_corners()
     R = rot([0, 0, 1], 180)  # corners map onto corners: (x, y, z) -> (-x, -y, z)
-    assert metrics.adi(R, [0, 0, 600], I3, [0, 0, 600], pts) == pytest.approx(0.0, abs=1e-9)
-    assert metrics.add(R, [0, 0, 600], I3, [0, 0, 600], pts) == pytest.approx(2 * np.hypot(30, 20))
-    assert metrics.add_or_adi(R, O3, I3, O3, pts, symmetric=True) == pytest.approx(0.0, abs=1e-9)
-    assert metrics.add_or_adi(R, O3, I3, O3, pts, symmetric=False) == pytest.approx(2 * np.hypot(30, 20))
+    assert pose_error.adi(R, [0, 0, 600], I3, [0, 0, 600], pts) == pytest.approx(0.0, abs=1e-9)
+    assert pose_error.add(R, [0, 0, 600], I3, [0, 0, 600], pts) == pytest.approx(2 * np.hypot(30, 20))
+    assert pose_error.add_or_adi(R, O3, I3, O3, pts, symmetric=True) == pytest.approx(0.0, abs=1e-9)
+    assert pose_error.add_or_adi(R, O3, I3, O3, pts, symmetric=False) == pytest.approx(2 * np.hypot(30, 20))
 
 
 # ------------------------------------------------------------------------------------------ MSSD, MSPD
@@ -96,10 +96,10 @@ def test_mssd_of_a_symmetric_flip_is_zero():
     R_g, t_g = rot([1, 1, 0], 35), np.array([20.0, -10, 700])
     for flip in flips():
         R_e = R_g @ flip[:3, :3]
-        assert metrics.mssd(R_e, t_g, R_g, t_g, pts, syms) == pytest.approx(0.0, abs=1e-9)
-        assert metrics.mssd(R_e, t_g, R_g, t_g, pts, np.eye(4)[None]) > 20
+        assert pose_error.mssd(R_e, t_g, R_g, t_g, pts, syms) == pytest.approx(0.0, abs=1e-9)
+        assert pose_error.mssd(R_e, t_g, R_g, t_g, pts, np.eye(4)[None]) > 20
     # Without a symmetry to explain it, MSSD is the largest displacement: here a pure translation.
-    assert metrics.mssd(R_g, t_g + [0, 0, 7], R_g, t_g, pts, syms) == pytest.approx(7.0)
+    assert pose_error.mssd(R_g, t_g + [0, 0, 7], R_g, t_g, pts, syms) == pytest.approx(7.0)
 
 
 def test_mssd_of_a_continuous_symmetry_is_below_the_discretisation_step():
@@ -110,9 +110,9 @@ def test_mssd_of_a_continuous_symmetry_is_below_the_discretisation_step():
                         symmetries_continuous=((np.array([0, 0, 1.0]), np.zeros(3)),))
     syms = info.symmetry_transforms()
     R_e = rot([0, 0, 1], 123.4)
-    e = metrics.mssd(R_e, [0, 0, 600], I3, [0, 0, 600], pts, syms)
+    e = pose_error.mssd(R_e, [0, 0, 600], I3, [0, 0, 600], pts, syms)
     assert e <= r * np.pi / 315 + 1e-9  # at most half a step's travel of the farthest point
-    assert metrics.mssd(R_e, [0, 0, 600], I3, [0, 0, 600], pts, np.eye(4)[None]) > 70
+    assert pose_error.mssd(R_e, [0, 0, 600], I3, [0, 0, 600], pts, np.eye(4)[None]) > 70
 
 
 def test_mspd_of_an_in_plane_shift_is_the_shift():
@@ -120,16 +120,16 @@ def test_mspd_of_an_in_plane_shift_is_the_shift():
     flat = np.random.default_rng(1).uniform(-30, 30, (50, 3)) * [1, 1, 0]  # all at depth 500
     t = np.array([0, 0, 500.0])
     no_sym = np.eye(4)[None]
-    assert metrics.mspd(I3, t, I3, t, K, flat, no_sym) == 0.0
-    assert metrics.mspd(I3, t + [10, 0, 0], I3, t, K, flat, no_sym) == pytest.approx(200 * 10 / 500)
-    assert metrics.mspd(I3, t + [6, 8, 0], I3, t, K, flat, no_sym) == pytest.approx(200 * 10 / 500)
+    assert pose_error.mspd(I3, t, I3, t, K, flat, no_sym) == 0.0
+    assert pose_error.mspd(I3, t + [10, 0, 0], I3, t, K, flat, no_sym) == pytest.approx(200 * 10 / 500)
+    assert pose_error.mspd(I3, t + [6, 8, 0], I3, t, K, flat, no_sym) == pytest.approx(200 * 10 / 500)
     # With depth, the nearest point moves the most: fx * dx / z_min.
     pts = box_corners()
-    assert metrics.mspd(I3, t + [10, 0, 0], I3, t, K, pts, no_sym) == pytest.approx(200 * 10 / 490)
+    assert pose_error.mspd(I3, t + [10, 0, 0], I3, t, K, pts, no_sym) == pytest.approx(200 * 10 / 490)
     # A symmetric flip costs nothing with the symmetry, and projects elsewhere without it.
     flip = flips()[2]
-    assert metrics.mspd(flip[:3, :3], t, I3, t, K, pts, np.stack([np.eye(4), flip])) == pytest.approx(0.0, abs=1e-9)
-    assert metrics.mspd(flip[:3, :3], t, I3, t, K, pts, no_sym) > 10
+    assert pose_error.mspd(flip[:3, :3], t, I3, t, K, pts, np.stack([np.eye(4), flip])) == pytest.approx(0.0, abs=1e-9)
+    assert pose_error.mspd(flip[:3, :3], t, I3, t, K, pts, no_sym) > 10
 
 
 # --------------------------------------------------------------------------------------------------- VSD
@@ -140,18 +140,18 @@ def test_vsd_by_hand_on_distance_images():
     est = np.array([[100.0, 100, 120, 0, 100, 0]])
     # visib_gt = px 0-3; visib_est = px 0, 1, 2 (in visib_gt and covered) + px 4 (no scene depth).
     # union 5, intersection 3 (dists 0, 0, 20), complement 2.
-    e = metrics.vsd_from_distances(test, gt, est, delta=15, taus=(0.1, 0.3), diameter=100)
+    e = pose_error.vsd_from_distances(test, gt, est, delta=15, taus=(0.1, 0.3), diameter=100)
     assert e == pytest.approx([(1 + 2) / 5, (0 + 2) / 5])
     # An estimate more than delta behind the scene is not visible (except under the GT's visible mask).
     behind = np.array([[0.0, 0, 0, 0, 0, 330]])
-    assert metrics.vsd_from_distances(test, gt, behind, 15, (0.1,), 100) == pytest.approx([1.0])
-    assert metrics.vsd_from_distances(test, np.zeros_like(gt), np.zeros_like(gt), 15, (0.1,), 100) == [1.0]
+    assert pose_error.vsd_from_distances(test, gt, behind, 15, (0.1,), 100) == pytest.approx([1.0])
+    assert pose_error.vsd_from_distances(test, np.zeros_like(gt), np.zeros_like(gt), 15, (0.1,), 100) == [1.0]
 
 
 def test_depth_to_distance():
     K = np.array([[100.0, 0, 1], [0, 100.0, 0], [0, 0, 1]])
     depth = np.array([[500.0, 0, 200]])
-    d = metrics.depth_to_distance(depth, K)
+    d = pose_error.depth_to_distance(depth, K)
     assert d[0, 0] == pytest.approx(500 * np.sqrt(1 + 0.01 ** 2))
     assert d[0, 1] == 0 and d[0, 2] == pytest.approx(200 * np.sqrt(1 + 0.01 ** 2))
 
@@ -163,12 +163,12 @@ def test_vsd_of_the_ground_truth_is_zero_and_of_a_pose_50mm_behind_is_one(tmp_pa
     R, t = rot([1, 0.5, 0], 30), np.array([5.0, -3, 450])
     scene = renderer.render(K, 160, 120, [(1, make_T(R, t))]).depth
     d = float(np.linalg.norm([50, 30, 16]))  # 60.4 mm: 0.5 d < 50 mm, so every tau fails
-    assert np.all(metrics.vsd(R, t, R, t, scene, K, renderer, 1, d) == 0.0)
-    e = metrics.vsd(R, t + [0, 0, 50], R, t, scene, K, renderer, 1, d)
+    assert np.all(pose_error.vsd(R, t, R, t, scene, K, renderer, 1, d) == 0.0)
+    e = pose_error.vsd(R, t + [0, 0, 50], R, t, scene, K, renderer, 1, d)
     assert e.shape == (10,) and np.all(e == 1.0)
     # 5 mm behind: within every tolerance but the smallest (0.05 d = 3 mm) on the overlap; the smaller
     # silhouette leaves a complement.
-    e = metrics.vsd(R, t + [0, 0, 5], R, t, scene, K, renderer, 1, d)
+    e = pose_error.vsd(R, t + [0, 0, 5], R, t, scene, K, renderer, 1, d)
     assert 0 < e[-1] < 0.2 and e[0] > 0.9
 
 
@@ -372,11 +372,11 @@ def test_real_lmo_symmetric_object_flipped_by_its_symmetry(lmo_dir):
     T_e = gt.T_m2c @ info.symmetries_discrete[0]
     R_e, t_e, R_g, t_g = T_e[:3, :3], T_e[:3, 3], gt.T_m2c[:3, :3], gt.T_m2c[:3, 3]
     syms = info.symmetry_transforms()
-    assert metrics.add(R_g, t_g, R_g, t_g, pts) == 0.0
-    assert metrics.add(R_e, t_e, R_g, t_g, pts) > 0.5 * info.diameter
-    assert metrics.adi(R_e, t_e, R_g, t_g, pts) < 0.02 * info.diameter  # the symmetry is nearly exact
-    assert metrics.mssd(R_e, t_e, R_g, t_g, pts, syms) == pytest.approx(0.0, abs=1e-6)
-    assert metrics.mspd(R_e, t_e, R_g, t_g, ds.camera.K, pts, syms) == pytest.approx(0.0, abs=1e-6)
+    assert pose_error.add(R_g, t_g, R_g, t_g, pts) == 0.0
+    assert pose_error.add(R_e, t_e, R_g, t_g, pts) > 0.5 * info.diameter
+    assert pose_error.adi(R_e, t_e, R_g, t_g, pts) < 0.02 * info.diameter  # the symmetry is nearly exact
+    assert pose_error.mssd(R_e, t_e, R_g, t_g, pts, syms) == pytest.approx(0.0, abs=1e-6)
+    assert pose_error.mspd(R_e, t_e, R_g, t_g, ds.camera.K, pts, syms) == pytest.approx(0.0, abs=1e-6)
 
 
 def test_evaluate_thresholds_relative_to_diameter_and_image_width(tiny):
@@ -387,7 +387,7 @@ def test_evaluate_thresholds_relative_to_diameter_and_image_width(tiny):
     assert res["objects"]["1"]["bop"]["recall_mssd"] == [0.5, 0.5] + [1.0] * 8
     # 6 mm sideways: MSPD (160 px wide image) is scaled by 640 / 160 before the 5..50 px thresholds.
     o, R, t = SCENE[0][0]
-    e = metrics.mspd(R, np.array(t) + [6, 0, 0], R, np.array(t), ds.camera.K, ds.model(1).vertices, np.eye(4)[None]) * 4
+    e = pose_error.mspd(R, np.array(t) + [6, 0, 0], R, np.array(t), ds.camera.K, ds.model(1).vertices, np.eye(4)[None]) * 4
     assert 5 < e < 50
     res = metrics.evaluate(ds, gt_rows({(0, 0): [6, 0, 0]}), metrics=("bop",), progress=False)
     assert res["objects"]["1"]["bop"]["recall_mspd"] == [0.5 + 0.5 * (e < th) for th in range(5, 51, 5)]

@@ -27,7 +27,8 @@ from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.io import atomic_write, save_json, save_rgb
 from patchvote.bop.results import ResultRow, read_results
 from patchvote.errors import ConfigError, EstimationError
-from patchvote.metrics import add_or_adi, check_rows, match_greedy
+from patchvote.metrics import check_rows, match_greedy
+from patchvote.pose_error import add_or_adi
 from patchvote.synth.render import Renderer
 
 __all__ = ["colormap_depth", "PoseVerdict", "judge", "overlay", "show_results", "VotePicture", "vote_picture",

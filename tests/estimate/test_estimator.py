@@ -7,7 +7,7 @@ import pytest
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
 from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, Target
-from patchvote.metrics import add_or_adi
+from patchvote.pose_error import add_or_adi
 from patchvote.voting import ClusterConfig
 
 

@@ -1,0 +1,96 @@
+"""Stages 3 and 4, estimation and evaluation: each method on each run's frames (resumable), scored
+with ADD(-S), F1 and BOP19 AR, and the numbers the report shows."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from patchvote.bench.config import config_hash, say
+from patchvote.bop import io
+from patchvote.bop.dataset import BopDataset
+from patchvote.config import Config
+
+__all__ = ["method_hash", "estimate_and_evaluate", "summary", "compare"]
+
+
+def method_hash(method: str, tcfg: Config | None) -> str:
+    if method == "3dpvnet":
+        from patchvote.estimate import EstimatorConfig
+
+        return config_hash({"train": tcfg.to_dict(), "estimator": dataclasses.asdict(EstimatorConfig())})
+    if method == "ppf":
+        from patchvote.baselines.ppf import PPFConfig
+
+        return config_hash(PPFConfig())
+    from patchvote.baselines.fpfh import FPFHConfig
+
+    return config_hash(FPFHConfig())
+
+
+def _percentile(x: list[float], q: float) -> float | None:
+    return float(np.percentile(x, q)) if x else None
+
+
+def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_ids: tuple[int, ...], csv: Path,
+                          metrics: tuple[str, ...], workers: int, masks: str = "gt") -> dict:
+    """Estimate (resuming ``csv``; ``masks`` as ``patchvote estimate --masks``) and evaluate (reusing
+    ``csv.eval.json`` while the CSV is unchanged). Returns: the evaluation dict with ``times``
+    (per-target seconds) added."""
+    from patchvote import metrics as M
+    from patchvote.bop.results import read_results
+    from patchvote.runner import MethodSpec, estimate_dataset, read_timings
+    from patchvote.train.checkpoint import file_sha256
+
+    import torch
+
+    say(f"estimate {method} on {name} ({', '.join(map(str, obj_ids))}) -> {csv}")
+    s = estimate_dataset(root, MethodSpec(method, source, obj_ids), masks, csv, workers=workers, progress=True)
+    if s.skips:
+        say(f"  {len(s.skips)} targets without a pose (e.g. {s.skips[0][2].reason})")
+    eval_path = csv.with_name(csv.name + f".eval-{'-'.join(metrics)}.json")
+    sha = file_sha256(csv)
+    result = json.loads(eval_path.read_text()) if eval_path.exists() else None
+    if result is None or result.get("csv_sha256") != sha:
+        say(f"evaluate {method} on {name} ({', '.join(metrics)})")
+        result = M.evaluate(BopDataset(root), read_results(csv), metrics, results_path=csv, progress=True)
+        result["csv_sha256"] = sha
+        io.save_json(eval_path, result)
+    timings = read_timings(csv)
+    wanted = set(obj_ids)
+    result["torch_threads"] = torch.get_num_threads() if workers == 1 else None  # worker processes use 1
+    result["times"] = {str(o): [t["seconds"] for ts in timings.values() for t in ts if t["obj_id"] == o] for o in sorted(wanted)}
+    return result
+
+
+def summary(result: dict) -> dict:
+    """The table's numbers of one (dataset, method), pooled over every ground truth (``all``), with
+    95 % Wilson intervals, and per object; fractions; times in seconds."""
+    pooled = result["all"]
+    times = [t for ts in result["times"].values() for t in ts]
+    bop = pooled.get("bop") or {}
+    add, f1 = pooled.get("add") or {}, (pooled.get("f1") or {}) if result.get("multi_instance") else {}
+
+    def obj(v: dict, o: str) -> dict:
+        a, f = v.get("add") or {}, v.get("f1") or {}
+        return {"add": a.get("accuracy"), "add_ci": a.get("ci95"), "ar": (v.get("bop") or {}).get("ar"),
+                "f1": f.get("f1"), "recall": f.get("recall"), "recall_ci": f.get("recall_ci95"),
+                "precision": f.get("precision"), "precision_ci": f.get("precision_ci95"), "n_gt": v["n_gt"], "time_median_s": _percentile(result["times"].get(o, []), 50)}
+
+    return {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "add_auc": add.get("auc"), "n_gt": pooled["n_gt"],
+            "f1": f1.get("f1"), "precision_ci": f1.get("precision_ci95"), "recall_ci": f1.get("recall_ci95"),
+            "ar_vsd": bop.get("ar_vsd"), "ar_mssd": bop.get("ar_mssd"), "ar_mspd": bop.get("ar_mspd"), "ar": bop.get("ar"),
+            "time_median_s": _percentile(times, 50), "time_p95_s": _percentile(times, 95), "timed_targets": len(times),
+            "per_object": {o: obj(v, o) for o, v in result["objects"].items() if o in result["times"]}}
+
+
+def compare(ours: dict, base: dict) -> dict:
+    """3DPVNet against a baseline: speed-up (baseline median time / ours) and differences (ours -
+    baseline) of each accuracy figure, fractions."""
+    out = {"speedup": base["time_median_s"] / ours["time_median_s"]
+           if ours["time_median_s"] and base["time_median_s"] is not None else None}
+    for k in ("add", "f1", "ar"):
+        out[f"{k}_diff"] = ours[k] - base[k] if ours[k] is not None and base[k] is not None else None
+    return out

@@ -1,0 +1,248 @@
+"""Stage 5, the report: the tables (pooled and per object), the machine, the plots and the
+markdown page."""
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from patchvote.bench.config import DATASET_TITLES, LM_MIN_VISIB, METHODS, PAPER_SUFFIX, PAPER_TABLE4
+from patchvote.bop import io
+
+__all__ = ["format_bench_table", "format_object_table", "machine_info", "make_plots", "write_results_md"]
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _ci(x, ci) -> str:
+    """A percentage and its interval: '83.2 [78.1-87.4]'."""
+    return _pct(x) if x is None or ci is None else f"{100 * x:.1f} [{100 * ci[0]:.1f}-{100 * ci[1]:.1f}]"
+
+
+def _ms(x) -> str:
+    return "-" if x is None else f"{1000 * x:.0f}"
+
+
+def _secs(x) -> str:
+    return "-" if x is None else f"{x:.0f}"
+
+
+def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
+    head = ["dataset", "method", "ADD(-S)@0.1d [95% CI]", "F1", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "t med ms", "t p95 ms",
+            "3DPVNet speed-up", "3DPVNet dADD", "3DPVNet dAR"]
+    rows = []
+    for ds, methods in results["results"].items():
+        for m, s in methods.items():
+            c = results["comparison"].get(ds, {}).get(m, {})
+            diff = (lambda k: "-" if c.get(k) is None else f"{100 * c[k]:+.1f}")
+            rows.append([ds, m, _ci(s["add"], s.get("add_ci")), _pct(s["f1"]), _pct(s["ar_vsd"]), _pct(s["ar_mssd"]), _pct(s["ar_mspd"]),
+                         _pct(s["ar"]), _ms(s["time_median_s"]), _ms(s["time_p95_s"]),
+                         "-" if c.get("speedup") is None else f"{c['speedup']:.1f}x", diff("add_diff"), diff("ar_diff")])
+    return head, rows
+
+
+def _object_rows(results: dict) -> tuple[list[str], list[list[str]]]:
+    methods = [m for m in METHODS if any(m in r for r in results["results"].values())]
+    head = ["dataset", "object", "n_gt"] + [f"{m} {k}" for m in methods for k in ("ADD(-S) / F1 [95% CI]", "AR")]
+    rows = []
+    for ds, by_method in results["results"].items():
+        objs = sorted({o for s in by_method.values() for o in s["per_object"]}, key=int)
+        for o in objs:
+            cells = [ds, o, str(next(s["per_object"][o]["n_gt"] for s in by_method.values() if o in s["per_object"]))]
+            for m in methods:
+                v = by_method.get(m, {}).get("per_object", {}).get(o)
+                if v is None:
+                    cells += ["-", "-"]
+                elif v["f1"] is not None and ds.startswith("bin"):  # F1, with the recall's interval
+                    cells += [f"F1 {_pct(v['f1'])}, recall {_ci(v['recall'], v['recall_ci'])}", _pct(v["ar"])]
+                else:
+                    cells += [_ci(v["add"], v["add_ci"]), _pct(v["ar"])]
+            rows.append(cells)
+    return head, rows
+
+
+def _format(head: list[str], rows: list[list[str]], markdown: bool) -> str:
+    if markdown:
+        return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows])
+    widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
+    fmt = lambda r: "  ".join(c.rjust(w) if i > 1 else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    return "\n".join([fmt(head), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows])
+
+
+def format_bench_table(results: dict, markdown: bool = False) -> str:
+    """The side-by-side table of a bench ``results`` dict: per dataset and method, accuracies in
+    percent pooled over every ground truth (ADD(-S) with its 95 % Wilson interval), median and p95
+    time per object in ms, and on each baseline's row 3DPVNet's speed-up (baseline time / 3DPVNet
+    time) and accuracy differences (3DPVNet - baseline, points)."""
+    return _format(*_table_rows(results), markdown)
+
+
+def format_object_table(results: dict, markdown: bool = False) -> str:
+    """The per-object table: for each dataset and object, each method's ADD(-S) accuracy (F1 on the
+    bin-picking runs, with the recall's interval) and AR, percent, with 95 % Wilson intervals."""
+    return _format(*_object_rows(results), markdown)
+
+
+def machine_info() -> dict:
+    """CPU model (/proc/cpuinfo), logical cores, torch threads, platform, torch version."""
+    import torch
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
+
+
+def _savefig(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    io.atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight"))
+    plt.close(fig)
+
+
+def make_plots(results: dict, folder: Path) -> list[Path]:
+    """PNG plots of a bench result: accuracy and time per method per dataset; the ablation bars; ADD
+    and training time against k. Returns: the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = []
+    datasets = list(results["results"])
+    methods = [m for m in METHODS if any(m in results["results"][d] for d in datasets)]
+    x = np.arange(len(datasets))
+    w = 0.8 / max(len(methods), 1)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax, key, title in ((axes[0], "add", "ADD(-S) accuracy at 0.1 d (%)"), (axes[1], "ar", "BOP19 AR (%)")):
+        for i, m in enumerate(methods):
+            vals = [100 * (results["results"][d].get(m, {}).get(key) or 0.0) for d in datasets]
+            ax.bar(x + (i - (len(methods) - 1) / 2) * w, vals, w, label=m)
+        ax.set_xticks(x, [DATASET_TITLES[d].replace(" (", "\n(") for d in datasets], fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.set_title(title)
+    axes[0].legend(loc="upper left", fontsize=8, framealpha=0.8)
+    out.append(folder / "bench_accuracy.png")
+    _savefig(fig, out[-1])
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for i, m in enumerate(methods):
+        med = [results["results"][d].get(m, {}).get("time_median_s") or 0.0 for d in datasets]
+        p95 = [results["results"][d].get(m, {}).get("time_p95_s") or 0.0 for d in datasets]
+        ax.bar(x + (i - (len(methods) - 1) / 2) * w, 1000 * np.array(med), w, label=m,
+               yerr=[np.zeros(len(med)), 1000 * (np.array(p95) - np.array(med))], capsize=3)
+    ax.set_xticks(x, [DATASET_TITLES[d].replace(" (", "\n(") for d in datasets], fontsize=8)
+    ax.set_yscale("log")
+    ax.set_ylabel("time per object (ms): median, bar to p95")
+    ax.legend(fontsize=8, framealpha=0.8)
+    out.append(folder / "bench_time.png")
+    _savefig(fig, out[-1])
+
+    abl = results.get("ablations")
+    if abl:
+        names = list(abl["variants"])
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.bar(range(len(names)), [100 * (abl["variants"][n]["add"] or 0.0) for n in names], color="tab:blue")
+        ax.set_xticks(range(len(names)), [n.replace(" (", "\n(") for n in names], fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("ADD(-S) accuracy at 0.1 d (%)")
+        ax.set_title(f"Ablation: object {abl['object']}, {DATASET_TITLES[abl['dataset']]}")
+        out.append(folder / "bench_ablation.png")
+        _savefig(fig, out[-1])
+
+        ks = [r["k"] for r in abl["k_sweep"]]
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot(ks, [100 * (r["add"] or 0.0) for r in abl["k_sweep"]], "o-", color="tab:blue")
+        ax.set_ylim(0, 100)
+        ax.set_xlabel("k (neighbouring patches)")
+        ax.set_ylabel("ADD(-S) accuracy at 0.1 d (%)", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.plot(ks, [(r["train_seconds"] or 0.0) / 60 for r in abl["k_sweep"]], "s--", color="tab:red")
+        ax2.set_ylabel("training time (min)", color="tab:red")
+        ax.set_title(f"k sweep: object {abl['object']}, {DATASET_TITLES[abl['dataset']]}")
+        out.append(folder / "bench_k_sweep.png")
+        _savefig(fig, out[-1])
+    return out
+
+
+def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
+    """The RESULTS.md page: command, machine, date, the data, the table, ablations and the figures
+    (copied to PATH's folder/img/PAGE/, so that two pages in one folder keep their own figures)."""
+    img = path.parent / "img" / path.stem
+    img.mkdir(parents=True, exist_ok=True)
+    links = []
+    for p in plots:
+        shutil.copyfile(p, img / p.name)
+        links.append(f"![{p.stem}](img/{path.stem}/{p.name})")
+    m, c = results["machine"], results["config"]
+    ablations_only = results.get("ablations") and list(results["config"]["methods"]) == ["3dpvnet"]
+    title = ("Ablations: the paper's Table 4 and Fig. 5, and this project's additions" if ablations_only
+             else "Results: 3DPVNet against the PPF and FPFH baselines")
+    lines = [
+        f"# {title}", "",
+        f"Measured by `patchvote bench` on {results['date']}.", "",
+        "```", results["command"], "```", "",
+        f"Machine: {m['cpu']}, {m['cores']} logical cores, torch {m['torch']} with {m['torch_threads']} threads, "
+        f"{m['platform']}, Python {m['python']}. Wall time of this invocation: {results['wall_seconds'] / 60:.1f} min "
+        "(stages reused from an earlier invocation not counted).", "",
+        "## Data", "",
+        f"Synthetic BOP datasets rendered from the models in `{c['models']}` (depth with structured-light noise), "
+        f"objects {', '.join(map(str, results['objects']))}. Every method gets the same frames and the same ground-truth "
+        "visible masks, so the table compares pose estimation alone.", "",
+        "| dataset | images | targets | GT instances | mean visib. | min visib. | how |", "|---|---|---|---|---|---|---|",
+    ]
+    how = {"lm": f"objects on a table, 2 distractors, camera 45-85 deg above it; only targets >= {LM_MIN_VISIB:g} visible",
+           "lmo": "all models together with the real LM-O test scene 2 poses, 3 distractors"
+           if results["datasets"]["lmo"]["synth"]["layout"] == "lmo-gt" else "all models together in a random cluttered layout, 4 distractors",
+           "bin": f"{results['datasets']['bin']['synth']['instances']} instances of object {results['objects'][0]}, 2 distractors, "
+                  "camera 60-90 deg; estimated with each instance's mask (bin) and with one mask for all (bin-merged)"}
+    for name, d in results["datasets"].items():
+        lines.append(f"| {d['title']} | {d['images']} | {d['targets']} | {d['gt']} | {_pct(d['visib_mean'])} % | "
+                     f"{_pct(d['visib_min'])} % | {how[name]} |")
+    tr = results["training"]
+    lines += ["", "## 3DPVNet against the baselines", "",
+              "Accuracies in percent (mean over objects); ADD(-S) accuracy at 0.1·d; F1 on the multi-instance dataset "
+              "(estimates matched greedily by score under ADD(-S) < 0.1·d); BOP19 AR and its VSD/MSSD/MSPD parts. Time per "
+              "object: wall time of one target (cloud cut from its mask + estimation), median and 95th percentile. On a "
+              "baseline's row: 3DPVNet's speed-up (baseline median time / 3DPVNet's) and its accuracy differences "
+              "(3DPVNet − baseline, points).", "",
+              format_bench_table(results, markdown=True), "",
+              "### Per object", "",
+              "ADD(-S) accuracy at 0.1·d with its 95 % Wilson interval (F1 and the recall's interval on the "
+              "bin-picking runs) and BOP19 AR, percent.", "",
+              format_object_table(results, markdown=True), ""]
+    if tr.get("main"):
+        secs = [t["seconds"] for t in tr["main"].values() if t["seconds"] is not None]
+        lines += [f"3DPVNet training: {tr['epochs']} epochs per object, {np.mean(secs) / 60:.1f} min per object on average "
+                  "(from the CAD model alone).", ""]
+    abl = results.get("ablations")
+    if abl:
+        lines += ["## Ablations (paper Table 4 and Fig. 5)", "",
+                  f"Object {abl['object']} on the {DATASET_TITLES[abl['dataset']]} dataset; each variant trained as above. "
+                  "Table 4's three variants on this project's default network and on the paper's network (no neighbour "
+                  "geometry, one axis-angle vote per patch, at the same sizes and training budget), and the default "
+                  "without each of its additions. ADD(-S) with its 95 % Wilson interval. "
+                  "The paper's figures (Table 4) are the mean ADD over the 13 LineMOD objects on real images after 600 "
+                  "epochs: a different dataset, object set and training budget, given for the trend only.", "",
+                  "| variant | ADD(-S)@0.1d [95% CI] | training s | paper ADD |", "|---|---|---|---|"]
+        lines += [f"| {n} | {_ci(v['add'], v.get('add_ci'))} | {_secs(v['train_seconds'])} | "
+                  f"{_pct(PAPER_TABLE4.get(n.removesuffix(PAPER_SUFFIX)))} |" for n, v in abl["variants"].items()]
+        lines += ["", "| k | ADD(-S)@0.1d | training s |", "|---|---|---|"]
+        lines += [f"| {r['k']} | {_ci(r['add'], r.get('add_ci'))} | {_secs(r['train_seconds'])} |" for r in abl["k_sweep"]]
+        lines += [""]
+    lines += ["## Figures", ""] + [f"{link}\n" for link in links]
+    lines += ["Every number is in `results.json` of the bench output folder.", ""]
+    text = "\n".join(lines)
+    io.atomic_write(path, lambda tmp: tmp.write_text(text))
+    return path

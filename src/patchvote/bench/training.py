@@ -1,0 +1,82 @@
+"""Stage 2, training: the benchmark's 3DPVNet configuration, the ablation variants, and training
+them (reused when complete, resumed when interrupted)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from patchvote.bench.config import PAPER_NETWORK, PAPER_SUFFIX, TINY_TRAIN, BenchConfig, say
+from patchvote.bop import io
+from patchvote.config import Config
+from patchvote.errors import ConfigError
+
+__all__ = ["train_config", "ablation_configs", "train_seconds", "ensure_trained"]
+
+
+def train_config(cfg: BenchConfig) -> Config:
+    """3DPVNet's configuration for the benchmark: the 'fast' preset (TINY_TRAIN with --tiny),
+    ``epochs`` when given (Config.with_epochs)."""
+    out = Config.preset("fast")
+    if cfg.tiny:
+        out = out.replace(**TINY_TRAIN)
+    return out.with_epochs(cfg.epochs) if cfg.epochs else out
+
+
+def ablation_configs(base: Config, k_sweep: tuple[int, ...]) -> tuple[dict[str, Config], dict[int, Config]]:
+    """Table 4's variants (no neighbouring patches: k = 0 without fusion; concatenation; WNFF, with
+    ``base``'s k), on ``base`` and on the paper's network at base's sizes and budget (``PAPER_NETWORK``);
+    base without each of its additions to the paper (one vote per patch, no neighbour geometry); and
+    the k sweep on base (WNFF with k neighbours; k = 0 is the no-fusion variant)."""
+    def table4(cfg: Config, suffix: str) -> dict[str, Config]:
+        return {f"k = 0 (no neighbouring patches){suffix}": cfg.replace(net={"fusion": "none"}, patch={"neighbours": 0}),
+                f"concatenation{suffix}": cfg.replace(net={"fusion": "concat"}), f"WNFF{suffix}": cfg.replace(net={"fusion": "wnff"})}
+
+    variants = {**table4(base, ""), **table4(base.replace(**PAPER_NETWORK), PAPER_SUFFIX),
+                "WNFF, one vote per patch (M = 1)": base.replace(net={"fusion": "wnff", "hypotheses": 1}),
+                "WNFF, no neighbour geometry": base.replace(net={"fusion": "wnff", "geometry": False})}
+    none = variants["k = 0 (no neighbouring patches)"]
+    sweep = {k: none if k == 0 else base.replace(net={"fusion": "wnff"}, patch={"neighbours": k}) for k in k_sweep}
+    return variants, sweep
+
+
+def train_seconds(folder: Path) -> float | None:
+    """Training wall time from metrics.jsonl: each call logs cumulative seconds; a resumed call
+    starts again from 0, so the segments' last values add up."""
+    path = folder / "metrics.jsonl"
+    if not path.exists():
+        return None
+    total, prev = 0.0, 0.0
+    for line in path.read_text().splitlines():
+        s = float(json.loads(line).get("seconds", 0.0))
+        if s < prev:
+            total += prev
+        prev = s
+    return total + prev
+
+
+def ensure_trained(models: Path, obj_ids: tuple[int, ...], root: Path, tcfg: Config, infos: dict, workers: int = 1) -> dict:
+    """Train 3DPVNet for each object into ``root`` unless a complete checkpoint of ``tcfg`` is there
+    (an interrupted one is resumed), ``workers`` objects at a time.
+    Returns: obj_id (str) -> {"folder", "epochs", "seconds", "reused"}."""
+    from patchvote.train.catalog import train_objects
+    from patchvote.train.checkpoint import checkpoint_dir
+
+    reused = {}
+    for o in obj_ids:
+        cfg_file = checkpoint_dir(root, o) / "config.json"
+        reused[o] = False
+        if cfg_file.exists():
+            meta = json.loads(cfg_file.read_text())
+            if Config.from_dict(meta["config"]) != tcfg:
+                raise ConfigError(f"bench: {cfg_file} holds another configuration than the one asked for")
+            reused[o] = meta["epoch"] >= tcfg.train.epochs - 1
+    todo = [o for o in obj_ids if not reused[o]]
+    for o in obj_ids:
+        say(f"train obj {o}: " + ("reusing " if reused[o] else f"{tcfg.train.epochs} epochs into ") + str(checkpoint_dir(root, o)))
+    if todo:
+        io.save_json(root / "bench_config.json", tcfg.to_dict())
+        failed = [r for r in train_objects(models, infos, todo, root, tcfg, workers=workers, resume=True) if r.error]
+        if failed:
+            raise ConfigError(f"bench: training failed for object {failed[0].obj_id}: {failed[0].error}")
+    return {str(o): {"folder": str(checkpoint_dir(root, o)), "epochs": tcfg.train.epochs,
+                     "seconds": train_seconds(checkpoint_dir(root, o)), "reused": reused[o]} for o in obj_ids}
