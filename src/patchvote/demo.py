@@ -26,8 +26,9 @@ from patchvote.train.catalog import train_objects
 
 __all__ = ["DemoConfig", "run_demo"]
 
-# Sized for about ten minutes on two CPU cores (docs/RESULTS.md has the fast preset's figures).
-DEMO_TRAINING = {"data": {"views": 128}, "train": {"epochs": 32, "lr_steps": (22, 28)}}
+# Sized for about ten minutes on two CPU cores, two parts at a time (docs/RESULTS.md has the fast
+# preset's figures): 128 views, the fast schedule scaled to 48 epochs.
+DEMO_TRAINING = {"data": {"views": 128}, "train": {"epochs": 48, "lr_steps": (32, 42)}}
 
 
 @dataclass(frozen=True)
