@@ -77,6 +77,9 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     text = md.read_text()
     assert res["command"] in text and res["machine"]["cpu"] in text
     assert bench.format_bench_table(res, markdown=True) in text
+    assert bench.format_object_table(res, markdown=True) in text
+    v = res["training"]["main"]["1"]["validation"]  # the votes' validation, per object, on the page
+    assert 0 <= v["within_15deg_0.1d"] <= v["any_within_15deg_0.1d"] <= 1 and "| 1 | " in text.split("any hypothesis")[1]
     for p in res["plots"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert (md.parent / "img" / md.stem / Path(p).name).exists() and f"img/{md.stem}/{Path(p).name}" in text

@@ -225,7 +225,17 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     if tr.get("main"):
         secs = [t["seconds"] for t in tr["main"].values() if t["seconds"] is not None]
         lines += [f"3DPVNet training: {tr['epochs']} epochs per object, {np.mean(secs) / 60:.1f} min per object on average "
-                  "(from the CAD model alone).", ""]
+                  f"(from the CAD model alone, {results['config']['workers']} at a time, one thread each). Validation: the "
+                  "votes of patches cut from held-out rendered noisy views, within 15° and 0.1·d of the truth: each "
+                  "patch's most confident hypothesis, and whether any of its hypotheses is.", "",
+                  "| object | training min | validation votes within 15° & 0.1·d | any hypothesis | median rotation error |",
+                  "|---|---|---|---|---|"]
+        for o, t in tr["main"].items():
+            v = t.get("validation") or {}
+            minutes = "-" if t["seconds"] is None else f"{t['seconds'] / 60:.1f}"
+            lines.append(f"| {o} | {minutes} | {_pct(v.get('within_15deg_0.1d'))} % | "
+                         f"{_pct(v.get('any_within_15deg_0.1d'))} % | {v.get('rot_median_deg', float('nan')):.0f}° |")
+        lines += [""]
     abl = results.get("ablations")
     if abl:
         lines += ["## Ablations (paper Table 4 and Fig. 5)", "",

@@ -10,7 +10,7 @@ from patchvote.bop import io
 from patchvote.config import Config
 from patchvote.errors import ConfigError
 
-__all__ = ["train_config", "ablation_configs", "train_seconds", "ensure_trained"]
+__all__ = ["train_config", "ablation_configs", "train_seconds", "ensure_trained", "last_validation"]
 
 
 def train_config(cfg: BenchConfig) -> Config:
@@ -79,4 +79,12 @@ def ensure_trained(models: Path, obj_ids: tuple[int, ...], root: Path, tcfg: Con
         if failed:
             raise ConfigError(f"bench: training failed for object {failed[0].obj_id}: {failed[0].error}")
     return {str(o): {"folder": str(checkpoint_dir(root, o)), "epochs": tcfg.train.epochs,
-                     "seconds": train_seconds(checkpoint_dir(root, o)), "reused": reused[o]} for o in obj_ids}
+                     "seconds": train_seconds(checkpoint_dir(root, o)), "reused": reused[o],
+                     "validation": last_validation(checkpoint_dir(root, o))} for o in obj_ids}
+
+
+def last_validation(folder: Path) -> dict:
+    """The last epoch's validation of the votes on held-out rendered views (metrics.jsonl), {} if none."""
+    path = folder / "metrics.jsonl"
+    lines = path.read_text().splitlines() if path.exists() else []
+    return json.loads(lines[-1]).get("val_views") or {} if lines else {}
