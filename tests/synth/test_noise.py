@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -26,19 +28,55 @@ def _plane(r: Renderer, z: float, tilt_deg: float = 0.0):
 
 
 def test_sigma_grows_with_distance_as_specified():
-    r, noise, stds = _renderer(), DepthNoise.preset("structured-light"), []
+    # Axial noise alone (no quantisation): the standard deviation on a frontal plane is sigma(z).
+    r = _renderer()
+    noise = dataclasses.replace(DepthNoise.preset("structured-light"), disparity_step_px=0.0)
+    stds = []
     for z in (500.0, 1000.0, 1500.0):
         depth, normals = _plane(r, z)
         assert np.allclose(depth, z, atol=1e-3)
         noisy = apply_depth_noise(depth, normals, K, noise, np.random.default_rng(0))
         valid = noisy > 0
-        assert valid.mean() > 0.97
-        assert abs(np.mean(noisy[valid]) - z) < 0.2 + 1e-3 * z
-        stds.append(np.std(noisy[valid]))
-    assert 0.8 < stds[0] < 1.3, stds
-    assert 3.5 < stds[2] < 5.0, stds
-    assert stds[0] < stds[1] < stds[2]
-    assert noise.sigma(500.0) == pytest.approx(0.925) and noise.sigma(1500.0) == pytest.approx(3.925)
+        assert valid.mean() > 0.99
+        assert abs(np.mean(noisy[valid]) - z) < 0.02 + 1e-4 * z
+        stds.append(float(np.std(noisy[valid])))
+    assert noise.sigma(500.0) == pytest.approx(0.41) and noise.sigma(1000.0) == pytest.approx(0.76)
+    assert noise.sigma(1500.0) == pytest.approx(1.61)
+    # (off-axis pixels see the plane up to 30 deg from its normal: the angle term adds up to 3 %)
+    assert stds == pytest.approx([0.41, 0.76, 1.61], rel=0.05), stds
+
+
+def _local_plane_std(noisy: np.ndarray, win: int = 12) -> float:
+    """Median std of the z residuals of least-squares planes z = a u + b v + c over win x win windows
+    (the statistic of benchmarks/bench_sensor.py, in pixel coordinates)."""
+    vv, uu = np.mgrid[0:win, 0:win]
+    A = np.c_[uu.ravel(), vv.ravel(), np.ones(win * win)]
+    out = []
+    for v0 in range(0, noisy.shape[0] - win + 1, win):
+        for u0 in range(0, noisy.shape[1] - win + 1, win):
+            z = noisy[v0:v0 + win, u0:u0 + win].ravel().astype(np.float64)
+            if (z > 0).all():
+                out.append(np.std(z - A @ np.linalg.lstsq(A, z, rcond=None)[0]))
+    return float(np.median(out))
+
+
+def test_preset_matches_the_real_sensor_on_a_table():
+    # Residuals of local planes on a table seen at 45 deg, quantisation included, against those measured
+    # on real Kinect-v1 tables (docs/DECISIONS.md): 0.90-0.99 mm at 0.8-0.9 m, 1.11-1.35 mm at 1 m,
+    # 1.27-1.41 mm at 1.1 m. The previous preset gave 1.8-2.3 mm at 1 m.
+    r = _renderer()
+    noise = DepthNoise.preset("structured-light")
+    for z, lo, hi in ((850.0, 0.85, 1.15), (1000.0, 1.0, 1.4), (1100.0, 1.1, 1.6)):
+        depth, normals = _plane(r, z, tilt_deg=45.0)
+        band = np.abs(depth - z) < 40  # a 80 mm wide strip of the table around z
+        noisy = apply_depth_noise(depth, normals, K, noise, np.random.default_rng(3))
+        s = _local_plane_std(np.where(band, noisy, 0))
+        assert lo < s < hi, (z, s)
+    # Quantisation: the step between distinct depth values near 1 m is 2.9 mm (real: 3 mm).
+    depth, normals = _plane(r, 1000.0, tilt_deg=45.0)
+    noisy = apply_depth_noise(depth, normals, K, noise, np.random.default_rng(3))
+    levels = np.unique(np.round(noisy[np.abs(noisy - 1000) < 30], 3))
+    assert np.median(np.diff(levels)) == pytest.approx(2.91, abs=0.05)
 
 
 def test_none_is_exact():

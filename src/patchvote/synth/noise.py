@@ -1,4 +1,5 @@
-"""A depth-sensor noise model in the spirit of a structured-light camera (Kinect v1 / LineMOD's sensor).
+"""A depth-sensor noise model in the spirit of a structured-light camera (Kinect v1 / LineMOD's sensor),
+calibrated on real Kinect-v1 frames (LineMOD, IC-BIN; benchmarks/bench_sensor.py, docs/DECISIONS.md).
 
 Applied to an exact rendered depth image, in this order:
 
@@ -7,14 +8,18 @@ Applied to an exact rendered depth image, in this order:
 2. Axial noise: N(0, sigma) with sigma growing quadratically with depth and with the angle theta
    between the surface normal and the viewing ray (Nguyen et al. 2012):
    ``sigma(z, theta) = sigma0_mm + sigma2_per_mm * (z - z0_mm)^2 + sigma_angle_mm * theta^2 / (pi/2 - theta)^2``.
-   The defaults give ~1 mm at 0.5 m and ~4 mm at 1.5 m facing the camera; theta is capped at 80 deg.
+   The defaults give 0.41 mm at 0.5 m, 0.76 mm at 1 m and 1.61 mm at 1.5 m facing the camera (fitted to
+   the residuals of local planes on real tables at 0.5-1.2 m, quantisation included); theta is capped
+   at 80 deg.
 3. Quantisation in disparity ``d = fx * baseline / z`` to steps of ``disparity_step_px``, so the depth
-   step grows as z^2 (~2.9 mm at 1 m for the defaults).
-4. Missing pixels (depth 0): the projector's shadow (surfaces the projector, ``baseline_mm`` to the
-   camera's right, cannot see behind a nearer surface), pixels next to depth discontinuities larger
-   than ``edge_mm`` (with probability ``edge_drop``), grazing surfaces (dropped with a probability
-   rising linearly from 0 at ``grazing_start_deg`` to 1 at ``grazing_max_deg``), random single-pixel
-   dropouts (``dropout``), and depth outside [``min_range_mm``, ``max_range_mm``].
+   step grows as z^2 (~2.9 mm at 1 m for the defaults, as measured on the real frames).
+4. Missing pixels (depth 0): the projector's shadow (surfaces a projector ``shadow_baseline_mm`` to the
+   camera's right cannot see behind a nearer surface; the real frames, registered to the RGB camera,
+   show shadows as narrow as a 25 mm offset rather than the 75 mm IR baseline), pixels next to depth
+   discontinuities larger than ``edge_mm`` (with probability ``edge_drop``), grazing surfaces (dropped
+   with a probability rising linearly from 0 at ``grazing_start_deg`` to 1 at ``grazing_max_deg``),
+   random single-pixel dropouts (``dropout``; none by default: the real frames have none), and depth
+   outside [``min_range_mm``, ``max_range_mm``].
 
 Every stage is off when its parameter is 0 (the range limits: 0 and inf), so ``DepthNoise.preset("none")``
 returns the depth unchanged.
@@ -40,19 +45,20 @@ _THETA_CAP_DEG = 80.0
 class DepthNoise:
     """Parameters of the structured-light noise model (see the module docstring). Lengths in mm."""
 
-    sigma0_mm: float = 0.9
-    sigma2_per_mm: float = 2.5e-6
+    sigma0_mm: float = 0.4
+    sigma2_per_mm: float = 1.0e-6
     z0_mm: float = 400.0
     sigma_angle_mm: float = 0.1
-    lateral_px: float = 0.4
+    lateral_px: float = 0.2
     baseline_mm: float = 75.0
     disparity_step_px: float = 0.125
     projector_shadow: bool = True
+    shadow_baseline_mm: float = 25.0
     edge_mm: float = 20.0
-    edge_drop: float = 0.5
+    edge_drop: float = 0.3
     grazing_start_deg: float = 75.0
     grazing_max_deg: float = 85.0
-    dropout: float = 0.002
+    dropout: float = 0.0
     min_range_mm: float = 250.0
     max_range_mm: float = 4000.0
 
@@ -164,8 +170,8 @@ def apply_depth_noise(depth: np.ndarray, normals: np.ndarray, K: np.ndarray, noi
         z = np.where(valid & (disparity > 0), fb / np.maximum(disparity, np.float32(1e-12)), np.float32(0.0))
 
     drop = z <= 0
-    if noise.projector_shadow and noise.baseline_mm > 0:
-        drop |= _projector_shadow(z, K[0, 0], noise.baseline_mm)
+    if noise.projector_shadow and noise.shadow_baseline_mm > 0:
+        drop |= _projector_shadow(z, K[0, 0], noise.shadow_baseline_mm)
     if noise.edge_drop > 0:
         drop |= _depth_edges(z, noise.edge_mm) & (rng.random((h, w), dtype=np.float32) < noise.edge_drop)
     if noise.grazing_max_deg > 0:

@@ -37,8 +37,8 @@ from patchvote.synth.noise import DepthNoise, apply_depth_noise
 from patchvote.synth.objects import compute_model_info
 from patchvote.synth.render import Renderer
 
-__all__ = ["SynthConfig", "generate_dataset", "LM_CAMERA", "Placement", "RestingBody", "random_layout", "look_at",
-           "visib_mask", "gt_info"]
+__all__ = ["SynthConfig", "generate_dataset", "render_views", "ExactView", "LM_CAMERA", "Placement", "RestingBody",
+           "random_layout", "look_at", "visib_mask", "gt_info"]
 
 # LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
 LM_CAMERA = io.Camera(np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]), 640, 480)
@@ -360,6 +360,17 @@ class _Generator:
         """Returns: rgb (H, W, 3) uint8, depth (H, W) float32 mm as written (noisy, quantised to
         depth_scale), and the Rendering of the placements (its normals and colours then include the
         table)."""
+        rgb, depth, r = self.render_exact(T_w2c, placements, table, background, rng)
+        noisy = apply_depth_noise(depth, r.normals, self.camera.K, self.noise, rng)
+        q = np.round(noisy / self.cfg.depth_scale)
+        if q.max(initial=0) > 65535:
+            raise ConfigError(f"synth: depth {noisy.max():.0f} mm exceeds the uint16 range at depth_scale {self.cfg.depth_scale}")
+        written = q.astype(np.uint16).astype(np.float32) * np.float32(self.cfg.depth_scale)
+        return rgb, written, r
+
+    def render_exact(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
+                     rng: np.random.Generator):
+        """As render_image, before the sensor: the depth (H, W) float32 mm is exact."""
         cam = self.camera
         insts = [(p.key, compose(T_w2c, p.T_m2w)) for p in placements]
         r = self.renderer.render(cam.K, cam.width, cam.height, insts)
@@ -375,19 +386,19 @@ class _Generator:
         rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5))
         np.copyto(rgb, background, where=(depth == 0)[..., None])
         rgb = appearance.finish_rgb(rgb, rng)
-        noisy = apply_depth_noise(depth, normals, cam.K, self.noise, rng)
-        q = np.round(noisy / self.cfg.depth_scale)
-        if q.max(initial=0) > 65535:
-            raise ConfigError(f"synth: depth {noisy.max():.0f} mm exceeds the uint16 range at depth_scale {self.cfg.depth_scale}")
-        written = q.astype(np.uint16).astype(np.float32) * np.float32(self.cfg.depth_scale)
-        return rgb, written, r
+        return rgb, depth.astype(np.float32), r
+
+    def scene_look(self, scene_id: int):
+        """The scene's table (half-extents (2,) mm, texture) and background image, from its own seed."""
+        scene_rng = np.random.default_rng([self.cfg.seed, scene_id, 0])
+        texture = appearance.table_texture(512, scene_rng)
+        half = scene_rng.uniform(*self.cfg.table_mm, 2)
+        background = appearance.background_image((self.camera.height, self.camera.width), scene_rng)
+        return half, texture, background
 
     def write_scene(self, scene_dir: Path, scene_id: int, progress) -> list[dict[str, int]]:
         cfg, cam = self.cfg, self.camera
-        scene_rng = np.random.default_rng([cfg.seed, scene_id, 0])
-        texture = appearance.table_texture(512, scene_rng)
-        half = scene_rng.uniform(*cfg.table_mm, 2)
-        background = appearance.background_image((cam.height, cam.width), scene_rng)
+        half, texture, background = self.scene_look(scene_id)
         cams, gts, infos, targets = {}, {}, {}, []
         big_K = cam.K + np.array([[0, 0, cam.width], [0, 0, cam.height], [0, 0, 0]])
         for im_id, T_w2c, placements, rng in self._views(scene_id):
@@ -428,6 +439,36 @@ class _Generator:
         for o in self.obj_ids:
             shutil.copyfile(self.models_dir / f"obj_{o:06d}.ply", out / f"obj_{o:06d}.ply")
         io.save_models_info(out / "models_info.json", self.infos)
+
+
+@dataclass(frozen=True)
+class ExactView:
+    """One rendered view before the sensor model. depth (H, W) float32 mm, exact, 0 = no surface;
+    normals (H, W, 3) camera frame, facing the camera (table included); rgb (H, W, 3) uint8; K (3, 3);
+    T_w2c (4, 4) mm; placements: the bodies in view (GT instances first)."""
+
+    scene_id: int
+    im_id: int
+    K: np.ndarray
+    T_w2c: np.ndarray
+    rgb: np.ndarray
+    depth: np.ndarray
+    normals: np.ndarray
+    placements: list[Placement]
+
+
+def render_views(models_dir: str | Path, config: SynthConfig = SynthConfig()):
+    """Yield the views ``generate_dataset`` would write, as :class:`ExactView` (exact depth and the
+    normals the noise model needs) instead of files: to apply several noise models to the same views.
+    ``config.noise`` and ``config.depth_scale`` are not used. Raises ConfigError as generate_dataset."""
+    config = dataclasses.replace(config, noise="none")
+    config.check()
+    gen = _Generator(Path(models_dir), config)
+    for scene_id in range(config.scenes):
+        half, texture, background = gen.scene_look(scene_id)
+        for im_id, T_w2c, placements, rng in gen._views(scene_id):
+            rgb, depth, r = gen.render_exact(T_w2c, placements, (half, texture), background, rng)
+            yield ExactView(scene_id, im_id, gen.camera.K, T_w2c, rgb, depth, r.normals, placements)
 
 
 def _config_json(cfg: SynthConfig, models_dir: Path) -> dict:
