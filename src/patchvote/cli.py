@@ -16,6 +16,32 @@ def _int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{text}'") from None
 
 
+def _plane_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("plane masks (--masks plane)",
+                             "Class-agnostic masks: the dominant support plane (Open3D RANSAC) and the connected "
+                             "components standing on it (Euclidean clustering in 3D). Lengths in units of d, the "
+                             "diameter of the (smallest) object asked for.")
+    g.add_argument("--plane-distance", type=float, help="RANSAC inlier distance to the plane, x d (default 0.04)")
+    g.add_argument("--plane-min-height", type=float, help="lowest foreground point above the plane, x d (default 0.06)")
+    g.add_argument("--plane-max-height", type=float, help="highest foreground point above the plane, x d (default 2.5)")
+    g.add_argument("--plane-cluster-tol", type=float,
+                   help="clustering distance: points closer are one component, x d (default 0.08; at least 3 px)")
+    g.add_argument("--plane-min-pixels", type=int, help="smallest component kept, px (default 150)")
+    g.add_argument("--plane-targets", choices=["auto", "whole", "components"], default="auto",
+                   help="whole: the whole foreground is one target per object (a one-part bin); components: each "
+                        "component is a target, tried against every object; auto (default): whole for one object, "
+                        "components for several")
+
+
+def _plane_spec(args) -> str:
+    """The ``--masks plane:...`` value of the plane options."""
+    names = {"plane_distance": "plane_distance", "plane_min_height": "min_height", "plane_max_height": "max_height",
+             "plane_cluster_tol": "cluster_tolerance", "plane_min_pixels": "min_pixels"}
+    items = [f"{field}={getattr(args, arg)}" for arg, field in names.items() if getattr(args, arg) is not None]
+    items += [] if args.plane_targets == "auto" else [f"whole={int(args.plane_targets == 'whole')}"]
+    return "plane" + (":" + ",".join(items) if items else "")
+
+
 # Each command: a function adding its parser to ``sub``; its ``run`` imports what it needs lazily.
 COMMANDS: list = []
 
@@ -280,13 +306,17 @@ def _add_estimate(sub) -> None:
     p.add_argument("--checkpoints", help="3DPVNet checkpoints folder (obj_XXXXXX/ subfolders); for --method 3dpvnet")
     p.add_argument("--method", choices=["3dpvnet", "ppf", "fpfh"], default="3dpvnet")
     p.add_argument("--out", required=True, help="results CSV, named METHOD_DATASET-SPLIT.csv")
-    p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, or maskrcnn:CKPT")
+    p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, maskrcnn:CKPT, or "
+                                                 "'plane' (what stands on the support plane; options below)")
     p.add_argument("--targets", help="BOP test targets JSON (default: the dataset's test_targets_bop19.json)")
+    p.add_argument("--instances", type=int, help="look for this many instances of each object (--objects, default all) "
+                                                 "in every image, instead of targets (datasets without targets or GT)")
     p.add_argument("--split", default="test")
     p.add_argument("--objects", type=_int_list, help="restrict to these object ids")
     p.add_argument("--workers", type=int, default=1, help="parallel processes on this machine")
     p.add_argument("--ray-address", help="run on a Ray cluster at this address ('local' starts one here)")
     p.add_argument("--quiet", action="store_true")
+    _plane_args(p)
     p.set_defaults(run=_run_estimate)
 
 
@@ -305,8 +335,9 @@ def _run_estimate(args) -> int:
     if args.workers < 1:
         raise ConfigError(f"--workers: expected at least 1, got {args.workers}")
     spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None)
-    s = estimate_dataset(args.dataset, spec, args.masks, args.out, args.split, args.targets, args.workers,
-                         args.ray_address, progress=not args.quiet)
+    masks = _plane_spec(args) if args.masks == "plane" else args.masks
+    s = estimate_dataset(args.dataset, spec, masks, args.out, args.split, args.targets, args.workers,
+                         args.ray_address, progress=not args.quiet, instances=args.instances)
     print(f"{args.out}: {s.images} images estimated ({s.skipped_images} already done), {s.estimates} poses, "
           f"{len(s.skips)} targets without a pose, {s.seconds:.1f} s")
     reasons: dict[str, int] = {}
@@ -321,15 +352,19 @@ def _run_estimate(args) -> int:
 def _add_estimate_frame(sub) -> None:
     p = sub.add_parser("estimate-frame", help="estimate poses in one RGB-D frame of your own camera",
                        description="One frame: depth PNG (x depth_scale = mm), camera JSON (BOP camera.json or "
-                                   "scene_camera entry with cam_K), one mask PNG per object. Prints poses as JSON.")
+                                   "scene_camera entry with cam_K), and either one mask PNG per object (--mask) or "
+                                   "--masks plane --obj IDS (what stands on the support plane). Prints poses as JSON.")
     p.add_argument("--depth", required=True, help="16-bit depth PNG")
     p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, depth_scale)")
-    p.add_argument("--mask", action="append", required=True, metavar="OBJ_ID:MASK.png",
+    p.add_argument("--mask", action="append", metavar="OBJ_ID:MASK.png",
                    help="an object's mask, e.g. 1:mask_1.png (repeatable)")
+    p.add_argument("--masks", choices=["plane"], help="plane: masks from the scene itself, for the objects of --obj")
+    p.add_argument("--obj", type=_int_list, help="with --masks plane: the object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--checkpoints", required=True)
     p.add_argument("--rgb", help="RGB image (only checked for size)")
-    p.add_argument("--instances", type=int, default=1, help="instances to look for per mask")
+    p.add_argument("--instances", type=int, default=1, help="instances to look for per mask (--masks plane: per object)")
     p.add_argument("--out", help="also write the poses to this JSON file")
+    _plane_args(p)
     p.set_defaults(run=_run_estimate_frame)
 
 
@@ -346,17 +381,34 @@ def _run_estimate_frame(args) -> int:
         rgb = io.load_rgb(args.rgb)
         if rgb.shape[:2] != depth.shape:
             raise ConfigError(f"--rgb {args.rgb}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the depth image's")
-    targets = []
-    for item in args.mask:
-        obj, _, path = item.partition(":")
-        if not obj.isdigit() or not path:
-            raise ConfigError(f"--mask: expected OBJ_ID:MASK.png, got '{item}'")
-        targets.append(Target(int(obj), mask=io.load_mask(path, depth.shape), max_instances=args.instances))
-    estimator = Estimator.load(args.checkpoints, sorted({t.obj_id for t in targets}))
-    estimates = estimator.estimate(depth, cam.K, targets)
+    if args.instances < 1:
+        raise ConfigError(f"--instances: expected at least 1, got {args.instances}")
+    if args.masks == "plane":
+        from patchvote.runner import estimate_depth
+        from patchvote.segment.sources import open_mask_source
+
+        if args.mask:
+            raise ConfigError("--mask and --masks plane exclude each other: give mask files or let the plane find them")
+        if not args.obj:
+            raise ConfigError("--masks plane needs --obj, the object ids to look for (e.g. --obj 1)")
+        estimator = Estimator.load(args.checkpoints, sorted(set(args.obj)))
+        masks = open_mask_source(_plane_spec(args), diameters={o: m.info.diameter for o, m in estimator.objects.items()})
+        estimates, skips = estimate_depth(estimator, depth, cam.K, {o: args.instances for o in sorted(set(args.obj))}, masks)
+    else:
+        if not args.mask:
+            raise ConfigError("give each object's mask (--mask OBJ_ID:MASK.png) or --masks plane --obj IDS")
+        targets = []
+        for item in args.mask:
+            obj, _, path = item.partition(":")
+            if not obj.isdigit() or not path:
+                raise ConfigError(f"--mask: expected OBJ_ID:MASK.png, got '{item}'")
+            targets.append(Target(int(obj), mask=io.load_mask(path, depth.shape), max_instances=args.instances))
+        estimator = Estimator.load(args.checkpoints, sorted({t.obj_id for t in targets}))
+        estimates = estimator.estimate(depth, cam.K, targets)
+        skips = estimator.skips
     out = {"poses": [{"obj_id": e.obj_id, "score": e.score, "votes": e.votes, "cam_R_m2c": e.R.reshape(-1).tolist(),
                       "cam_t_m2c": e.t.tolist(), "timings_s": e.timings} for e in estimates],
-           "skipped": [{"obj_id": s.obj_id, "reason": s.reason} for s in estimator.skips]}
+           "skipped": [{"obj_id": s.obj_id, "reason": s.reason} for s in skips]}
     text = json.dumps(out, indent=2)
     print(text)
     if args.out:
@@ -378,6 +430,9 @@ def _add_show(sub) -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--images", type=int, help="only the first N images with results")
     p.add_argument("--models", default="models", help="models folder in the dataset (default: models)")
+    p.add_argument("--no-gt", action="store_true",
+                   help="ignore any ground truth: every pose yellow, with its score and the median distance of the "
+                        "observed depth in its silhouette to the model (automatic for images without ground truth)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_show)
 
@@ -388,7 +443,7 @@ def _run_show(args) -> int:
     from patchvote.show import show_results
 
     index = show_results(args.dataset, args.results, args.out, args.split, args.images, args.models,
-                         progress=not args.quiet)
+                         progress=not args.quiet, no_gt=args.no_gt)
     c = json.loads(index.read_text())["counts"]
     print(f"{index}: {c['poses']} poses drawn ({c['correct']} correct, {c['wrong']} wrong, {c['unknown']} without "
           "ground truth)")

@@ -17,16 +17,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
 from tqdm import tqdm
 
-from patchvote.bop.dataset import BopDataset
+from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.io import load_test_targets
 from patchvote.bop.results import ResultRow, ResultsAppender
 from patchvote.errors import ConfigError, PatchvoteError
-from patchvote.estimate import PoseEstimator, Skip, Target
+from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 
-__all__ = ["MethodSpec", "build_estimator", "image_targets", "estimate_frame", "estimate_dataset", "RunSummary",
-           "timings_path", "read_timings"]
+__all__ = ["MethodSpec", "build_estimator", "image_targets", "estimate_frame", "estimate_in_frame", "estimate_depth",
+           "estimate_dataset", "RunSummary", "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
 METHODS = ("3dpvnet", "ppf", "fpfh")
@@ -59,9 +60,17 @@ def build_estimator(spec: MethodSpec) -> PoseEstimator:
     raise ConfigError(f"--method: expected one of {', '.join(METHODS)}, got '{spec.method}'")
 
 
-def image_targets(dataset: BopDataset, targets_file: str | Path | None = None) -> dict[tuple[int, int], dict[int, int]]:
-    """(scene_id, im_id) -> {obj_id: instance count}: from ``targets_file``, else the dataset's
-    test_targets_bop19.json, else every annotated instance of the split."""
+def image_targets(dataset: BopDataset, targets_file: str | Path | None = None, instances: int | None = None,
+                  obj_ids: list[int] | None = None) -> dict[tuple[int, int], dict[int, int]]:
+    """(scene_id, im_id) -> {obj_id: instance count}: ``instances`` of each of ``obj_ids`` (None: every
+    object of models_info.json) in every image of the split when ``instances`` is given (datasets without
+    targets or ground truth), else from ``targets_file``, else the dataset's test_targets_bop19.json, else
+    every annotated instance of the split."""
+    if instances is not None:
+        if instances < 1:
+            raise ConfigError(f"--instances: expected at least 1, got {instances}")
+        objs = sorted(obj_ids) if obj_ids else sorted(dataset.models_info)
+        return {(s, i): {o: instances for o in objs} for s in dataset.scene_ids() for i in sorted(dataset.scene_camera(s))}
     path = Path(targets_file) if targets_file else dataset.root / "test_targets_bop19.json"
     out: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
     if targets_file or path.exists():
@@ -85,7 +94,28 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
         frame = dataset.frame(scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
         if frame.depth is None:
             raise PatchvoteError(f"scene {scene_id} image {im_id}: no depth image")
-        detections = masks.masks(frame, set(wanted))
+    except PatchvoteError as e:
+        return [], [Skip(o, str(e)) for o in wanted], []
+    found, skips, times = estimate_in_frame(frame, masks, estimator, wanted)
+    seconds = time.perf_counter() - start
+    rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for e in found]
+    return rows, skips, times
+
+
+def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator,
+                      wanted: dict[int, int]) -> tuple[list[PoseEstimate], list[Skip], list[dict]]:
+    """The core of :func:`estimate_frame`, on a loaded frame (also for frames outside a dataset).
+
+    Targets: a class-specific source's detections, up to twice the instance count per object (a single
+    detection holding them all); a class-agnostic source's segments (``Detection.segment``), the best
+    ``max(2 count, 4)`` per object by its score, each holding its ``Detection.instances``. A segment
+    offered to several objects goes to the one whose best pose scores highest. Per object, the
+    ``wanted`` best poses are kept. Returns: estimates grouped by object, best first; skips; timings."""
+    try:
+        if masks.name == "plane":
+            detections = masks.masks(frame, set(wanted), counts=dict(wanted))
+        else:
+            detections = masks.masks(frame, set(wanted))
     except PatchvoteError as e:
         return [], [Skip(o, str(e)) for o in wanted], []
     by_obj = defaultdict(list)
@@ -96,24 +126,46 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
         dets = by_obj.get(obj_id, [])
         if not dets:
             skips.append(Skip(obj_id, "no mask/detection"))
+        if any(d.segment is not None for d in dets):
+            targets += [(Target(obj_id, mask=d.mask, max_instances=d.instances or 1), d.segment)
+                        for d in dets[: max(count * 2, 4)]]
+            continue
         # one detection for several instances: a segment that may hold all of them
         each = count if len(dets) == 1 else 1
-        targets += [Target(obj_id, mask=d.mask, max_instances=each) for d in dets[: max(count * 2, 1)]]
+        targets += [(Target(obj_id, mask=d.mask, max_instances=each), None) for d in dets[: max(count * 2, 1)]]
     estimates, times = [], []
-    for target in targets:
+    for target, segment in targets:
         t0 = time.perf_counter()
         found = estimator.estimate(frame.depth, frame.K, [target])
         times.append({"obj_id": target.obj_id, "seconds": time.perf_counter() - t0, "estimates": len(found),
                       "stages": dict(found[0].timings) if found else {}})
-        estimates += found
+        estimates += [(e, segment) for e in found]
         skips += estimator.skips
+        if not found and not estimator.skips:
+            skips.append(Skip(target.obj_id, f"no pose found in a segment of {int(np.sum(target.mask))} px "
+                                             f"(no vote cluster / hypothesis)"))
+    # A segment offered to several objects: the object whose best pose there scores highest keeps it.
+    owner: dict[int, tuple[float, int]] = {}
+    for e, segment in estimates:
+        if segment is not None and (segment not in owner or e.score > owner[segment][0]):
+            owner[segment] = (e.score, e.obj_id)
     best = defaultdict(list)
-    for e in sorted(estimates, key=lambda e: -e.score):
+    for e, segment in sorted(estimates, key=lambda x: -x[0].score):
+        if segment is not None and owner[segment][1] != e.obj_id and len(wanted) > 1:
+            continue
         if len(best[e.obj_id]) < wanted[e.obj_id]:
             best[e.obj_id].append(e)
-    seconds = time.perf_counter() - start
-    rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for o in best for e in best[o]]
-    return rows, skips, times
+    return [e for o in best for e in best[o]], skips, times
+
+
+def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int], masks) -> tuple[list[PoseEstimate], list[Skip]]:
+    """One frame of your own camera with a mask source (e.g. plane masks), as :func:`estimate_in_frame`.
+    Args: depth (H, W) mm; K (3, 3); wanted: obj_id -> instances; masks: a MaskSource that needs only the
+    depth ('plane', or 'json' for scene 0 image 0). Returns: the estimates, best first per object, and
+    the skips with their reasons."""
+    frame = Frame(0, 0, np.asarray(K, dtype=np.float64), None, np.asarray(depth, dtype=np.float32), ())
+    found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted)
+    return found, skips
 
 
 # ------------------------------------------------------------------------------------ parallel workers
@@ -161,20 +213,21 @@ class RunSummary:
 
 def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_csv: str | Path, split: str = "test",
                      targets_file: str | Path | None = None, workers: int = 1, ray_address: str | None = None,
-                     progress: bool = True) -> RunSummary:
+                     progress: bool = True, instances: int | None = None) -> RunSummary:
     """Estimate the poses of every target of a dataset split into a BOP results CSV, appending image
     by image; images already in the CSV are skipped, so a killed run continues where it stopped.
 
-    Args: root: BOP dataset folder; spec: the method; masks_spec: 'gt' | SEGM.json | 'maskrcnn:CKPT';
-    out_csv: METHOD_DATASET-SPLIT.csv; workers: processes on this machine; ray_address: a Ray cluster
-    ('local' starts one here), overriding workers.
+    Args: root: BOP dataset folder; spec: the method; masks_spec: 'gt' | SEGM.json | 'maskrcnn:CKPT' |
+    'plane[:...]'; out_csv: METHOD_DATASET-SPLIT.csv; workers: processes on this machine; ray_address: a
+    Ray cluster ('local' starts one here), overriding workers; instances: look for this many instances of
+    each object (spec.obj_ids, else all) in every image instead of the targets (see image_targets).
     """
     start = time.perf_counter()
     init = (str(Path(root)), split, spec, masks_spec)
     _init_worker(*init)  # refuse a bad method, checkpoint or --masks before writing anything
     dataset = _state["dataset"]
     appender = ResultsAppender(out_csv)
-    targets = image_targets(dataset, targets_file)
+    targets = image_targets(dataset, targets_file, instances, list(spec.obj_ids) if spec.obj_ids else None)
     if spec.obj_ids is not None:
         keep = set(spec.obj_ids)
         targets = {k: w for k, v in targets.items() if (w := {o: c for o, c in v.items() if o in keep})}

@@ -7,7 +7,9 @@ when the estimate is correct (ADD(-S) < ``add_th`` · d against a ground-truth i
 object, matched greedily by decreasing score as :func:`patchvote.metrics.match_greedy`), red when it is
 not, yellow when the image has no ground truth. Ground-truth silhouettes are outlined thinly in white.
 A legend lists, per estimate, its number (also written beside its contour), object id, score and
-ADD(-S)/d to the nearest ground truth of its object.
+ADD(-S)/d to the nearest ground truth of its object. Without ground truth (``no_gt``, or an image that
+has none) the legend gives instead the one check the depth allows: the median distance of the observed
+points inside the pose's silhouette to the posed model's surface (:class:`SurfaceCheck`), mm.
 
 Vote pictures (:func:`vote_picture`): the translations of every patch's pose vote, coloured by
 cluster, over the segment's points, seen orthographically from the camera, from above and from the
@@ -23,15 +25,20 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from scipy.spatial import cKDTree
+
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.io import atomic_write, save_json, save_rgb
 from patchvote.bop.results import ResultRow, read_results
 from patchvote.errors import ConfigError, EstimationError
+from patchvote.geometry.camera import depth_to_cloud
+from patchvote.geometry.mesh import Mesh, sample_surface
+from patchvote.geometry.se3 import invert, transform_points
 from patchvote.metrics import add_or_adi, check_rows, match_greedy
 from patchvote.synth.render import Renderer
 
-__all__ = ["colormap_depth", "PoseVerdict", "judge", "overlay", "show_results", "VotePicture", "vote_picture",
-           "BASIN_DEG", "BASIN_D"]
+__all__ = ["colormap_depth", "PoseVerdict", "judge", "overlay", "show_results", "SurfaceCheck", "VotePicture",
+           "vote_picture", "BASIN_DEG", "BASIN_D"]
 
 # Colours, RGB.
 CORRECT, WRONG, UNKNOWN, GT = (40, 220, 40), (235, 40, 40), (250, 210, 0), (235, 235, 235)
@@ -89,18 +96,51 @@ def judge(rows: list[ResultRow], frame: Frame | None, models: dict, symmetric: d
     return out
 
 
+class SurfaceCheck:
+    """How well posed models lie on the observed depth, without ground truth: the observed points inside
+    the model's silhouette at the pose (occluded parts included: the median tolerates up to half of
+    them), their point-to-plane distance to the nearest of ``samples`` surface points of the model.
+    Args: meshes obj_id -> Mesh (mm); renderer keyed by obj_id (None: built from meshes)."""
+
+    def __init__(self, meshes: dict[int, Mesh], renderer: Renderer | None = None, samples: int = 20000):
+        self.renderer = renderer or Renderer(meshes)
+        rng = np.random.default_rng(0)
+        self._models = {}
+        for o, m in meshes.items():
+            pts, nrm = sample_surface(m, samples, rng)
+            self._models[o] = (cKDTree(pts), nrm)
+
+    def distances(self, depth: np.ndarray, K: np.ndarray, obj_id: int, T_m2c: np.ndarray) -> np.ndarray:
+        """(N,) mm: each observed point in the silhouette, its distance to the model's surface."""
+        h, w = depth.shape
+        mask = self.renderer.silhouette(obj_id, T_m2c, K, w, h)
+        pts = depth_to_cloud(depth, K, mask)[0]
+        if len(pts) == 0:
+            return np.zeros(0)
+        tree, nrm = self._models[obj_id]
+        local = transform_points(invert(np.asarray(T_m2c, float)), pts)
+        _, i = tree.query(local)
+        return np.abs(np.einsum("ij,ij->i", local - tree.data[i], nrm[i]))
+
+    def median(self, depth: np.ndarray, K: np.ndarray, obj_id: int, T_m2c: np.ndarray) -> float | None:
+        """The median of :meth:`distances`, mm; None when no observed point lies in the silhouette."""
+        d = self.distances(depth, K, obj_id, T_m2c)
+        return float(np.median(d)) if len(d) else None
+
+
 def _contours(mask: np.ndarray) -> list[np.ndarray]:
     found, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     return list(found)
 
 
 def overlay(image: np.ndarray, K: np.ndarray, renderer: Renderer, rows: list[ResultRow], verdicts: list[PoseVerdict],
-            gt: list[tuple[int, np.ndarray]] = (), legend: int = 12) -> np.ndarray:
+            gt: list[tuple[int, np.ndarray]] = (), legend: int = 12, surface: list[float | None] | None = None) -> np.ndarray:
     """Draw the estimates' and ground truths' silhouette contours over an image.
 
     Args: image (H, W, 3) uint8 RGB; K (3, 3); renderer keyed by obj_id; rows and their verdicts;
     gt: (obj_id, T_m2c (4, 4) mm) of the ground-truth instances; legend: at most this many legend
-    lines (the rest are counted). Returns: (H', W, 3) uint8 RGB, the image with a legend band below.
+    lines (the rest are counted); surface: per row, the median observed-point-to-model distance, mm, shown
+    for the rows without ground truth. Returns: (H', W, 3) uint8 RGB, the image with a legend band below.
     """
     h, w = image.shape[:2]
     img = np.ascontiguousarray(image.copy())
@@ -116,6 +156,8 @@ def overlay(image: np.ndarray, K: np.ndarray, renderer: Renderer, rows: list[Res
             x, y, _, _ = cv2.boundingRect(np.vstack(found))
             _text(img, str(n), (x, max(y - 4, 12)), colour)
         err = "no GT" if v.error is None else f"ADD(-S)/d {v.error:.3f}"
+        if v.correct is None and surface is not None and surface[n - 1] is not None:
+            err = f"depth-to-model {surface[n - 1]:.1f} mm (no GT)"
         verdict = "" if v.correct is None else ("  correct" if v.correct else "  wrong")
         lines.append((f"{n}: obj {r.obj_id}  score {r.score:.3f}  {err}{verdict}", colour))
     if not lines:
@@ -137,16 +179,18 @@ def _text(img: np.ndarray, text: str, at: tuple[int, int], colour: tuple[int, in
 
 def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Path, split: str = "test",
                  images: int | None = None, models_dir: str = "models", add_th: float = 0.1,
-                 progress: bool = True) -> Path:
+                 progress: bool = True, no_gt: bool = False) -> Path:
     """Write one overlay PNG per image with results and an ``index.json`` describing them.
 
     Args: dataset_dir: a BOP dataset; results: a BOP results CSV of any method; out_dir: created if
     needed; split; images: only the first N images with results (scene, image order); models_dir: the
-    dataset's models folder to render and score with; add_th: correctness threshold, · d.
+    dataset's models folder to render and score with; add_th: correctness threshold, · d; no_gt: ignore
+    any ground truth (as for a dataset without it: every pose yellow, with its depth-to-model distance).
     Returns: the path of index.json: ``{"dataset", "results", "split", "add_th", "images": [{"scene_id",
     "im_id", "png" (relative to out_dir), "source" ("rgb" | "depth" | "none"), "annotated", "poses":
-    [{"obj_id", "score", "add_over_d", "gt_id", "correct"}]}], "counts": {"poses", "correct", "wrong",
-    "unknown"}}``.
+    [{"obj_id", "score", "add_over_d", "gt_id", "correct", "surface_mm"}]}], "counts": {"poses", "correct",
+    "wrong", "unknown"}}``; surface_mm: the median distance of the observed points in the silhouette to
+    the model (:class:`SurfaceCheck`), for the poses without ground truth, else None.
     Raises: BopFormatError when the results name objects, scenes or images the dataset does not have,
     or dataset files are malformed; ConfigError for images < 1.
     """
@@ -166,13 +210,14 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
     gt_objs: set[int] = set()
     scenes: dict[int, tuple] = {}  # scene -> (cameras, ground truths or None when not annotated, gt infos)
     for scene_id in sorted({s for s, _ in keys}):
-        annotated = (dataset.scene_dir(scene_id) / "scene_gt.json").exists()
+        annotated = not no_gt and (dataset.scene_dir(scene_id) / "scene_gt.json").exists()
         gts = dataset.scene_gt(scene_id) if annotated else None
         scenes[scene_id] = (dataset.scene_camera(scene_id), gts, dataset.scene_gt_info(scene_id) if annotated else {})
         gt_objs |= {g.obj_id for im in (gts or {}).values() for g in im if g.obj_id in infos}
     for o in sorted(gt_objs - set(meshes)):
         meshes[o] = dataset.model(o)
     renderer = Renderer(meshes)
+    checker = None
     symmetric = {o: infos[o].symmetric for o in meshes}
     diameters = {o: infos[o].diameter for o in meshes}
     out.mkdir(parents=True, exist_ok=True)
@@ -191,10 +236,14 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
             image, source = np.zeros((dataset.camera.height, dataset.camera.width, 3), np.uint8), "none"
         verdicts = judge(rows_i, frame if has_gt else None, meshes, symmetric, diameters, add_th)
         gt = [(x.obj_id, x.T_m2c) for x in frame.instances if x.obj_id in meshes]
+        surface: list[float | None] = [None] * len(rows_i)
+        if not has_gt and frame.depth is not None:
+            checker = checker or SurfaceCheck(meshes, renderer)
+            surface = [checker.median(frame.depth, frame.K, r.obj_id, r.T_m2c) for r in rows_i]
         name = f"{scene_id:06d}_{im_id:06d}.png"
-        save_rgb(out / name, overlay(image, frame.K, renderer, rows_i, verdicts, gt))
-        poses = [{"obj_id": v.obj_id, "score": v.score, "add_over_d": v.error, "gt_id": v.gt_id, "correct": v.correct}
-                 for v in verdicts]
+        save_rgb(out / name, overlay(image, frame.K, renderer, rows_i, verdicts, gt, surface=surface))
+        poses = [{"obj_id": v.obj_id, "score": v.score, "add_over_d": v.error, "gt_id": v.gt_id, "correct": v.correct,
+                  "surface_mm": sm} for v, sm in zip(verdicts, surface)]
         for v in verdicts:
             counts["poses"] += 1
             counts["unknown" if v.correct is None else ("correct" if v.correct else "wrong")] += 1

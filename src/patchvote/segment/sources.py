@@ -2,7 +2,9 @@
 
 - ``gt``: the dataset's ground-truth ``mask_visib`` (score 1);
 - ``PATH.json``: an external segmentation results file (BOP/COCO format, see patchvote.segment.coco);
-- ``maskrcnn:CKPT``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image.
+- ``maskrcnn:CKPT``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image;
+- ``plane`` (or ``plane:name=value,...``): class-agnostic components standing on the frame's support
+  plane (patchvote.segment.plane), offered to every requested object.
 """
 from __future__ import annotations
 
@@ -16,22 +18,29 @@ from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.segment.coco import Segmentation, read_segmentations
 from patchvote.segment.maskrcnn import load_checkpoint, predict
+from patchvote.segment.plane import PlaneParams, expected_instances, segment_plane
 
-__all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "open_mask_source"]
+__all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "open_mask_source"]
 
 
 @dataclass(frozen=True)
 class Detection:
-    """One object instance found in a frame. mask (H, W) bool; score in [0, 1], higher is better."""
+    """One object instance found in a frame. mask (H, W) bool; score in [0, 1], higher is better.
+    Class-agnostic sources offer one segment to several objects: ``segment`` numbers it (the same for
+    each object it is offered to; None for class-specific sources) and ``instances`` is how many
+    instances it may hold (None: the runner decides)."""
 
     obj_id: int
     mask: np.ndarray
     score: float
+    segment: int | None = None
+    instances: int | None = None
 
 
 class MaskSource(abc.ABC):
     """Gives the masks of the requested objects in a frame. ``name``: the kind of source, 'gt',
-    'json' or 'maskrcnn' (what a frame must load for it: mask_visib files, nothing, the RGB image)."""
+    'json', 'maskrcnn' or 'plane' (what a frame must load for it: mask_visib files, nothing, the RGB
+    image, nothing)."""
 
     name: str = ""
 
@@ -127,14 +136,81 @@ class MaskRCNNMasks(MaskSource):
         return _ranked([Detection(o, m, s) for o, s, m in dets if o in wanted])
 
 
-def open_mask_source(spec: str, dataset: BopDataset | None = None, score_threshold: float | None = None) -> MaskSource:
-    """Parse a ``--masks`` value: 'gt', 'maskrcnn:CKPT' or the path of a segmentation JSON file.
-    ``dataset``: when given, a Mask R-CNN checkpoint sharing no object with it is refused.
+class PlaneMasks(MaskSource):
+    """Components standing on the frame's support plane (patchvote.segment.plane), class-agnostic.
+
+    ``whole=False``: each component is offered to every requested object (one Detection per component
+    and object, sharing ``segment``), its ``instances`` estimated from its area; ``whole=True``: the
+    whole foreground (every component) is one segment per object, holding up to the requested count;
+    ``whole=None``: whole when one object is asked for (a one-part bin), components when several.
+    The length scale d is the smallest diameter among the requested objects. A frame without a plane
+    raises NoPlaneError (an EstimationError: the runner's skip, with the reason)."""
+
+    name = "plane"
+
+    def __init__(self, diameters: dict[int, float], params: PlaneParams = PlaneParams(), whole: bool | None = None):
+        self.diameters = dict(diameters)
+        self.params = params.check()
+        self.whole = whole
+        self.last = None  # the PlaneSegmentation of the last frame, for looking at it
+
+    def masks(self, frame: Frame, obj_ids, counts: dict[int, int] | None = None) -> list[Detection]:
+        wanted = sorted(set(obj_ids))
+        unknown = [o for o in wanted if o not in self.diameters]
+        if unknown:
+            raise ConfigError(f"plane masks: no diameter known for object(s) {unknown} (models_info.json); "
+                              f"known: {sorted(self.diameters)}")
+        if not wanted:
+            return []
+        if frame.depth is None:
+            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for plane masks")
+        d = min(self.diameters[o] for o in wanted)
+        seg = segment_plane(frame.depth, frame.K, d, self.params)
+        self.last = seg
+        if not seg.components:
+            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: nothing stands on the support plane "
+                                  f"(no component of >= {self.params.min_pixels} px between "
+                                  f"{self.params.min_height} d and {self.params.max_height} d above it, d = {d:.0f} mm)")
+        counts = counts or {}
+        if self.whole or (self.whole is None and len(wanted) == 1):
+            fg = np.logical_or.reduce(seg.components)
+            return [Detection(o, fg, 1.0) for o in wanted]  # one segment per object, all its instances
+        out = []
+        for i, m in enumerate(seg.components):
+            for o in wanted:
+                count = counts.get(o, 1)
+                ratio = expected_instances(m, frame.depth, frame.K, self.diameters[o], None)
+                # Score: how well the component's area fits 1 to count instances of the object.
+                score = ratio if ratio < 1 else (1.0 if ratio <= 1.5 * count else 1.5 * count / ratio)
+                out.append(Detection(o, m, float(score), i, int(np.clip(round(ratio), 1, count))))
+        return _ranked(out)
+
+
+def open_mask_source(spec: str, dataset: BopDataset | None = None, score_threshold: float | None = None,
+                     diameters: dict[int, float] | None = None) -> MaskSource:
+    """Parse a ``--masks`` value: 'gt', 'maskrcnn:CKPT', the path of a segmentation JSON file, or
+    'plane[:name=value,...]' (with whole=1: the whole foreground is one segment; whole=0: each
+    component is one; default auto: whole for one object, components for several).
+    ``dataset``: when given, a Mask R-CNN checkpoint sharing no object with it is refused, and the plane
+    source takes the objects' diameters from it (else from ``diameters``, obj_id -> mm).
     ``score_threshold``: None keeps each source's default (JSON 0, Mask R-CNN 0.5).
     Raises ConfigError for an unknown spec, CheckpointError / BopFormatError for unreadable files."""
     kw = {} if score_threshold is None else {"score_threshold": score_threshold}
     if spec == "gt":
         return GtMasks()
+    if spec == "plane" or spec.startswith("plane:"):
+        head, _, rest = spec.partition(":")
+        items = [x for x in rest.split(",") if x.strip()]
+        whole = [x for x in items if x.strip().startswith("whole=")]
+        params = PlaneParams.parse(":".join([head, ",".join(x for x in items if x not in whole)]).rstrip(":"))
+        if diameters is None:
+            if dataset is None:
+                raise ConfigError("--masks plane: needs the objects' diameters (a dataset or diameters=)")
+            diameters = {o: i.diameter for o, i in dataset.models_info.items()}
+        flag = whole[-1].split("=", 1)[1].strip().lower() if whole else "auto"
+        if flag not in ("0", "1", "auto"):
+            raise ConfigError(f"--masks {spec}: whole must be 0, 1 or auto, got '{flag}'")
+        return PlaneMasks(diameters, params, whole=None if flag == "auto" else flag == "1")
     if spec.startswith("maskrcnn:"):
         src = MaskRCNNMasks(spec[len("maskrcnn:"):], **kw)
         if dataset is not None and not set(src.obj_ids) & set(dataset.models_info):
@@ -146,4 +222,5 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
         if not path.is_file():
             raise ConfigError(f"--masks: segmentation file {path} not found")
         return SegmentationFile(path, **kw)
-    raise ConfigError(f"--masks: expected 'gt', 'maskrcnn:CHECKPOINT' or a segmentation .json file, got '{spec}'")
+    raise ConfigError(f"--masks: expected 'gt', 'plane[:name=value,...]', 'maskrcnn:CHECKPOINT' or a segmentation "
+                      f".json file, got '{spec}'")

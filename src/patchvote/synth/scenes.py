@@ -445,7 +445,8 @@ class _Generator:
 class ExactView:
     """One rendered view before the sensor model. depth (H, W) float32 mm, exact, 0 = no surface;
     normals (H, W, 3) camera frame, facing the camera (table included); rgb (H, W, 3) uint8; K (3, 3);
-    T_w2c (4, 4) mm; placements: the bodies in view (GT instances first)."""
+    T_w2c (4, 4) mm; placements: the bodies in view (GT instances first); visible (H, W) int32: the
+    index in placements of the body seen at each pixel, -1 for the table or nothing."""
 
     scene_id: int
     im_id: int
@@ -455,6 +456,7 @@ class ExactView:
     depth: np.ndarray
     normals: np.ndarray
     placements: list[Placement]
+    visible: np.ndarray
 
 
 def render_views(models_dir: str | Path, config: SynthConfig = SynthConfig()):
@@ -468,7 +470,8 @@ def render_views(models_dir: str | Path, config: SynthConfig = SynthConfig()):
         half, texture, background = gen.scene_look(scene_id)
         for im_id, T_w2c, placements, rng in gen._views(scene_id):
             rgb, depth, r = gen.render_exact(T_w2c, placements, (half, texture), background, rng)
-            yield ExactView(scene_id, im_id, gen.camera.K, T_w2c, rgb, depth, r.normals, placements)
+            visible = np.where((r.depth > 0) & (depth == r.depth), r.visible, -1).astype(np.int32)
+            yield ExactView(scene_id, im_id, gen.camera.K, T_w2c, rgb, depth, r.normals, placements, visible)
 
 
 def _config_json(cfg: SynthConfig, models_dir: Path) -> dict:

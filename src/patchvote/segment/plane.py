@@ -1,0 +1,224 @@
+"""Masks from the scene itself, for any object: the dominant support plane (a table, a bin's floor) and
+the connected groups of points standing on it.
+
+1. The valid depth pixels are back-projected (mm, camera frame); Open3D RANSAC (``segment_plane``) fits
+   the dominant plane to a subsample of them, inlier distance ``plane_distance`` · d. It counts as a
+   support when it holds at least ``min_plane_fraction`` of the points; otherwise the frame has no plane
+   (:class:`NoPlaneError`, which the runner reports as a skip). Its normal is turned toward the camera.
+2. Foreground: the pixels whose point lies between ``min_height`` · d and ``max_height`` · d above the
+   plane (below it: the floor under a table; far above: walls, shelves).
+3. Components: Euclidean clustering in 3D: points closer than ``cluster_tolerance`` · d are connected
+   (on a voxel grid of half that size, scipy's KD-tree and connected components), so objects touching
+   in the image but at different depths separate where a depth gap wider than the tolerance parts them.
+   The tolerance is at least 3 pixels' footprint (3 z / f), as the sensor's points lie that far apart
+   at a distance.
+   Components of fewer than ``min_pixels`` pixels, or wider than ``max_extent`` · d, are dropped.
+
+d is a length scale: the diameter of the (smallest) object looked for, mm. Heights and tolerances in
+units of d adapt the rule to small and large parts alike.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+import open3d as o3d
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from patchvote.errors import ConfigError, EstimationError
+from patchvote.geometry.camera import check_K, pixel_rays
+
+__all__ = ["PlaneParams", "PlaneSegmentation", "NoPlaneError", "segment_plane", "expected_instances"]
+
+
+class NoPlaneError(EstimationError):
+    """The frame has no usable support plane (or nothing stands on it); the message says why."""
+
+
+@dataclass(frozen=True)
+class PlaneParams:
+    """The plane source's parameters; lengths in units of d (the object's diameter) unless named _px.
+
+    plane_distance: RANSAC inlier distance; min_height / max_height: the foreground's height band above
+    the plane; cluster_tolerance: Euclidean clustering distance; min_pixels: smallest component kept, px;
+    max_extent: widest component kept (its largest bounding-box side); min_plane_fraction: share of the
+    valid points the plane must hold; iterations: RANSAC iterations; sample: points given to RANSAC."""
+
+    plane_distance: float = 0.04
+    min_height: float = 0.06
+    max_height: float = 2.5
+    cluster_tolerance: float = 0.08
+    min_pixels: int = 150
+    max_extent: float = 4.0
+    min_plane_fraction: float = 0.1
+    iterations: int = 1000
+    sample: int = 40000
+
+    def check(self) -> "PlaneParams":
+        """Raise ConfigError for values out of range. Returns self."""
+        for f in ("plane_distance", "min_height", "cluster_tolerance", "max_extent"):
+            if not getattr(self, f) > 0:
+                raise ConfigError(f"plane masks: {f} must be > 0 (units of the diameter), got {getattr(self, f)}")
+        if not self.max_height > self.min_height:
+            raise ConfigError(f"plane masks: max_height ({self.max_height}) must exceed min_height ({self.min_height})")
+        if not 0 < self.min_plane_fraction < 1:
+            raise ConfigError(f"plane masks: min_plane_fraction must lie in (0, 1), got {self.min_plane_fraction}")
+        for f in ("min_pixels", "iterations", "sample"):
+            if int(getattr(self, f)) < 1:
+                raise ConfigError(f"plane masks: {f} must be >= 1, got {getattr(self, f)}")
+        return self
+
+    def spec(self) -> str:
+        """The ``--masks`` value that reproduces these parameters: 'plane' or 'plane:name=value,...'."""
+        changed = [f"{f.name}={getattr(self, f.name)}" for f in fields(self) if getattr(self, f.name) != f.default]
+        return "plane" + (":" + ",".join(changed) if changed else "")
+
+    @classmethod
+    def parse(cls, spec: str) -> "PlaneParams":
+        """Parse 'plane' or 'plane:name=value,...' (names of the fields). Raises ConfigError."""
+        head, _, rest = spec.partition(":")
+        if head != "plane":
+            raise ConfigError(f"--masks: expected 'plane' or 'plane:name=value,...', got '{spec}'")
+        kw: dict = {}
+        names = {f.name: f.type for f in fields(cls)}
+        for item in filter(None, (x.strip() for x in rest.split(","))):
+            name, eq, value = item.partition("=")
+            if name not in names or not eq:
+                raise ConfigError(f"--masks {spec}: expected name=value with a name among {sorted(names)}, got '{item}'")
+            try:
+                kw[name] = int(value) if names[name] in (int, "int") else float(value)
+            except ValueError:
+                raise ConfigError(f"--masks {spec}: {name} must be a number, got '{value}'") from None
+        return replace(cls(), **kw).check()
+
+
+@dataclass(frozen=True)
+class PlaneSegmentation:
+    """What :func:`segment_plane` found. plane (4,): unit normal n (toward the camera) and offset c, the
+    plane being n · p + c = 0 (p mm, camera frame; c > 0 is the camera's height above it); height (H, W)
+    float32 mm above the plane, NaN where the depth is missing; support (H, W) bool: the plane's inliers;
+    foreground (H, W) bool: the pixels in the height band; components: (H, W) bool masks, largest first;
+    plane_fraction: the share of the valid points on the plane."""
+
+    plane: np.ndarray
+    height: np.ndarray
+    support: np.ndarray
+    foreground: np.ndarray
+    components: list[np.ndarray]
+    plane_fraction: float
+
+
+def segment_plane(depth: np.ndarray, K: np.ndarray, diameter: float, params: PlaneParams = PlaneParams(),
+                  seed: int = 0) -> PlaneSegmentation:
+    """Fit the support plane and split what stands on it into components (see the module docstring).
+
+    Args: depth (H, W) mm, 0 or non-finite = missing; K (3, 3); diameter: d, mm (> 0); params; seed: of the
+    RANSAC subsample and Open3D's generator (the result is deterministic for a given seed).
+    Returns: PlaneSegmentation. Raises: NoPlaneError (no dominant plane, too few points, nothing on it),
+    ConfigError for bad arguments.
+    """
+    params.check()
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ConfigError(f"depth: expected an (H, W) image, got shape {depth.shape}")
+    if not diameter > 0:
+        raise ConfigError(f"plane masks: the diameter must be > 0 mm, got {diameter}")
+    K = check_K(K, depth.shape)
+    h, w = depth.shape
+    valid = np.isfinite(depth) & (depth > 0)
+    n_valid = int(valid.sum())
+    if n_valid < 3 * params.min_pixels:
+        raise NoPlaneError(f"no support plane: only {n_valid} valid depth pixels")
+    points = pixel_rays(K, w, h) * np.where(valid, depth, 0)[..., None]  # (H, W, 3) mm
+    pts = points[valid].astype(np.float64)
+    rng = np.random.default_rng(seed)
+    sub = pts[rng.choice(len(pts), params.sample, replace=False)] if len(pts) > params.sample else pts
+    tol = params.plane_distance * diameter
+    o3d.utility.random.seed(seed)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+    model, inliers = cloud.segment_plane(tol, 3, params.iterations)
+    fraction = len(inliers) / len(sub)
+    if fraction < params.min_plane_fraction:
+        raise NoPlaneError(f"no support plane: the dominant plane holds {100 * fraction:.0f} % of the valid points, "
+                           f"at least {100 * params.min_plane_fraction:.0f} % needed (plane_distance "
+                           f"{params.plane_distance} d = {tol:.1f} mm)")
+    plane = np.asarray(model, dtype=np.float64)
+    plane /= np.linalg.norm(plane[:3])
+    if plane[3] < 0:  # the camera (origin) on the positive side
+        plane = -plane
+    # Refit on all the inliers (least squares), for a plane less tied to the RANSAC sample.
+    d_all = pts @ plane[:3] + plane[3]
+    on = np.abs(d_all) < tol
+    if on.sum() >= 3:
+        c = pts[on].mean(0)
+        n = np.linalg.svd(pts[on] - c, full_matrices=False)[2][2]
+        n = n * np.sign(n @ plane[:3])
+        plane = np.r_[n, -n @ c]
+    height = np.full((h, w), np.nan, np.float32)
+    height[valid] = pts @ plane[:3] + plane[3]
+    support = valid & (np.abs(np.nan_to_num(height, nan=np.inf)) < tol)
+    hv = np.nan_to_num(height, nan=-np.inf)
+    foreground = valid & (hv > params.min_height * diameter) & (hv <= params.max_height * diameter)
+    components = _components(points, foreground, diameter, params, plane, float(np.sqrt(K[0, 0] * K[1, 1])))
+    return PlaneSegmentation(plane, height, support, foreground, components, float(fraction))
+
+
+def _components(points: np.ndarray, foreground: np.ndarray, diameter: float, params: PlaneParams,
+                plane: np.ndarray, fpx: float) -> list[np.ndarray]:
+    """Euclidean clusters of the foreground points as (H, W) bool masks, largest first. fpx: the
+    focal length, px."""
+    v, u = np.nonzero(foreground)
+    if len(v) == 0:
+        return []
+    p = points[v, u].astype(np.float64)
+    tol = params.cluster_tolerance * diameter
+    cell = np.floor(p / (tol / 2)).astype(np.int64)
+    keys, inverse = np.unique(cell, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    counts = np.bincount(inverse)
+    centres = np.zeros((len(keys), 3))
+    np.add.at(centres, inverse, p)
+    centres /= counts[:, None]
+    # At a distance the sensor's points lie farther apart than a small part's tolerance (a pixel spans
+    # z / f, the depth steps grow as z^2): the tolerance is at least 3 pixels' footprint.
+    reach = np.maximum(tol, 3.0 * centres[:, 2] / fpx)
+    pairs = cKDTree(centres).query_pairs(float(reach.max()), output_type="ndarray")
+    gap = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
+    pairs = pairs[gap < np.minimum(reach[pairs[:, 0]], reach[pairs[:, 1]])]
+    graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(keys), len(keys)))
+    _, label = connected_components(graph, directed=False)
+    pix_label = label[inverse]
+    sizes = np.bincount(pix_label)
+    # The plane's frame, for the components' extent along the table and up.
+    n = plane[:3]
+    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    frame = np.stack([a, np.cross(n, a), n])
+    out = []
+    for lab in np.argsort(-sizes, kind="stable"):
+        if sizes[lab] < params.min_pixels:
+            break
+        sel = pix_label == lab
+        q = p[sel] @ frame.T
+        if (q.max(0) - q.min(0)).max() > params.max_extent * diameter:
+            continue
+        mask = np.zeros(foreground.shape, bool)
+        mask[v[sel], u[sel]] = True
+        out.append(mask)
+    return out
+
+
+def expected_instances(mask: np.ndarray, depth: np.ndarray, K: np.ndarray, diameter: float,
+                       cap: int | None = None) -> float:
+    """How many instances a component's area holds: its pixels over those of one instance, taken as
+    0.4 · d² seen at the component's median depth (a part's visible area is roughly 0.4-0.6 d²).
+    Args: mask (H, W) bool; depth (H, W) mm; K (3, 3); diameter mm; cap: None for the ratio itself
+    (float), else the rounded count within [1, cap] (int)."""
+    z = depth[mask & (depth > 0)]
+    if len(z) == 0:
+        return 0.0 if cap is None else 1
+    one = 0.4 * diameter**2 * K[0, 0] * K[1, 1] / float(np.median(z)) ** 2
+    ratio = len(z) / one
+    return ratio if cap is None else int(np.clip(round(ratio), 1, max(cap, 1)))
