@@ -25,8 +25,11 @@ def _plane_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--plane-min-height", type=float, help="lowest foreground point above the plane, x d (default 0.06)")
     g.add_argument("--plane-max-height", type=float, help="highest foreground point above the plane, x d (default 2.5)")
     g.add_argument("--plane-cluster-tol", type=float,
-                   help="clustering distance: points closer are one component, x d (default 0.08; at least 3 px)")
+                   help="clustering distance: points closer are one component, x d (default 0.06; at least 3 px)")
     g.add_argument("--plane-min-pixels", type=int, help="smallest component kept, px (default 150)")
+    g.add_argument("--plane-wall-extent", type=float,
+                   help="planes among the foreground whose connected part is wider are walls (a bin's) and left "
+                        "out, x d (default 1.5)")
     g.add_argument("--plane-targets", choices=["auto", "whole", "components"], default="auto",
                    help="whole: the whole foreground is one target per object (a one-part bin); components: each "
                         "component is a target, tried against every object; auto (default): whole for one object, "
@@ -36,7 +39,8 @@ def _plane_args(p: argparse.ArgumentParser) -> None:
 def _plane_spec(args) -> str:
     """The ``--masks plane:...`` value of the plane options."""
     names = {"plane_distance": "plane_distance", "plane_min_height": "min_height", "plane_max_height": "max_height",
-             "plane_cluster_tol": "cluster_tolerance", "plane_min_pixels": "min_pixels"}
+             "plane_cluster_tol": "cluster_tolerance", "plane_min_pixels": "min_pixels",
+             "plane_wall_extent": "wall_extent"}
     items = [f"{field}={getattr(args, arg)}" for arg, field in names.items() if getattr(args, arg) is not None]
     items += [] if args.plane_targets == "auto" else [f"whole={int(args.plane_targets == 'whole')}"]
     return "plane" + (":" + ",".join(items) if items else "")

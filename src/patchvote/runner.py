@@ -182,7 +182,10 @@ def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threa
     dataset = BopDataset(root, split)
     estimator = build_estimator(spec)
     estimator.check_models(dataset)
-    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset), estimator=estimator)
+    # Plane masks scale with the objects' diameters: the checkpoints' own (3DPVNet), else the dataset's.
+    objects = getattr(estimator, "objects", None)
+    diameters = {o: m.info.diameter for o, m in objects.items()} if isinstance(objects, dict) else None
+    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset, diameters=diameters), estimator=estimator)
 
 
 def _work(job: tuple[int, int, dict[int, int]]):

@@ -13,6 +13,10 @@ the connected groups of points standing on it.
    The tolerance is at least 3 pixels' footprint (3 z / f), as the sensor's points lie that far apart
    at a distance.
    Components of fewer than ``min_pixels`` pixels, or wider than ``max_extent`` · d, are dropped.
+   Before, large planes among the foreground points (a bin's walls, a box's sides: a plane whose
+   connected inliers span more than ``wall_extent`` · d, wider than any flat face of the part) are
+   found by RANSAC in turn and left out, so that a bin's walls neither join its contents into one
+   component nor become targets.
 
 d is a length scale: the diameter of the (smallest) object looked for, mm. Heights and tolerances in
 units of d adapt the rule to small and large parts alike.
@@ -44,15 +48,19 @@ class PlaneParams:
     plane_distance: RANSAC inlier distance; min_height / max_height: the foreground's height band above
     the plane; cluster_tolerance: Euclidean clustering distance; min_pixels: smallest component kept, px;
     max_extent: widest component kept (its largest bounding-box side); min_plane_fraction: share of the
-    valid points the plane must hold; iterations: RANSAC iterations; sample: points given to RANSAC."""
+    valid points the plane must hold; wall_extent: a plane in the foreground whose connected inliers are
+    wider is a wall (a bin's, a box's side) and left out; max_walls: at most so many walls (0: none
+    removed); iterations: RANSAC iterations; sample: points given to RANSAC."""
 
     plane_distance: float = 0.04
     min_height: float = 0.06
     max_height: float = 2.5
-    cluster_tolerance: float = 0.08
+    cluster_tolerance: float = 0.06
     min_pixels: int = 150
     max_extent: float = 4.0
     min_plane_fraction: float = 0.1
+    wall_extent: float = 1.5
+    max_walls: int = 4
     iterations: int = 1000
     sample: int = 40000
 
@@ -65,6 +73,9 @@ class PlaneParams:
             raise ConfigError(f"plane masks: max_height ({self.max_height}) must exceed min_height ({self.min_height})")
         if not 0 < self.min_plane_fraction < 1:
             raise ConfigError(f"plane masks: min_plane_fraction must lie in (0, 1), got {self.min_plane_fraction}")
+        if not self.wall_extent > 1 or int(self.max_walls) < 0:
+            raise ConfigError(f"plane masks: wall_extent must be > 1 (a part's own faces are narrower than d), got "
+                              f"{self.wall_extent}; max_walls >= 0, got {self.max_walls}")
         for f in ("min_pixels", "iterations", "sample"):
             if int(getattr(self, f)) < 1:
                 raise ConfigError(f"plane masks: {f} must be >= 1, got {getattr(self, f)}")
@@ -99,8 +110,9 @@ class PlaneSegmentation:
     """What :func:`segment_plane` found. plane (4,): unit normal n (toward the camera) and offset c, the
     plane being n · p + c = 0 (p mm, camera frame; c > 0 is the camera's height above it); height (H, W)
     float32 mm above the plane, NaN where the depth is missing; support (H, W) bool: the plane's inliers;
-    foreground (H, W) bool: the pixels in the height band; components: (H, W) bool masks, largest first;
-    plane_fraction: the share of the valid points on the plane."""
+    foreground (H, W) bool: the pixels in the height band, walls excluded; components: (H, W) bool masks,
+    largest first; plane_fraction: the share of the valid points on the plane; walls (H, W) bool: the
+    pixels of large planes standing on it (a bin's walls), left out of the foreground."""
 
     plane: np.ndarray
     height: np.ndarray
@@ -108,6 +120,7 @@ class PlaneSegmentation:
     foreground: np.ndarray
     components: list[np.ndarray]
     plane_fraction: float
+    walls: np.ndarray
 
 
 def segment_plane(depth: np.ndarray, K: np.ndarray, diameter: float, params: PlaneParams = PlaneParams(),
@@ -161,19 +174,17 @@ def segment_plane(depth: np.ndarray, K: np.ndarray, diameter: float, params: Pla
     support = valid & (np.abs(np.nan_to_num(height, nan=np.inf)) < tol)
     hv = np.nan_to_num(height, nan=-np.inf)
     foreground = valid & (hv > params.min_height * diameter) & (hv <= params.max_height * diameter)
-    components = _components(points, foreground, diameter, params, plane, float(np.sqrt(K[0, 0] * K[1, 1])))
-    return PlaneSegmentation(plane, height, support, foreground, components, float(fraction))
+    fpx = float(np.sqrt(K[0, 0] * K[1, 1]))
+    walls = _walls(points, foreground, diameter, params, fpx, seed) if params.max_walls > 0 else np.zeros_like(foreground)
+    foreground &= ~walls
+    components = _components(points, foreground, diameter, params, plane, fpx)
+    return PlaneSegmentation(plane, height, support, foreground, components, float(fraction), walls)
 
 
-def _components(points: np.ndarray, foreground: np.ndarray, diameter: float, params: PlaneParams,
-                plane: np.ndarray, fpx: float) -> list[np.ndarray]:
-    """Euclidean clusters of the foreground points as (H, W) bool masks, largest first. fpx: the
-    focal length, px."""
-    v, u = np.nonzero(foreground)
-    if len(v) == 0:
-        return []
-    p = points[v, u].astype(np.float64)
-    tol = params.cluster_tolerance * diameter
+def _clusters(p: np.ndarray, tol: float, fpx: float) -> np.ndarray:
+    """Euclidean clustering of points p (N, 3) mm: labels (N,) of the connected components of the
+    graph linking points closer than ``tol`` (at least 3 pixels' footprint, 3 z / fpx), computed on a
+    voxel grid of half the tolerance."""
     cell = np.floor(p / (tol / 2)).astype(np.int64)
     keys, inverse = np.unique(cell, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -188,14 +199,57 @@ def _components(points: np.ndarray, foreground: np.ndarray, diameter: float, par
     gap = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
     pairs = pairs[gap < np.minimum(reach[pairs[:, 0]], reach[pairs[:, 1]])]
     graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(keys), len(keys)))
-    _, label = connected_components(graph, directed=False)
-    pix_label = label[inverse]
-    sizes = np.bincount(pix_label)
-    # The plane's frame, for the components' extent along the table and up.
-    n = plane[:3]
+    return connected_components(graph, directed=False)[1][inverse]
+
+
+def _plane_frame(n: np.ndarray) -> np.ndarray:
+    """(3, 3) rows: two unit axes in the plane of normal n, then n."""
     a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     a /= np.linalg.norm(a)
-    frame = np.stack([a, np.cross(n, a), n])
+    return np.stack([a, np.cross(n, a), n])
+
+
+def _walls(points: np.ndarray, foreground: np.ndarray, diameter: float, params: PlaneParams, fpx: float,
+           seed: int) -> np.ndarray:
+    """(H, W) bool: the foreground pixels on large planes (a bin's walls, a box's sides): up to
+    ``max_walls`` times, the foreground's dominant plane (RANSAC, plane_distance), whose largest connected
+    piece of inliers is wider than ``wall_extent`` · d. A part's own flat faces are narrower than d."""
+    walls = np.zeros(foreground.shape, bool)
+    tol = params.plane_distance * diameter
+    rng = np.random.default_rng(seed)
+    for k in range(params.max_walls):
+        v, u = np.nonzero(foreground & ~walls)
+        if len(v) < params.min_pixels:
+            break
+        p = points[v, u].astype(np.float64)
+        sub = rng.choice(len(p), min(len(p), params.sample), replace=False)
+        o3d.utility.random.seed(seed + 1 + k)
+        model, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p[sub])).segment_plane(tol, 3, params.iterations)
+        n = np.asarray(model[:3]) / np.linalg.norm(model[:3])
+        on = np.abs(p @ n + model[3] / np.linalg.norm(model[:3])) < tol
+        if on.sum() < params.min_pixels:
+            break
+        labels = _clusters(p[on], params.cluster_tolerance * diameter, fpx)
+        biggest = labels == np.argmax(np.bincount(labels))
+        q = p[on][biggest] @ _plane_frame(n)[:2].T
+        if (q.max(0) - q.min(0)).max() < params.wall_extent * diameter or biggest.sum() < params.min_pixels:
+            break
+        idx = np.flatnonzero(on)[biggest]
+        walls[v[idx], u[idx]] = True
+    return walls
+
+
+def _components(points: np.ndarray, foreground: np.ndarray, diameter: float, params: PlaneParams,
+                plane: np.ndarray, fpx: float) -> list[np.ndarray]:
+    """Euclidean clusters of the foreground points as (H, W) bool masks, largest first. fpx: the
+    focal length, px."""
+    v, u = np.nonzero(foreground)
+    if len(v) == 0:
+        return []
+    p = points[v, u].astype(np.float64)
+    pix_label = _clusters(p, params.cluster_tolerance * diameter, fpx)
+    sizes = np.bincount(pix_label)
+    frame = _plane_frame(plane[:3])  # the components' extent along the table and up
     out = []
     for lab in np.argsort(-sizes, kind="stable"):
         if sizes[lab] < params.min_pixels:
