@@ -99,6 +99,27 @@ def test_unannotated_and_rgb_less_datasets(dataset, tmp_path):
     assert _pixels(tmp_path / "out" / e["png"], UNKNOWN) > 100
 
 
+def test_no_gt_shows_how_the_models_lie_on_the_depth(dataset, tmp_path, capsys):
+    # The ground-truth poses, ignoring the ground truth: all yellow, and their models lie on the noisy
+    # depth (median distance ~ the sensor's noise); poses shifted by 0.3 d lie off it.
+    csv, _ = _results(dataset, tmp_path / "gt_synth-test.csv")
+    index = json.loads(show_results(dataset, csv, tmp_path / "out", progress=False, no_gt=True).read_text())
+    assert index["counts"] == {"poses": 4, "correct": 0, "wrong": 0, "unknown": 4}
+    on = [p["surface_mm"] for e in index["images"] for p in e["poses"]]
+    assert not any(e["annotated"] for e in index["images"]) and max(on) < 1.5, on
+    assert _pixels(tmp_path / "out" / index["images"][0]["png"], UNKNOWN) > 100
+    csv, _ = _results(dataset, tmp_path / "shift_synth-test.csv", shift=SHIFT)
+    index = json.loads(show_results(dataset, csv, tmp_path / "out2", progress=False, no_gt=True).read_text())
+    off = [p["surface_mm"] for e in index["images"] for p in e["poses"]]
+    assert min(off) > 5.0, off
+    # With ground truth, as before: no surface figure; the CLI flag.
+    index = json.loads(show_results(dataset, csv, tmp_path / "out3", progress=False).read_text())
+    assert all(p["surface_mm"] is None for e in index["images"] for p in e["poses"])
+    assert cli.main(["show", "--dataset", str(dataset), "--results", str(csv), "--out", str(tmp_path / "o"), "--quiet",
+                     "--no-gt"]) == 0
+    assert "4 poses drawn (0 correct, 0 wrong, 4 without ground truth)" in capsys.readouterr().out
+
+
 def test_results_not_of_this_dataset_are_refused(dataset, tmp_path):
     R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
     out = tmp_path / "out"

@@ -8,8 +8,8 @@ object, matched greedily by decreasing score as :func:`patchvote.metrics.match_g
 not, yellow when the image has no ground truth. Ground-truth silhouettes are outlined thinly in white.
 A legend lists, per estimate, its number (also written beside its contour), object id, score and
 ADD(-S)/d to the nearest ground truth of its object. Without ground truth (``no_gt``, or an image that
-has none) the legend gives instead the one check the depth allows: the median distance of the observed
-points inside the pose's silhouette to the posed model's surface (:class:`SurfaceCheck`), mm.
+has none) the legend gives instead the one check the depth allows: the median distance, along the rays,
+between the observed depth and the posed model's surface over its silhouette (:class:`SurfaceCheck`), mm.
 
 Vote pictures (:func:`vote_picture`): the translations of every patch's pose vote, coloured by
 cluster, over the segment's points, seen orthographically from the camera, from above and from the
@@ -25,15 +25,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from scipy.spatial import cKDTree
-
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.io import atomic_write, save_json, save_rgb
 from patchvote.bop.results import ResultRow, read_results
 from patchvote.errors import ConfigError, EstimationError
-from patchvote.geometry.camera import depth_to_cloud
-from patchvote.geometry.mesh import Mesh, sample_surface
-from patchvote.geometry.se3 import invert, transform_points
+from patchvote.geometry.mesh import Mesh
 from patchvote.metrics import add_or_adi, check_rows, match_greedy
 from patchvote.synth.render import Renderer
 
@@ -97,30 +93,22 @@ def judge(rows: list[ResultRow], frame: Frame | None, models: dict, symmetric: d
 
 
 class SurfaceCheck:
-    """How well posed models lie on the observed depth, without ground truth: the observed points inside
-    the model's silhouette at the pose (occluded parts included: the median tolerates up to half of
-    them), their point-to-plane distance to the nearest of ``samples`` surface points of the model.
-    Args: meshes obj_id -> Mesh (mm); renderer keyed by obj_id (None: built from meshes)."""
+    """How well posed models lie on the observed depth, without ground truth: over the model's silhouette
+    at the pose, the observed depth against the model's own rendered depth (its camera-facing surface),
+    pixel by pixel along the rays. Occluded parts count as disagreeing (the median tolerates up to half
+    of them). Distances to the nearest model point would not do: a model slid along the table still has
+    its base on the observed table. Args: meshes obj_id -> Mesh (mm); renderer keyed by obj_id (None:
+    built from meshes)."""
 
-    def __init__(self, meshes: dict[int, Mesh], renderer: Renderer | None = None, samples: int = 20000):
+    def __init__(self, meshes: dict[int, Mesh], renderer: Renderer | None = None):
         self.renderer = renderer or Renderer(meshes)
-        rng = np.random.default_rng(0)
-        self._models = {}
-        for o, m in meshes.items():
-            pts, nrm = sample_surface(m, samples, rng)
-            self._models[o] = (cKDTree(pts), nrm)
 
     def distances(self, depth: np.ndarray, K: np.ndarray, obj_id: int, T_m2c: np.ndarray) -> np.ndarray:
-        """(N,) mm: each observed point in the silhouette, its distance to the model's surface."""
+        """(N,) mm: |observed depth - model depth| at the N pixels of the silhouette with a valid depth."""
         h, w = depth.shape
-        mask = self.renderer.silhouette(obj_id, T_m2c, K, w, h)
-        pts = depth_to_cloud(depth, K, mask)[0]
-        if len(pts) == 0:
-            return np.zeros(0)
-        tree, nrm = self._models[obj_id]
-        local = transform_points(invert(np.asarray(T_m2c, float)), pts)
-        _, i = tree.query(local)
-        return np.abs(np.einsum("ij,ij->i", local - tree.data[i], nrm[i]))
+        model = self.renderer.render(K, w, h, [(obj_id, np.asarray(T_m2c, float))]).depth
+        sel = (model > 0) & (depth > 0) & np.isfinite(depth)
+        return np.abs(depth[sel] - model[sel]).astype(np.float64)
 
     def median(self, depth: np.ndarray, K: np.ndarray, obj_id: int, T_m2c: np.ndarray) -> float | None:
         """The median of :meth:`distances`, mm; None when no observed point lies in the silhouette."""
@@ -139,7 +127,7 @@ def overlay(image: np.ndarray, K: np.ndarray, renderer: Renderer, rows: list[Res
 
     Args: image (H, W, 3) uint8 RGB; K (3, 3); renderer keyed by obj_id; rows and their verdicts;
     gt: (obj_id, T_m2c (4, 4) mm) of the ground-truth instances; legend: at most this many legend
-    lines (the rest are counted); surface: per row, the median observed-point-to-model distance, mm, shown
+    lines (the rest are counted); surface: per row, the median depth-to-model distance (SurfaceCheck), mm, shown
     for the rows without ground truth. Returns: (H', W, 3) uint8 RGB, the image with a legend band below.
     """
     h, w = image.shape[:2]
@@ -189,8 +177,8 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
     Returns: the path of index.json: ``{"dataset", "results", "split", "add_th", "images": [{"scene_id",
     "im_id", "png" (relative to out_dir), "source" ("rgb" | "depth" | "none"), "annotated", "poses":
     [{"obj_id", "score", "add_over_d", "gt_id", "correct", "surface_mm"}]}], "counts": {"poses", "correct",
-    "wrong", "unknown"}}``; surface_mm: the median distance of the observed points in the silhouette to
-    the model (:class:`SurfaceCheck`), for the poses without ground truth, else None.
+    "wrong", "unknown"}}``; surface_mm: the median distance between the observed depth and the model's
+    surface over its silhouette (:class:`SurfaceCheck`), for the poses without ground truth, else None.
     Raises: BopFormatError when the results name objects, scenes or images the dataset does not have,
     or dataset files are malformed; ConfigError for images < 1.
     """
