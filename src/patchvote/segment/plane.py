@@ -12,9 +12,12 @@ the connected groups of points standing on it.
    in the image but at different depths separate where a depth gap wider than the tolerance parts them.
    The tolerance is at least 3 pixels' footprint (3 z / f), as the sensor's points lie that far apart
    at a distance.
-   Components of fewer than ``min_pixels`` pixels, or wider than ``max_extent`` · d, are dropped.
-   Before, large planes among the foreground points (a bin's walls, a box's sides: a plane whose
-   connected inliers span more than ``wall_extent`` · d, wider than any flat face of the part) are
+   Components of fewer than ``min_pixels`` pixels, wider than ``max_extent`` · d, or lower than
+   ``min_top`` · d (their 95th-percentile height: the support's own warps, a real sensor's depth
+   distortion at the image border) are dropped.
+   Before, large upright planes among the foreground points (a bin's walls, a box's sides: a plane at
+   least 60 deg to the support whose connected inliers span more than ``wall_extent`` · d, wider than
+   any flat face of the part) are
    found by RANSAC in turn and left out, so that a bin's walls neither join its contents into one
    component nor become targets.
 
@@ -37,6 +40,9 @@ from patchvote.geometry.camera import check_K, pixel_rays
 __all__ = ["PlaneParams", "PlaneSegmentation", "NoPlaneError", "segment_plane", "expected_instances"]
 
 
+_WALL_MIN_DEG = 60.0  # a wall stands on the support: its normal at least this far from the support's
+
+
 class NoPlaneError(EstimationError):
     """The frame has no usable support plane (or nothing stands on it); the message says why."""
 
@@ -47,10 +53,12 @@ class PlaneParams:
 
     plane_distance: RANSAC inlier distance; min_height / max_height: the foreground's height band above
     the plane; cluster_tolerance: Euclidean clustering distance; min_pixels: smallest component kept, px;
-    max_extent: widest component kept (its largest bounding-box side); min_plane_fraction: share of the
+    max_extent: widest component kept (its largest bounding-box side); min_top: lowest top kept (a
+    component whose 95th-percentile height is below is a bump of the support); min_plane_fraction: share of the
     valid points the plane must hold; wall_extent: a plane in the foreground whose connected inliers are
-    wider is a wall (a bin's, a box's side) and left out; max_walls: at most so many walls (0: none
-    removed); iterations: RANSAC iterations; sample: points given to RANSAC."""
+    wider is a wall (a bin's, a box's side) and left out; max_walls: planes of the foreground examined
+    for that (0: none); iterations: RANSAC iterations; sample: points given to RANSAC (a quarter of
+    them and a third of the iterations for each wall)."""
 
     plane_distance: float = 0.04
     min_height: float = 0.06
@@ -58,11 +66,12 @@ class PlaneParams:
     cluster_tolerance: float = 0.06
     min_pixels: int = 150
     max_extent: float = 4.0
+    min_top: float = 0.2
     min_plane_fraction: float = 0.1
     wall_extent: float = 1.5
-    max_walls: int = 4
+    max_walls: int = 6
     iterations: int = 1000
-    sample: int = 40000
+    sample: int = 20000
 
     def check(self) -> "PlaneParams":
         """Raise ConfigError for values out of range. Returns self."""
@@ -175,7 +184,7 @@ def segment_plane(depth: np.ndarray, K: np.ndarray, diameter: float, params: Pla
     hv = np.nan_to_num(height, nan=-np.inf)
     foreground = valid & (hv > params.min_height * diameter) & (hv <= params.max_height * diameter)
     fpx = float(np.sqrt(K[0, 0] * K[1, 1]))
-    walls = _walls(points, foreground, diameter, params, fpx, seed) if params.max_walls > 0 else np.zeros_like(foreground)
+    walls = _walls(points, foreground, plane, diameter, params, fpx, seed) if params.max_walls > 0 else np.zeros_like(foreground)
     foreground &= ~walls
     components = _components(points, foreground, diameter, params, plane, fpx)
     return PlaneSegmentation(plane, height, support, foreground, components, float(fraction), walls)
@@ -209,22 +218,28 @@ def _plane_frame(n: np.ndarray) -> np.ndarray:
     return np.stack([a, np.cross(n, a), n])
 
 
-def _walls(points: np.ndarray, foreground: np.ndarray, diameter: float, params: PlaneParams, fpx: float,
-           seed: int) -> np.ndarray:
-    """(H, W) bool: the foreground pixels on large planes (a bin's walls, a box's sides): up to
-    ``max_walls`` times, the foreground's dominant plane (RANSAC, plane_distance), whose largest connected
-    piece of inliers is wider than ``wall_extent`` · d. A part's own flat faces are narrower than d."""
+def _walls(points: np.ndarray, foreground: np.ndarray, support: np.ndarray, diameter: float, params: PlaneParams,
+           fpx: float, seed: int) -> np.ndarray:
+    """(H, W) bool: the foreground pixels on large planes (a bin's walls, a box's sides, a room's wall):
+    the foreground's dominant planes in turn (RANSAC, plane_distance; ``max_walls`` of them, each
+    examined plane's inliers set aside before the next), those standing on the support (at least
+    60 deg to it) whose largest connected piece of inliers is wider than ``wall_extent`` · d. A part's
+    own flat faces are narrower than d; the planes tangent to parts lying side by side are not upright.
+    support: (4,) the support plane."""
     walls = np.zeros(foreground.shape, bool)
+    pool = foreground.copy()
     tol = params.plane_distance * diameter
     rng = np.random.default_rng(seed)
     for k in range(params.max_walls):
-        v, u = np.nonzero(foreground & ~walls)
+        v, u = np.nonzero(pool)
         if len(v) < params.min_pixels:
             break
         p = points[v, u].astype(np.float64)
-        sub = rng.choice(len(p), min(len(p), params.sample), replace=False)
+        # Open3D's RANSAC costs ~0.2 us per point and iteration: walls are big, a smaller sample finds them.
+        sub = rng.choice(len(p), min(len(p), params.sample // 4), replace=False)
         o3d.utility.random.seed(seed + 1 + k)
-        model, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p[sub])).segment_plane(tol, 3, params.iterations)
+        model, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p[sub])).segment_plane(
+            tol, 3, max(params.iterations // 3, 1))
         n = np.asarray(model[:3]) / np.linalg.norm(model[:3])
         on = np.abs(p @ n + model[3] / np.linalg.norm(model[:3])) < tol
         if on.sum() < params.min_pixels:
@@ -232,10 +247,11 @@ def _walls(points: np.ndarray, foreground: np.ndarray, diameter: float, params: 
         labels = _clusters(p[on], params.cluster_tolerance * diameter, fpx)
         biggest = labels == np.argmax(np.bincount(labels))
         q = p[on][biggest] @ _plane_frame(n)[:2].T
-        if (q.max(0) - q.min(0)).max() < params.wall_extent * diameter or biggest.sum() < params.min_pixels:
-            break
-        idx = np.flatnonzero(on)[biggest]
-        walls[v[idx], u[idx]] = True
+        idx = np.flatnonzero(on)
+        pool[v[idx], u[idx]] = False
+        upright = abs(n @ support[:3]) < np.cos(np.deg2rad(_WALL_MIN_DEG))
+        if upright and (q.max(0) - q.min(0)).max() >= params.wall_extent * diameter and biggest.sum() >= params.min_pixels:
+            walls[v[idx[biggest]], u[idx[biggest]]] = True
     return walls
 
 
@@ -258,6 +274,8 @@ def _components(points: np.ndarray, foreground: np.ndarray, diameter: float, par
         q = p[sel] @ frame.T
         if (q.max(0) - q.min(0)).max() > params.max_extent * diameter:
             continue
+        if np.percentile(q[:, 2] + plane[3], 95) < params.min_top * diameter:
+            continue  # a low bump: the support's own unevenness or a sheet on it, not a part
         mask = np.zeros(foreground.shape, bool)
         mask[v[sel], u[sel]] = True
         out.append(mask)
