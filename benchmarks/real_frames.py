@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
@@ -29,9 +30,8 @@ def one(name: str, dataset: Path, ckpts: str, objects: str, instances: int, mode
         models: str | None) -> list[str]:
     tag = f"{name}-{mode}"
     csv = work / tag / f"3dpvnet_{name}-test.csv"
-    for p in (csv, csv.with_name(csv.name + ".timings.jsonl")):
-        p.unlink(missing_ok=True)
-    csv.parent.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(csv.parent, ignore_errors=True)  # a fresh run (the CSV's companions mark images done)
+    csv.parent.mkdir(parents=True)
     run(["estimate", "--dataset", str(dataset), "--checkpoints", ckpts, "--objects", objects, "--instances",
          str(instances), "--masks", "plane", "--plane-targets", mode, "--out", str(csv), "--quiet"])
     show = ["show", "--dataset", str(dataset), "--results", str(csv), "--out", str(work / tag / "show"), "--no-gt", "--quiet"]
