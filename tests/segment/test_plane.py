@@ -203,3 +203,26 @@ def test_cli_estimate_frame_plane_without_a_plane_says_why(tmp_path, tiny_checkp
     assert out["poses"] == [] and out["skipped"][0]["reason"].startswith("no support plane")
     assert main(args[:-4] + ["--out", str(tmp_path / "o.json")]) == 2  # --masks plane without --obj
     assert "--masks plane needs --obj" in capsys.readouterr().err
+
+
+def test_cli_plane_options_and_instances_without_targets(demo_models, tmp_path):
+    from patchvote.bop.dataset import BopDataset
+    from patchvote.cli import _plane_spec, build_parser
+    from patchvote.runner import image_targets
+
+    args = build_parser().parse_args(["estimate", "--dataset", "D", "--out", "o.csv", "--masks", "plane",
+                                      "--plane-cluster-tol", "0.05", "--plane-min-pixels", "300",
+                                      "--plane-targets", "components", "--instances", "12"])
+    spec = _plane_spec(args)
+    assert spec == "plane:cluster_tolerance=0.05,min_pixels=300,whole=0"
+    src = open_mask_source(spec, diameters={1: 90.0})
+    assert src.whole is False and src.params == PlaneParams(cluster_tolerance=0.05, min_pixels=300)
+    # --instances: every image of a dataset without targets or ground truth, that many of each object.
+    from patchvote.synth.scenes import generate_dataset
+
+    root = generate_dataset(demo_models, tmp_path / "ds", SynthConfig(scenes=2, images=2, objects=(1,), distractors=0))
+    (root / "test_targets_bop19.json").unlink()
+    targets = image_targets(BopDataset(root), instances=12, obj_ids=[1, 3])
+    assert targets == {(s, i): {1: 12, 3: 12} for s in (0, 1) for i in (0, 1)}
+    with pytest.raises(ConfigError, match="--instances: expected at least 1"):
+        image_targets(BopDataset(root), instances=0)
