@@ -23,13 +23,12 @@ from tqdm import tqdm
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.results import ResultRow, ResultsAppender, parse_result_name
 from patchvote.errors import BopFormatError, ConfigError, EstimationError, PatchvoteError
-from patchvote.estimate import PoseEstimator, Skip, Target
+from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
 from patchvote.segment.masks import check_scale, object_cloud
 
 __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "target_cloud", "estimate_frame",
-           "estimate_dataset", "RunSummary",
-           "timings_path", "read_timings"]
+           "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
 METHODS = ("3dpvnet", "ppf", "fpfh")
@@ -62,9 +61,16 @@ def build_estimator(spec: MethodSpec) -> PoseEstimator:
     raise ConfigError(f"--method: expected one of {', '.join(METHODS)}, got '{spec.method}'")
 
 
-def image_targets(dataset: BopDataset, targets_file: str | Path | None = None) -> dict[tuple[int, int], dict[int, int]]:
-    """(scene_id, im_id) -> {obj_id: instance count}, by :meth:`BopDataset.targets` (the rule the
-    evaluation uses)."""
+def image_targets(dataset: BopDataset, targets_file: str | Path | None = None, instances: int | None = None,
+                  obj_ids: list[int] | None = None) -> dict[tuple[int, int], dict[int, int]]:
+    """(scene_id, im_id) -> {obj_id: instance count}: ``instances`` of each of ``obj_ids`` (None: every
+    object of models_info.json) in every image of the split when ``instances`` is given (datasets without
+    targets or ground truth), else by :meth:`BopDataset.targets` (the rule the evaluation uses)."""
+    if instances is not None:
+        if instances < 1:
+            raise ConfigError(f"--instances: expected at least 1, got {instances}")
+        objs = sorted(obj_ids) if obj_ids else sorted(dataset.models_info)
+        return {(s, i): {o: instances for o in objs} for s in dataset.scene_ids() for i in sorted(dataset.scene_camera(s))}
     out: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
     for t in dataset.targets(targets_file)[0]:
         out[(t["scene_id"], t["im_id"])][t["obj_id"]] = t["inst_count"]
@@ -103,8 +109,27 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
     scale): the image is then not done, and a re-run after fixing the input estimates it."""
     start = time.perf_counter()
     frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
-    infos = dataset.models_info
-    detections = masks.masks(frame, set(wanted))
+    found, skips, times = estimate_in_frame(frame, masks, estimator, wanted,
+                                            {o: i.diameter for o, i in dataset.models_info.items()})
+    seconds = time.perf_counter() - start
+    rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for e in found]
+    return rows, skips, times
+
+
+def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dict[int, int],
+                      diameters: dict[int, float] | None = None) -> tuple[list[PoseEstimate], list[Skip], list[dict]]:
+    """The core of :func:`estimate_frame`, on a loaded frame (also for frames outside a dataset);
+    ``diameters``: obj_id -> D mm, to check each cloud's scale (None: not checked).
+
+    Targets: a class-specific source's detections, up to twice the instance count per object (a single
+    detection holding them all); a class-agnostic source's segments (``Detection.segment``), the best
+    ``max(2 count, 4)`` per object by its score, each holding its ``Detection.instances``. A segment
+    offered to several objects goes to the one whose best pose scores highest. Per object, the
+    ``wanted`` best poses are kept. Returns: estimates grouped by object, best first; skips; timings."""
+    if masks.name == "plane":
+        detections = masks.masks(frame, set(wanted), counts=dict(wanted))
+    else:
+        detections = masks.masks(frame, set(wanted))
     by_obj = defaultdict(list)
     for d in detections:
         by_obj[d.obj_id].append(d)
@@ -113,32 +138,54 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
         dets = by_obj.get(obj_id, [])
         if not dets:
             skips.append(Skip(obj_id, masks.cannot(obj_id) or "no mask/detection"))
-        # one detection for several instances: a segment that may hold all of them
-        each = count if len(dets) == 1 else 1
-        for d in dets[: max(count * 2, 1)]:
+        if any(d.segment is not None for d in dets):
+            chosen = [(d, d.instances or 1, d.segment) for d in dets[: max(count * 2, 4)]]
+        else:  # one detection for several instances: a segment that may hold all of them
+            each = count if len(dets) == 1 else 1
+            chosen = [(d, each, None) for d in dets[: max(count * 2, 1)]]
+        for d, each, segment in chosen:
             t0 = time.perf_counter()
             try:
-                cloud = target_cloud(frame.depth, frame.K, d.mask, infos[obj_id].diameter, estimator.min_points, each)
+                cloud = (target_cloud(frame.depth, frame.K, d.mask, diameters[obj_id], estimator.min_points, each)
+                         if diameters else object_cloud(frame.depth, frame.K, d.mask, estimator.min_points))
             except EstimationError as e:
                 skips.append(Skip(obj_id, str(e)))
                 continue
-            targets.append((Target(obj_id, cloud=cloud, max_instances=each), time.perf_counter() - t0))
+            targets.append((Target(obj_id, cloud=cloud, max_instances=each), segment, time.perf_counter() - t0))
     estimates, times = [], []
-    for target, cut in targets:
+    for target, segment, cut in targets:
         t0 = time.perf_counter()
         found = estimator.estimate(frame.depth, frame.K, [target])
         stages = dict(found[0].timings, cloud=cut) if found else {}
         times.append({"obj_id": target.obj_id, "seconds": cut + time.perf_counter() - t0, "estimates": len(found),
                       "stages": stages})
-        estimates += found
+        estimates += [(e, segment) for e in found]
         skips += estimator.skips
+        if not found and not estimator.skips:
+            skips.append(Skip(target.obj_id, f"no pose found in a segment of {len(target.cloud)} points"))
+    # A segment offered to several objects: the object whose best pose there scores highest keeps it.
+    owner: dict[int, tuple[float, int]] = {}
+    for e, segment in estimates:
+        if segment is not None and (segment not in owner or e.score > owner[segment][0]):
+            owner[segment] = (e.score, e.obj_id)
     best = defaultdict(list)
-    for e in sorted(estimates, key=lambda e: -e.score):
+    for e, segment in sorted(estimates, key=lambda x: -x[0].score):
+        if segment is not None and owner[segment][1] != e.obj_id and len(wanted) > 1:
+            continue
         if len(best[e.obj_id]) < wanted[e.obj_id]:
             best[e.obj_id].append(e)
-    seconds = time.perf_counter() - start
-    rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for o in best for e in best[o]]
-    return rows, skips, times
+    return [e for o in best for e in best[o]], skips, times
+
+
+def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int], masks,
+                   diameters: dict[int, float] | None = None) -> tuple[list[PoseEstimate], list[Skip]]:
+    """One frame of your own camera with a mask source (e.g. plane masks), as :func:`estimate_in_frame`.
+    Args: depth (H, W) mm; K (3, 3); wanted: obj_id -> instances; masks: a MaskSource that needs only the
+    depth ('plane', or 'json' for scene 0 image 0); diameters: obj_id -> D mm (scale check). Returns: the
+    estimates, best first per object, and the skips with their reasons."""
+    frame = Frame(0, 0, np.asarray(K, dtype=np.float64), None, np.asarray(depth, dtype=np.float32), ())
+    found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted, diameters)
+    return found, skips
 
 
 # ------------------------------------------------------------------------------------ parallel workers
@@ -155,7 +202,10 @@ def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threa
     dataset = BopDataset(root, split)
     estimator = build_estimator(spec)
     estimator.check_models(dataset)
-    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset), estimator=estimator)
+    # Plane masks scale with the objects' diameters: the checkpoints' own (3DPVNet), else the dataset's.
+    objects = getattr(estimator, "objects", None)
+    diameters = {o: m.info.diameter for o, m in objects.items()} if isinstance(objects, dict) else None
+    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset, diameters=diameters), estimator=estimator)
 
 
 def _work(job: tuple[int, int, dict[int, int]]):
@@ -193,20 +243,21 @@ class RunSummary:
 
 def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_csv: str | Path, split: str = "test",
                      targets_file: str | Path | None = None, workers: int = 1, ray_address: str | None = None,
-                     progress: bool = True) -> RunSummary:
+                     progress: bool = True, instances: int | None = None) -> RunSummary:
     """Estimate the poses of every target of a dataset split into a BOP results CSV, appending image
     by image; images already in the CSV are skipped, so a killed run continues where it stopped.
 
-    Args: root: BOP dataset folder; spec: the method; masks_spec: 'gt' | SEGM.json | 'maskrcnn:CKPT';
-    out_csv: METHOD_DATASET-SPLIT.csv; workers: processes on this machine; ray_address: a Ray cluster
-    ('local' starts one here), overriding workers.
+    Args: root: BOP dataset folder; spec: the method; masks_spec: 'gt' | SEGM.json | 'maskrcnn:CKPT' |
+    'plane[:...]'; out_csv: METHOD_DATASET-SPLIT.csv; workers: processes on this machine; ray_address: a
+    Ray cluster ('local' starts one here), overriding workers; instances: look for this many instances of
+    each object (spec.obj_ids, else all) in every image instead of the targets (see image_targets).
     """
     start = time.perf_counter()
     parse_result_name(out_csv)
     init = (str(Path(root)), split, spec, masks_spec)
     _init_worker(*init)  # refuse a bad method, checkpoint, --masks or targets before writing anything
     dataset = _state["dataset"]
-    targets = image_targets(dataset, targets_file)
+    targets = image_targets(dataset, targets_file, instances, list(spec.obj_ids) if spec.obj_ids else None)
     if spec.obj_ids is not None:
         keep = set(spec.obj_ids)
         targets = {k: w for k, v in targets.items() if (w := {o: c for o, c in v.items() if o in keep})}
