@@ -61,6 +61,11 @@ def _validate(section: Any) -> None:
         _check_value(f"{name}.{f.name}", getattr(section, f.name), hints[f.name])
 
 
+# Configurations saved by earlier versions: renamed fields, and what an absent field meant then.
+RENAMED = {("data", "point_dropout"): "occlusion"}
+ABSENT_MEANT = {("net", "hypotheses"): 1}
+
+
 @dataclass(frozen=True)
 class PatchConfig:
     """PU module and neighbourhoods.
@@ -200,8 +205,9 @@ class Config:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "Config":
-        """The inverse of ``to_dict`` (lists become tuples). Raises ConfigError naming the section and
-        field that is unknown or of the wrong type."""
+        """The inverse of ``to_dict`` (lists become tuples); a configuration saved before a field was
+        renamed or added reads as it meant then (``RENAMED``, ``ABSENT_MEANT``). Raises ConfigError naming
+        the section and field that is unknown or of the wrong type."""
         if not isinstance(d, dict):
             raise ConfigError(f"configuration: expected an object of sections, got {type(d).__name__}")
         hints = typing.get_type_hints(Config)
@@ -213,6 +219,8 @@ class Config:
             values = d.get(name, {})
             if not isinstance(values, dict):
                 raise ConfigError(f"{name}: expected an object of fields, got {values!r}")
+            values = {RENAMED.get((name, k), k): v for k, v in values.items()}
+            values = {**{k: v for (sec, k), v in ABSENT_MEANT.items() if sec == name}, **values}
             known = {g.name for g in dataclasses.fields(cls)}
             if set(values) - known:
                 raise ConfigError(f"{name}: unknown fields {sorted(set(values) - known)}")

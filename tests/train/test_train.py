@@ -209,3 +209,12 @@ def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_
     assert "obj 1: complete already" in run.stdout and "obj 2: 2 epochs" in run.stdout
     assert (out / "obj_000001" / "weights.safetensors").read_bytes() == before
     assert load_checkpoint(out / "obj_000002")[2].epoch == 1
+
+
+def test_a_configuration_saved_before_hypotheses_and_occlusion_reads_as_it_meant():
+    old = Config.preset("fast").to_dict()
+    del old["net"]["hypotheses"]
+    old["data"]["point_dropout"] = old["data"].pop("occlusion")
+    cfg = Config.from_dict(old)
+    assert cfg.net.hypotheses == 1 and cfg.data.occlusion == Config.preset("fast").data.occlusion
+    assert Config.from_dict(Config.preset("fast").to_dict()) == Config.preset("fast")
