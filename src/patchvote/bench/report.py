@@ -212,7 +212,8 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
                      f"{_pct(d['visib_min'])} % | {how[name]} |")
     tr = results["training"]
     lines += ["", "## 3DPVNet against the baselines", "",
-              "Accuracies in percent (mean over objects); ADD(-S) accuracy at 0.1·d; F1 on the multi-instance dataset "
+              "Accuracies in percent, pooled over every ground truth of the run (as BOP's AR); ADD(-S) accuracy at "
+              "0.1·d with its 95 % Wilson interval; F1 on the multi-instance dataset "
               "(estimates matched greedily by score under ADD(-S) < 0.1·d); BOP19 AR and its VSD/MSSD/MSPD parts. Time per "
               "object: wall time of one target (cloud cut from its mask + estimation), median and 95th percentile. On a "
               "baseline's row: 3DPVNet's speed-up (baseline median time / 3DPVNet's) and its accuracy differences "
