@@ -8,6 +8,7 @@ import multiprocessing as mp
 import queue as queue_lib
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 from tqdm import tqdm
 
@@ -92,9 +93,7 @@ def train_objects(models: str | Path, infos: dict[int, ModelInfo], obj_ids: list
         if ok is not None:
             bar.set_postfix(ok=f"{ok:.2f}")
 
-    if not jobs:
-        pass
-    elif ray_address:
+    if jobs and ray_address:
         import ray
         from ray.util.queue import Queue
 
@@ -111,14 +110,11 @@ def train_objects(models: str | Path, infos: dict[int, ModelInfo], obj_ids: list
                 run = ray.get(ref)
                 runs[run.obj_id] = run
                 del pending[ref]
-    elif workers <= 1:
-        class _Direct:
-            put = staticmethod(show)
-
+    elif jobs and workers <= 1:
         for j in jobs:
-            run = _train_one(j, _Direct)
+            run = _train_one(j, SimpleNamespace(put=show))
             runs[run.obj_id] = run
-    else:
+    elif jobs:
         ctx = mp.get_context("spawn")
         with ctx.Manager() as manager, ctx.Pool(workers) as pool:
             events = manager.Queue()
