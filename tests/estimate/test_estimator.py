@@ -88,19 +88,25 @@ def test_bad_input_is_skipped_with_a_reason(estimator, part_scenes):
     assert len(out) == 1 and len(estimator.skips) == 1
 
 
-def test_patch_count_follows_the_segment_size(estimator, part_scenes):
-    fr, inst = next(_visible(BopDataset(part_scenes)))
+def test_patch_count_follows_the_segment_surface(estimator, part_scenes):
+    from patchvote.estimate import VOXEL
+    from patchvote.patches import occupied_voxels
     from patchvote.segment.masks import object_cloud
 
     o = estimator.objects[1]
-    cloud = object_cloud(fr.depth, fr.K, inst.mask_visib, 50)
-    m = o.cfg.patch.patches
-    one = estimator.patch_count(o, cloud, 1)
-    assert m <= one <= 2 * m  # one view of the part: about the configured m
-    copies = np.concatenate([cloud + [dx, 0.0, 0.0] for dx in (0.0, 3 * o.info.diameter, 6 * o.info.diameter)])
-    three = estimator.patch_count(o, copies, 3)
-    assert 2.6 <= three / one <= 3.4, (one, three)  # three times the surface, three times the patches
-    assert estimator.patch_count(o, copies, 1) <= round(estimator.config.max_patch_factor * m)  # capped per instance
+    m, size = o.cfg.patch.patches, VOXEL * o.cfg.patch.radius * o.info.diameter
+    # a well visible instance shows about the surface of one typical view
+    fr, inst = max(_visible(BopDataset(part_scenes)), key=lambda f_i: f_i[1].info.visib_fract)
+    shown = occupied_voxels(object_cloud(fr.depth, fr.K, inst.mask_visib, 50), size) / o.view_voxels
+    assert 0.5 <= shown <= 1.5, shown
+    # the whole model is two views; three copies of it, six: the patch count follows the surface
+    whole = o.cloud.points
+    copies = np.concatenate([whole + [dx, 0.0, 0.0] for dx in (0.0, 3 * o.info.diameter, 6 * o.info.diameter)])
+    one, three = estimator.patch_count(o, whole, 2), estimator.patch_count(o, copies, 6)
+    assert 1.7 * m <= one <= 2.3 * m, (one, m)
+    assert 2.8 <= three / one <= 3.2, (one, three)
+    assert estimator.patch_count(o, copies, 1) == round(estimator.config.max_patch_factor * m)  # capped per instance
+    assert estimator.patch_count(o, whole[:50], 1) == m  # at least m
 
 
 def test_votes_carry_each_patch_hypotheses_and_weights(estimator, part_scenes):
