@@ -1,5 +1,4 @@
-"""The segmentation stage end to end: the light Mask R-CNN trained from scratch on a CPU within a
-wall-clock budget, then, on held-out frames, mean mask IoU and detection recall (instances with
+"""The segmentation stage end to end: a Mask R-CNN trained on a CPU within a wall-clock budget, then, on held-out frames, mean mask IoU and detection recall (instances with
 visib_fract > 0.3), the outliers of the clouds cut from predicted vs GT masks (erosion 0 / 1 / 2 px)
 and, given 3DPVNet checkpoints of the objects, ADD(-S)@0.1d of the full pipeline with predicted vs
 GT masks on the same targets.
@@ -8,13 +7,15 @@ Data: ``patchvote.synth.generate_dataset`` with the LM-O models (../shared/data/
 of the objects with 3 distractors on a textured table, structured-light depth noise, the LineMOD
 camera; training set --train-scenes x 4 images (seed 11), held-out set 15 x 4 images (seed 12).
 Training stops at --epochs or at the budget (mid-epoch, resumable), whichever comes first; re-running
-the command reuses the data and the finished checkpoint.
+the command reuses the data and the finished checkpoint (WORK/maskrcnn-NAME, one per --name, so
+variants share the data).
 Per held-out GT instance: IoU = best mask IoU with a detection of the same object scoring at least
 --score-threshold (0 if none); detected = IoU >= 0.5. Outlier: a cloud point > 5 mm from the
 GT-posed model surface. 3DPVNet checkpoints: ``patchvote train`` or ``patchvote bench`` output,
 e.g. bench_out/checkpoints/<hash>.
 
-    python benchmarks/bench_segment.py [--work DIR] [--checkpoints DIR] [--budget-min 60] ...
+    python benchmarks/bench_segment.py [--work DIR] [--checkpoints DIR] [--budget-min 60] [--name NAME]
+        [--backbone efficientnet_lite0] [--weights imagenet|coco|none|PATH] [--inputs rgb|rgbd] ...
 """
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ def mask_quality(dataset: BopDataset, segm: Path, obj_ids: list[int]) -> dict:
     of the clouds cut from the matched predicted masks (IoU >= 0.5) and from the GT masks."""
     detections = SegmentationFile(segm)
     distance = SurfaceDistance(dataset, obj_ids)
-    ious, false_positives, n_dets = [], 0, 0
+    ious, objects, false_positives, n_dets = [], [], 0, 0
     clouds = {(src, e): [0, 0] for src in ("pred", "gt") for e in (0, 1, 2)}
     for frame in dataset.frames():
         dets = detections.masks(frame, obj_ids)
@@ -67,6 +68,7 @@ def mask_quality(dataset: BopDataset, segm: Path, obj_ids: list[int]) -> dict:
                     if iou > best:
                         best, best_i = float(iou), i
             ious.append(best)
+            objects.append(inst.obj_id)
             if best < 0.5:
                 continue
             matched.add(best_i)
@@ -81,10 +83,12 @@ def mask_quality(dataset: BopDataset, segm: Path, obj_ids: list[int]) -> dict:
         false_positives += sum(1 for i, d in enumerate(dets) if i not in matched and not any(
             inst.obj_id == d.obj_id and np.logical_and(d.mask, inst.mask_visib).sum() > 0.5 * d.mask.sum()
             for inst in frame.instances if inst.mask_visib is not None))
-    ious = np.array(ious)
+    ious, objects = np.array(ious), np.array(objects)
     out = {"instances": len(ious), "mean_mask_iou": float(ious.mean()), "recall_iou50": float((ious >= 0.5).mean()),
            "recall_iou75": float((ious >= 0.75).mean()), "detections": n_dets,
-           "false_detections": false_positives}
+           "false_detections": false_positives,
+           "per_object": {int(o): {"instances": int((objects == o).sum()), "mean_mask_iou": float(ious[objects == o].mean()),
+                                   "recall_iou50": float((ious[objects == o] >= 0.5).mean())} for o in np.unique(objects)}}
     for (src, e), (n_out, n) in clouds.items():
         out[f"outliers_{src}_masks_erode{e}"] = n_out / max(n, 1)
     return out
@@ -96,7 +100,7 @@ def pose_accuracy(root: Path, checkpoints: Path, segm: Path, obj_ids: list[int],
     dataset = BopDataset(root)
     res = {}
     for name, masks in (("gt", "gt"), ("predicted", str(segm))):
-        csv = out / f"3dpvnet-{name}_synth-test.csv"
+        csv = out / f"3dpvnet-{name}-{segm.stem}_synth-test.csv"
         estimate_dataset(root, MethodSpec("3dpvnet", str(checkpoints), tuple(obj_ids)), masks, csv)
         ev = evaluate(dataset, read_results(csv), metrics=("add",), progress=False)
         res[name] = {"mean": ev["mean"]["add"]["accuracy"], "pooled": ev["all"]["add"]["accuracy"],
@@ -108,7 +112,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_bench_segment"))
     p.add_argument("--checkpoints", type=Path, help="3DPVNet checkpoints of the objects (adds the ADD(-S) comparison)")
-    p.add_argument("--objects", default="1,6,10")
+    p.add_argument("--objects", default="1,5,6,8,9,10,11,12")
+    p.add_argument("--name", default="default", help="the checkpoint is WORK/maskrcnn-NAME")
+    p.add_argument("--backbone", default="efficientnet_lite0")
+    p.add_argument("--weights", default="imagenet", help="imagenet | coco | none | a state dict file")
+    p.add_argument("--inputs", default="rgb", help="rgb | rgbd")
+    p.add_argument("--trainable-layers", type=int, default=None,
+                   help="backbone stages trained (default: 3 with pretrained weights, all otherwise)")
     p.add_argument("--train-scenes", type=int, default=100)
     p.add_argument("--budget-min", type=float, default=60.0)
     p.add_argument("--epochs", type=int, default=12)
@@ -129,15 +139,19 @@ def main() -> None:
     for name, (scenes, seed) in data.items():
         if not (a.work / name).is_dir():
             generate_dataset(LMO / "models", a.work / name, SynthConfig(scenes=scenes, images=4, objects=tuple(obj_ids), seed=seed))
-    ckpt = a.work / "maskrcnn"
-    config = MaskRCNNConfig("mobilenet", tuple(obj_ids), min_size=a.min_size, max_size=a.min_size * 4 // 3, roi_batch=a.roi_batch)
+    ckpt = a.work / f"maskrcnn-{a.name}"
+    weights = None if a.weights == "none" else a.weights
+    layers = a.trainable_layers if a.trainable_layers is not None else (3 if weights and a.inputs == "rgb" else None)
+    config = MaskRCNNConfig(a.backbone, tuple(obj_ids), min_size=a.min_size, max_size=a.min_size * 4 // 3, roi_batch=a.roi_batch,
+                            frozen_bn=weights is not None, trainable_layers=layers, inputs=a.inputs)
     opt = TrainOptions(epochs=a.epochs, batch=a.batch, lr=a.lr, lr_steps=tuple(int(x) for x in a.lr_steps.split(",") if x),
                        time_limit_s=a.budget_min * 60)
     start = time.time()
-    state = train_segmenter(BopDataset(a.work / "train"), ckpt, config, opt, resume=(ckpt / "config.json").exists())
+    state = train_segmenter(BopDataset(a.work / "train"), ckpt, config, opt, weights=weights,
+                            resume=(ckpt / "config.json").exists())
     wall = time.time() - start
     test = BopDataset(a.work / "test")
-    segm = a.work / "segm_test.json"
+    segm = a.work / f"segm_test-{a.name}.json"
     start = time.time()
     predict_dataset(test, ckpt, segm, a.score_threshold)
     n_images = len(list(test.frames(load_rgb=False, load_masks=False)))
@@ -148,7 +162,7 @@ def main() -> None:
         res["add_0.1d"] = pose_accuracy(a.work / "test", a.checkpoints, segm, obj_ids, a.work)
     res["settings"] = {**vars(a), "work": str(a.work), "checkpoints": str(a.checkpoints), "train_images": 4 * a.train_scenes,
                        "test_images": n_images, "network": load_segmenter(ckpt)[1].__dict__ | {"obj_ids": obj_ids}}
-    (a.work / "results.json").write_text(json.dumps(res, indent=2, default=str))
+    (a.work / f"results-{a.name}.json").write_text(json.dumps(res, indent=2, default=str))
     print(json.dumps(res, indent=2, default=str))
 
 

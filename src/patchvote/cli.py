@@ -268,8 +268,11 @@ def _segment(sub) -> None:
     t.add_argument("--out", required=True, help="checkpoint folder (weights.safetensors + config.json)")
     t.add_argument("--split", default="test", help="split folder to train on (default: test)")
     t.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
-    t.add_argument("--backbone", choices=["mobilenet", "resnet50"], default="mobilenet",
-                   help="mobilenet: MobileNetV3-Large-FPN (CPU); resnet50: ResNet-50-FPN (the paper's)")
+    t.add_argument("--backbone", choices=["efficientnet_lite0", "mobilenet", "resnet50"], default="efficientnet_lite0",
+                   help="efficientnet_lite0: EfficientNet-Lite0-FPN with ImageNet weights (CPU, the default); "
+                        "mobilenet: MobileNetV3-Large-FPN; resnet50: ResNet-50-FPN (the paper's)")
+    t.add_argument("--inputs", choices=["rgb", "rgbd"], default="rgb",
+                   help="rgbd: a depth channel beside RGB into the first convolution (efficientnet_lite0)")
     t.add_argument("--epochs", type=int, default=12, help="total epochs (a resumed run continues up to this)")
     t.add_argument("--batch", type=int, default=2, help="images per step")
     t.add_argument("--lr", type=float, default=6e-4, help="AdamW learning rate")
@@ -277,7 +280,10 @@ def _segment(sub) -> None:
                    help="comma-separated epochs from which the rate is divided by 10 (default: at 3/4 of --epochs)")
     t.add_argument("--min-size", type=int, default=480, help="short image side the network sees, px")
     t.add_argument("--max-size", type=int, default=None, help="long-side cap, px (default 4/3 of --min-size)")
-    t.add_argument("--weights", help="torchvision-compatible Mask R-CNN state dict (.pth/.safetensors) to fine-tune from")
+    t.add_argument("--weights", help="what to start from: imagenet (efficientnet_lite0's default, installed with "
+                                     "patchvote), coco (resnet50: torchvision's COCO Mask R-CNN, from its cache or a "
+                                     "download), none (from scratch; the other backbones' default), or a "
+                                     "torchvision-compatible Mask R-CNN state dict (.pth/.safetensors)")
     t.add_argument("--resume", action="store_true",
                    help="continue the checkpoint in --out (mid-epoch if it was stopped; its network settings are kept)")
     t.add_argument("--seed", type=int, default=0)
@@ -300,15 +306,18 @@ def _segment_train(args) -> int:
 
     dataset = BopDataset(args.dataset, args.split)
     config = None
+    weights = args.weights or ("imagenet" if args.backbone == "efficientnet_lite0" else "none")
+    weights = None if weights == "none" or args.resume else weights
     if not args.resume:
         obj_ids = tuple(sorted(dataset.models_info))
         if not obj_ids:
             raise ConfigError(f"{dataset.models_dir / 'models_info.json'}: no objects")
         config = MaskRCNNConfig(args.backbone, obj_ids, args.min_size, args.max_size or args.min_size * 4 // 3,
-                                frozen_bn=bool(args.weights), trainable_layers=3 if args.weights else None)
+                                frozen_bn=weights is not None, inputs=args.inputs,
+                                trainable_layers=3 if weights is not None and args.inputs == "rgb" else None)
     lr_steps = None if args.lr_steps is None else tuple(args.lr_steps)
     opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed)
-    state = train_segmenter(dataset, args.out, config, opts, weights=args.weights, resume=args.resume,
+    state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,
                             scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")
     return 0

@@ -44,14 +44,14 @@ def test_flip_moves_boxes_with_masks(tiny_dataset):
 
 def test_checkpoint_round_trip(tiny_checkpoint, tiny_dataset):
     model, config, state, _ = load_segmenter(tiny_checkpoint)
-    assert config.backbone == "mobilenet" and config.obj_ids == (1, 2, 3) and config.min_size == 120
+    assert config.backbone == "efficientnet_lite0" and config.obj_ids == (1, 2, 3) and config.min_size == 120
     assert (state.epoch, state.step) == (1, 2)
     saved = load_file(str(tiny_checkpoint / "weights.safetensors"))
     for k, v in model.state_dict().items():
         torch.testing.assert_close(v, saved[k])
     frame = next(BopDataset(tiny_dataset).frames())
     model2, _, _, _ = load_segmenter(tiny_checkpoint)
-    a, b = predict(model, config, frame.rgb, 0.0), predict(model2, config, frame.rgb, 0.0)
+    a, b = predict(model, config, frame.rgb, score_threshold=0.0), predict(model2, config, frame.rgb, score_threshold=0.0)
     assert [(o, s) for o, s, _ in a] == [(o, s) for o, s, _ in b]
 
 
@@ -158,3 +158,31 @@ def test_cli_predict_writes_bop_segmentations(tiny_checkpoint, tiny_dataset, tmp
     assert main(["segment", "predict", "--dataset", str(tiny_dataset), "--checkpoint", str(tmp_path),
                  "--out", str(tmp_path / "x.json")]) == 2
     assert not (tmp_path / "x.json").exists()
+
+
+def test_coco_weights_come_from_torchvisions_cache(tmp_path, monkeypatch):
+    import torchvision
+    from torch import hub
+    from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
+
+    from patchvote.segment.maskrcnn import initialise
+
+    config = MaskRCNNConfig("resnet50", (1, 2), frozen_bn=True, trainable_layers=3, **SMALL)
+    model = build_model(config)
+    monkeypatch.setattr(hub, "_hub_dir", str(tmp_path / "hub"))
+    monkeypatch.setenv("https_proxy", "http://127.0.0.1:9")  # nothing listens there: as offline as these machines
+    monkeypatch.setenv("HTTPS_PROXY", "http://127.0.0.1:9")
+    cached = tmp_path / "hub" / "checkpoints" / MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url.rsplit("/", 1)[-1]
+    with pytest.raises(CheckpointError, match=r"--weights coco: .*cannot be downloaded.*offline, place the file .* at .*"
+                                              + cached.name):
+        initialise(model, config, "coco")
+    assert not cached.exists()  # no partial file left in the cache
+    # a file in torchvision's own format (its COCO model has 91 classes) placed in the cache is used
+    torch.save(torchvision.models.detection.maskrcnn_resnet50_fpn(weights=None, weights_backbone=None).state_dict(), cached)
+    said = initialise(model, config, "coco")
+    assert str(cached) in said and "roi_heads.box_predictor.cls_score.weight" in said
+    torch.testing.assert_close(model.state_dict()["backbone.fpn.layer_blocks.0.0.weight"],
+                               torch.load(cached, weights_only=True)["backbone.fpn.layer_blocks.0.0.weight"])
+    with pytest.raises(ConfigError, match="fits the resnet50 backbone, not efficientnet_lite0"):
+        light = MaskRCNNConfig("efficientnet_lite0", (1, 2), **SMALL)
+        initialise(build_model(light), light, "coco")

@@ -1,12 +1,14 @@
-"""Mask R-CNN (torchvision) segmenting the dataset's objects in RGB images, as the paper's §3.2.
+"""Mask R-CNN (torchvision) segmenting the dataset's objects in RGB or RGB-D images, as the paper's §3.2.
 
 The network has one class per dataset object plus background: class ``i + 1`` is ``obj_ids[i]``.
-Two backbones: ``resnet50`` (ResNet-50-FPN, the paper's; torchvision's maskrcnn_resnet50_fpn
-architecture, so its COCO weights fit) and ``mobilenet`` (MobileNetV3-Large-FPN with slimmer RoI
-heads, light enough to train on a CPU; torchvision has no Mask R-CNN weights for it). No weights are
-downloaded: a model starts from scratch (trainable BatchNorm everywhere) or from a user-supplied
-torchvision-compatible state dict (frozen BatchNorm, as torchvision fine-tunes pretrained weights),
-whose class-count-dependent heads are re-initialised.
+Three backbones: ``efficientnet_lite0`` (EfficientNet-Lite0-FPN, patchvote.segment.efficientnet, with
+ImageNet weights installed with the package: the CPU default), ``mobilenet`` (MobileNetV3-Large-FPN)
+and ``resnet50`` (ResNet-50-FPN, the paper's; torchvision's maskrcnn_resnet50_fpn architecture, so its
+COCO weights fit). The first two have slimmer RoI heads, light enough to train on a CPU. A model
+starts (``initialise``) from scratch (trainable BatchNorm everywhere), from ImageNet (the backbone;
+``efficientnet_lite0``), from torchvision's COCO weights (``resnet50``; through torchvision's weights
+API and cache) or from a torchvision-compatible state dict file; pretrained weights are fine-tuned
+with frozen BatchNorm, as torchvision does, and the class-count-dependent heads are re-initialised.
 
 Checkpoint folder: ``weights.safetensors`` (model state), ``config.json`` (MaskRCNNConfig, format
 version, epoch and step), ``optimizer.safetensors`` (for resuming; its param groups in config.json).
@@ -36,11 +38,16 @@ from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.segment.coco import Segmentation, write_segmentations
+from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, EfficientNetLiteFPN
 
-__all__ = ["BACKBONES", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "load_weights_file",
-           "save_segmenter", "load_segmenter", "rgb_to_tensor", "predict", "predict_dataset"]
+__all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
+           "load_weights_file", "save_segmenter", "load_segmenter", "image_tensor", "predict", "predict_dataset"]
 
-BACKBONES = ("mobilenet", "resnet50")
+BACKBONES = ("efficientnet_lite0", "mobilenet", "resnet50")
+INPUTS = ("rgb", "rgbd")
+PRETRAINED = {"imagenet": "efficientnet_lite0", "coco": "resnet50"}  # named weights -> the backbone they fit
+DEPTH_SCALE_MM = 250.0  # the depth channel: (depth - the image's median depth) / this, clipped to +-DEPTH_CLIP
+DEPTH_CLIP = 4.0
 SEGMENTER_FORMAT_VERSION = 1
 # Parameters whose shape depends on the number of classes: re-initialised when fine-tuning.
 # The light (mobilenet) model's RoI heads: box MLP width, mask-head conv channels (torchvision: 1024, 4 x 256).
@@ -51,7 +58,8 @@ HEAD_PREFIXES = ("roi_heads.box_predictor.", "roi_heads.mask_predictor.mask_fcn_
 
 @dataclass(frozen=True)
 class MaskRCNNConfig:
-    """backbone: 'mobilenet' | 'resnet50'; obj_ids: class i + 1 is obj_ids[i]; min_size / max_size:
+    """backbone: one of BACKBONES; obj_ids: class i + 1 is obj_ids[i]; inputs: 'rgb', or 'rgbd' (a
+    depth channel beside RGB; efficientnet_lite0, all stages trained); min_size / max_size:
     px, the image's short / long side is resized to (torchvision's GeneralizedRCNNTransform);
     frozen_bn: BatchNorm frozen (fine-tuning pretrained weights) or trained (from scratch);
     trainable_layers: backbone stages trained (None: all); rpn_proposals_train: RPN proposals kept per
@@ -66,14 +74,25 @@ class MaskRCNNConfig:
     trainable_layers: int | None = None
     rpn_proposals_train: int = 500
     roi_batch: int = 128
+    inputs: str = "rgb"
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
             raise ConfigError(f"backbone: expected one of {BACKBONES}, got '{self.backbone}'")
+        if self.inputs not in INPUTS:
+            raise ConfigError(f"inputs: expected one of {INPUTS}, got '{self.inputs}'")
+        if self.inputs == "rgbd" and (self.backbone != "efficientnet_lite0" or self.trainable_layers not in (None, 5)):
+            raise ConfigError("inputs 'rgbd': needs the efficientnet_lite0 backbone with all its stages trained "
+                              f"(the depth weights of its stem are new), got {self.backbone} with "
+                              f"trainable_layers={self.trainable_layers}")
         if not self.obj_ids or len(set(self.obj_ids)) != len(self.obj_ids):
             raise ConfigError(f"obj_ids: expected distinct object ids, got {self.obj_ids}")
         if not 32 <= self.min_size <= self.max_size:
             raise ConfigError(f"min_size/max_size: expected 32 <= min_size <= max_size, got {self.min_size}/{self.max_size}")
+
+    @property
+    def channels(self) -> int:
+        return 3 + (self.inputs == "rgbd")
 
     @property
     def num_classes(self) -> int:
@@ -96,25 +115,76 @@ class TrainState:
     batch: int = 0
 
 
+def _light_heads(num_classes: int, levels: int) -> dict:
+    """Slim RoI heads (on a CPU they, not the backbone, dominate the time) and one anchor size per
+    pyramid level (32 px at the finest)."""
+    return {"rpn_anchor_generator": AnchorGenerator(tuple((32 * 2 ** i,) for i in range(levels)), ((0.5, 1.0, 2.0),) * levels),
+            "box_head": TwoMLPHead(256 * 7 * 7, LIGHT_BOX_FEATURES),
+            "box_predictor": FastRCNNPredictor(LIGHT_BOX_FEATURES, num_classes),
+            "mask_head": MaskRCNNHeads(256, LIGHT_MASK_LAYERS, 1),
+            "mask_predictor": MaskRCNNPredictor(LIGHT_MASK_LAYERS[-1], LIGHT_MASK_LAYERS[-1], num_classes)}
+
+
 def build_model(config: MaskRCNNConfig) -> MaskRCNN:
-    """A randomly initialised Mask R-CNN for ``config`` (no download)."""
+    """A randomly initialised Mask R-CNN for ``config`` (no download; see ``initialise``)."""
     norm = misc_ops.FrozenBatchNorm2d if config.frozen_bn else nn.BatchNorm2d
+    extra = {}
     if config.backbone == "resnet50":  # torchvision's maskrcnn_resnet50_fpn
         layers = 5 if config.trainable_layers is None else config.trainable_layers
         backbone = resnet_fpn_backbone(backbone_name="resnet50", weights=None, norm_layer=norm, trainable_layers=layers)
         heads = {"num_classes": config.num_classes}
-    else:  # light RoI heads: on a CPU they, not the backbone, dominate the time
+    elif config.backbone == "mobilenet":
         layers = 6 if config.trainable_layers is None else config.trainable_layers
         backbone = mobilenet_backbone(backbone_name="mobilenet_v3_large", weights=None, fpn=True, norm_layer=norm,
                                       trainable_layers=layers)
-        heads = {"rpn_anchor_generator": AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3),
-                 "box_head": TwoMLPHead(256 * 7 * 7, LIGHT_BOX_FEATURES),
-                 "box_predictor": FastRCNNPredictor(LIGHT_BOX_FEATURES, config.num_classes),
-                 "mask_head": MaskRCNNHeads(256, LIGHT_MASK_LAYERS, 1),
-                 "mask_predictor": MaskRCNNPredictor(LIGHT_MASK_LAYERS[-1], LIGHT_MASK_LAYERS[-1], config.num_classes)}
+        heads = _light_heads(config.num_classes, 1) | {
+            "rpn_anchor_generator": AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)}
+    else:
+        layers = 5 if config.trainable_layers is None else config.trainable_layers
+        backbone = EfficientNetLiteFPN(config.channels, config.frozen_bn, layers)
+        heads = _light_heads(config.num_classes, 4)
+        extra = {"image_mean": [IMAGE_MEAN] * 3 + [0.0] * (config.channels - 3),
+                 "image_std": [IMAGE_STD] * 3 + [1.0] * (config.channels - 3)}
     return MaskRCNN(backbone, min_size=config.min_size, max_size=config.max_size,
                     rpn_pre_nms_top_n_train=config.rpn_proposals_train, rpn_post_nms_top_n_train=config.rpn_proposals_train,
-                    box_batch_size_per_image=config.roi_batch, **heads)
+                    box_batch_size_per_image=config.roi_batch, **heads, **extra)
+
+
+def initialise(model: MaskRCNN, config: MaskRCNNConfig, weights: str | Path | None) -> str:
+    """Start ``model`` from ``weights``: None (from scratch), 'imagenet' (the efficientnet_lite0
+    backbone's ImageNet weights, installed with the package), 'coco' (torchvision's COCO Mask R-CNN
+    for resnet50, from torchvision's cache or its download) or a torchvision-compatible state dict
+    file (see ``load_weights_file``). Returns: what was loaded, in words.
+    Raises ConfigError (weights for another backbone) or CheckpointError (unreadable or offline)."""
+    if weights is None:
+        return "from scratch"
+    if str(weights) in PRETRAINED:
+        if config.backbone != PRETRAINED[str(weights)]:
+            raise ConfigError(f"--weights {weights}: fits the {PRETRAINED[str(weights)]} backbone, not {config.backbone}")
+        if weights == "imagenet":
+            return f"ImageNet backbone, {len(model.backbone.load_imagenet())} tensors"
+        weights = coco_weights_file()
+    reinit = load_weights_file(model, weights)
+    return f"{weights}; re-initialised: {', '.join(reinit) or 'nothing'}"
+
+
+def coco_weights_file() -> Path:
+    """torchvision's COCO Mask R-CNN ResNet-50-FPN weights (MaskRCNN_ResNet50_FPN_Weights.COCO_V1):
+    the file in torchvision's cache (``$TORCH_HOME/hub/checkpoints``), downloaded there when absent.
+    Raises CheckpointError, naming the file to place there, when it cannot be downloaded."""
+    from torch.hub import download_url_to_file, get_dir
+    from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
+
+    url = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url
+    path = Path(get_dir()) / "checkpoints" / url.rsplit("/", 1)[-1]
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            download_url_to_file(url, str(path), progress=False)
+        except Exception as e:  # noqa: BLE001  (URLError, socket and HTTP errors: no network)
+            raise CheckpointError(f"--weights coco: torchvision's COCO weights are not in its cache and cannot be "
+                                  f"downloaded ({type(e).__name__}: {e}); offline, place the file {url} at {path}") from None
+    return path
 
 
 def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
@@ -248,22 +318,47 @@ def load_segmenter(folder: str | Path, with_optimizer: bool = False) -> tuple[Ma
 
 
 # ------------------------------------------------------------------------------------------- inference
-def rgb_to_tensor(rgb: np.ndarray) -> torch.Tensor:
-    """Args: rgb (H, W, 3) uint8. Returns: (3, H, W) float32 in [0, 1]."""
+def image_tensor(rgb: np.ndarray, depth: np.ndarray | None = None) -> torch.Tensor:
+    """The network's input. Args: rgb (H, W, 3) uint8; depth (H, W) mm, 0 where missing, for an
+    'rgbd' network. Returns: (3, H, W) float32 RGB in [0, 1], and with depth a fourth channel, the
+    depth about the image's median in units of DEPTH_SCALE_MM, clipped to +-DEPTH_CLIP, 0 where missing."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ConfigError(f"rgb: expected an (H, W, 3) uint8 image, got {rgb.dtype} of shape {rgb.shape}")
-    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+    image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+    if depth is None:
+        return image
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.shape != rgb.shape[:2]:
+        raise ConfigError(f"depth: expected the rgb image's shape {rgb.shape[:2]}, got {depth.shape}")
+    valid = depth > 0
+    channel = np.zeros_like(depth)
+    if valid.any():
+        channel[valid] = np.clip((depth[valid] - np.median(depth[valid])) / DEPTH_SCALE_MM, -DEPTH_CLIP, DEPTH_CLIP)
+    return torch.cat([image, torch.from_numpy(channel)[None]])
+
+
+def frame_tensor(frame, config: MaskRCNNConfig) -> torch.Tensor:
+    """``image_tensor`` of a frame (rgb, and depth for an 'rgbd' network). Raises ConfigError naming
+    the image when one is missing."""
+    if frame.rgb is None:
+        raise ConfigError(f"scene {frame.scene_id} image {frame.im_id}: no rgb image for Mask R-CNN")
+    if config.inputs == "rgbd" and frame.depth is None:
+        raise ConfigError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for the RGB-D Mask R-CNN")
+    return image_tensor(frame.rgb, frame.depth if config.inputs == "rgbd" else None)
 
 
 @torch.no_grad()
-def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, score_threshold: float = 0.5,
-            mask_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
-    """Segment one image. Args: rgb (H, W, 3) uint8; score_threshold in [0, 1]; mask_threshold: on
-    the mask probability. Returns: (obj_id, score, mask (H, W) bool) per detection, best first;
-    empty when nothing is detected."""
+def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, depth: np.ndarray | None = None,
+            score_threshold: float = 0.5, mask_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
+    """Segment one image. Args: rgb (H, W, 3) uint8; depth (H, W) mm (needed by an 'rgbd' network,
+    ignored otherwise); score_threshold in [0, 1]; mask_threshold: on the mask probability.
+    Returns: (obj_id, score, mask (H, W) bool) per detection, best first; empty when nothing is detected."""
+    if config.inputs == "rgbd" and depth is None:
+        raise ConfigError("predict: this Mask R-CNN takes RGB-D input; pass the depth image")
     model.eval()
-    out = {k: v.cpu() for k, v in model([rgb_to_tensor(rgb).to(next(model.parameters()).device)])[0].items()}
+    image = image_tensor(rgb, depth if config.inputs == "rgbd" else None)
+    out = {k: v.cpu() for k, v in model([image.to(next(model.parameters()).device)])[0].items()}
     to_obj = config.class_to_obj()
     dets = []
     for label, score, mask in zip(out["labels"].tolist(), out["scores"].tolist(), out["masks"]):
@@ -285,10 +380,10 @@ def predict_dataset(dataset: BopDataset, checkpoint: str | Path, out: str | Path
     segs = []
     frames = dataset.frames(scene_ids, load_masks=False)
     for frame in tqdm(frames, desc="segmenting", unit="image", disable=not progress):
-        if frame.rgb is None:
-            raise BopFormatError(dataset.scene_dir(frame.scene_id) / "rgb", f"no rgb image for image {frame.im_id}")
+        if frame.rgb is None or (config.inputs == "rgbd" and frame.depth is None):
+            raise BopFormatError(dataset.scene_dir(frame.scene_id), f"no rgb or depth image for image {frame.im_id}")
         start = time.perf_counter()
-        dets = predict(model, config, frame.rgb, score_threshold)
+        dets = predict(model, config, frame.rgb, frame.depth, score_threshold)
         elapsed = time.perf_counter() - start
         segs += [Segmentation.from_mask(frame.scene_id, frame.im_id, o, s, m, elapsed) for o, s, m in dets]
     write_segmentations(out, segs)

@@ -139,7 +139,9 @@ class MaskRCNNMasks(MaskSource):
             return []
         if frame.rgb is None:
             raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no rgb image for Mask R-CNN")
-        dets = predict(self.model, self.config, frame.rgb, self.score_threshold)
+        if self.config.inputs == "rgbd" and frame.depth is None:
+            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for the RGB-D Mask R-CNN")
+        dets = predict(self.model, self.config, frame.rgb, frame.depth, self.score_threshold)
         return _ranked([Detection(o, m, s) for o, s, m in dets if o in wanted])
 
 

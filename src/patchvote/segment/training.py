@@ -21,8 +21,8 @@ from tqdm import tqdm
 
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import CheckpointError, ConfigError
-from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, load_segmenter, load_weights_file,
-                                        rgb_to_tensor, save_segmenter)
+from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, frame_tensor, initialise, load_segmenter,
+                                        save_segmenter)
 
 __all__ = ["TrainOptions", "frame_targets", "augment", "train_segmenter"]
 
@@ -92,15 +92,15 @@ def frame_targets(frame: Frame, class_of: dict[int, int], min_visib: float = 0.1
 
 def augment(image: torch.Tensor, target: dict[str, torch.Tensor], gen: torch.Generator, jitter: float = 0.3,
             flip: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Colour jitter and horizontal flip. Args: image (3, H, W) float in [0, 1]; target as
-    frame_targets. Returns: the augmented pair (new tensors)."""
+    """Colour jitter (of the RGB channels) and horizontal flip. Args: image (C, H, W) float, RGB in
+    [0, 1] first; target as frame_targets. Returns: the augmented pair (new tensors)."""
     if jitter > 0:
         b, c, s = (1 + jitter * (2 * torch.rand(3, generator=gen) - 1)).tolist()
-        image = image * b
-        mean = image.mean()
-        image = (image - mean) * c + mean
-        grey = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None]
-        image = ((image - grey) * s + grey).clamp_(0, 1)
+        rgb = image[:3] * b
+        mean = rgb.mean()
+        rgb = (rgb - mean) * c + mean
+        grey = (0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2])[None]
+        image = torch.cat([((rgb - grey) * s + grey).clamp_(0, 1), image[3:]])
     if flip and torch.rand(1, generator=gen).item() < 0.5:
         w = image.shape[-1]
         image = image.flip(-1)
@@ -119,8 +119,8 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
           progress: bool = True) -> TrainState:
     """Train (or resume training) a Mask R-CNN on the frames of ``dataset`` and checkpoint it to ``out``.
 
-    Args: config: the network (ignored when resuming: the checkpoint's is used); weights: a
-    torchvision-compatible state dict to fine-tune from; resume: continue the checkpoint in ``out``;
+    Args: config: the network (ignored when resuming: the checkpoint's is used); weights: what to
+    start from, None (scratch), 'imagenet', 'coco' or a state dict file (see maskrcnn.initialise); resume: continue the checkpoint in ``out``;
     scene_ids: restrict to these scenes. Returns: the final TrainState.
     Raises ConfigError (an existing ``out`` without ``resume``, no usable frame) or CheckpointError.
     """
@@ -139,9 +139,7 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
         if config is None:
             raise ConfigError("a network configuration is needed to start training")
         model = build_model(config)
-        if weights is not None:
-            reinit = load_weights_file(model, weights)
-            log.info("fine-tuning from %s; re-initialised: %s", weights, ", ".join(reinit) or "nothing")
+        log.info("starting from %s", initialise(model, config, weights))
         optimizer = _optimizer(model, opt)
         state = TrainState(seed=opt.seed, lr=opt.lr, batch=opt.batch)
     class_of = {o: c for c, o in config.class_to_obj().items()}
@@ -167,9 +165,7 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                 images, targets = [], []
                 for i in idx:
                     frame = dataset.frame(*items[i])
-                    if frame.rgb is None:
-                        raise ConfigError(f"{dataset.scene_dir(frame.scene_id)}: image {frame.im_id} has no rgb file")
-                    image, target = augment(rgb_to_tensor(frame.rgb), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels),
+                    image, target = augment(frame_tensor(frame, config), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels),
                                             gen, opt.jitter, opt.flip)
                     images.append(image)
                     targets.append(target)
