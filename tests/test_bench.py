@@ -21,7 +21,8 @@ def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
     models = write_demo_models(root / "models")
     md = root / "docs" / "RESULTS.md"
-    argv = ["bench", "--models", str(models), "--out", str(root / "out"), "--tiny", "--frames", "2", "--ablations",
+    argv = ["bench", "--models", str(models), "--out", str(root / "out"), "--tiny", "--frames", "2", "--segmenter", "train",
+            "--ablations",
             "--results-md", str(md)]
     return root, models, md, argv
 
@@ -36,8 +37,17 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
         assert key in res, key
     assert res["objects"] == [1]
     assert res["command"].startswith("patchvote bench --models")
-    assert set(res["results"]) == {"lm", "lmo", "bin", "bin-merged"}
-    for name, methods in res["results"].items():
+    assert set(res["results"]) == {"lm", "lmo", "lmo-predicted", "bin", "bin-merged"}
+    # the predicted-masks run: a Mask R-CNN trained here on other frames, its masks of the lmo frames
+    seg = res["segmenter"]
+    assert seg["trained_here"] and seg["obj_ids"] == [1] and seg["backbone"] == "efficientnet_lite0" and seg["steps"] > 0
+    assert (Path(seg["checkpoint"]) / "bench_done").is_file()
+    lmo = Path(res["datasets"]["lmo"]["path"])
+    assert len(list(lmo.glob("predicted_masks-*.json"))) == 1
+    predicted = res["results"]["lmo-predicted"]
+    assert set(predicted) == {"3dpvnet", "ppf", "fpfh"} and predicted["3dpvnet"]["n_gt"] == res["results"]["lmo"]["3dpvnet"]["n_gt"]
+    assert all(0 <= s["add"] <= 1 and s["timed_targets"] <= res["datasets"]["lmo"]["instances"] for s in predicted.values())
+    for name, methods in ((n, m) for n, m in res["results"].items() if n != "lmo-predicted"):
         assert set(methods) == {"3dpvnet", "ppf", "fpfh"}
         for m, s in methods.items():
             assert 0 <= s["add"] <= 1 and 0 <= s["ar"] <= 1, (name, m)
@@ -62,8 +72,9 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     table = res["table"]
     assert table in printed
     rows = [line.split() for line in table.splitlines()[2:]]
-    assert [(r[0], r[1]) for r in rows] == [(d, m) for d in ("lm", "lmo", "bin", "bin-merged") for m in ("3dpvnet", "ppf", "fpfh")]
-    assert res["object_table"] in printed and len(res["object_table"].splitlines()) == 2 + 4  # one object, 4 runs
+    runs = ("lm", "lmo", "lmo-predicted", "bin", "bin-merged")
+    assert [(r[0], r[1]) for r in rows] == [(d, m) for d in runs for m in ("3dpvnet", "ppf", "fpfh")]
+    assert res["object_table"] in printed and len(res["object_table"].splitlines()) == 2 + 5  # one object, 5 runs
     # ablations: the three variants and the k sweep, k = 0 being the no-fusion variant itself
     abl = res["ablations"]
     assert list(abl["variants"])[:3] == ["k = 0 (no neighbouring patches)", "concatenation", "WNFF"]
@@ -75,7 +86,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert all(v["train_seconds"] > 0 for v in abl["variants"].values())
     # RESULTS.md with the command, machine, table and figures
     text = md.read_text()
-    assert res["command"] in text and res["machine"]["cpu"] in text
+    assert res["command"] in text and res["machine"]["cpu"] in text and f"`{seg['checkpoint']}`" in text
     assert bench.format_bench_table(res, markdown=True) in text
     assert bench.format_object_table(res, markdown=True) in text
     v = res["training"]["main"]["1"]["validation"]  # the votes' validation, per object, on the page

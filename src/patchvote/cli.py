@@ -608,6 +608,9 @@ def _add_bench(sub) -> None:
                    help="the results page to write (default OUT/RESULTS.md; e.g. docs/RESULTS.md to publish)")
     p.add_argument("--workers", type=int, default=1, help="estimation processes")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--segmenter", help="adds the run lmo-predicted, with masks from this Mask R-CNN checkpoint "
+                                       "(`patchvote segment train`), or 'train' to train one on synthetic frames first")
+    p.add_argument("--segmenter-minutes", type=float, default=60.0, help="training budget of --segmenter train (default 60)")
     p.set_defaults(run=_run_bench)
 
 
@@ -619,6 +622,6 @@ def _run_bench(args) -> int:
     cfg = BenchConfig(args.models, args.out, tuple(args.objects) if args.objects else None, args.frames, args.epochs,
                       tuple(m.strip() for m in args.methods.split(",") if m.strip()), args.ablations,
                       tuple(args.k_sweep) if args.k_sweep else None, args.ablation_object, args.tiny,
-                      args.results_md or None, args.scene_gt, args.workers, args.seed)
+                      args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes)
     run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
     return 0

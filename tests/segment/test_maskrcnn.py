@@ -68,6 +68,8 @@ def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp
                   progress=False)
     assert (state.epoch, state.epoch_images, state.step) == (1, 2, 3)
     assert load_segmenter(folder)[2] == state
+    # past 3/4 of its time limit the rate is divided by 10 even before an epoch of lr_steps
+    assert load_segmenter(folder, with_optimizer=True)[3]["param_groups"][0]["lr"] == pytest.approx(6e-4 * 0.1 * 3 / 100)
     state = train_segmenter(BopDataset(tiny_dataset), folder, None, TrainOptions(epochs=2, batch=2, lr_steps=(1,)), resume=True,
                   progress=False)
     assert (state.epoch, state.epoch_images, state.step) == (2, 0, 4)

@@ -16,8 +16,10 @@ Stages, each reused when its output is present and complete, so a killed run res
    The targets (``test_targets_bop19.json``) are restricted to the benchmarked objects; the generator's
    own list is kept as ``test_targets_all.json``.
 2. Training (``OUT/checkpoints/CONFIG_HASH/obj_XXXXXX``): 3DPVNet per object, resumed or reused,
-   ``workers`` objects at a time.
-3. Estimation (``OUT/results/DATASET/METHOD-HASH/METHOD_DATASET-test.csv``, GT visible masks), with
+   ``workers`` objects at a time; with ``segmenter``, the Mask R-CNN of the ``lmo-predicted`` run
+   (:mod:`patchvote.bench.segmentation`) and its masks of the ``lmo`` frames.
+3. Estimation (``OUT/results/RUN/METHOD-HASH/METHOD_DATASET-test.csv``, GT visible masks but for
+   ``bin-merged`` and ``lmo-predicted``), with
    the runner's per-target timings; HASH names the method's configuration.
 4. Evaluation (``…csv.eval.json``, reused while the CSV is unchanged): ADD(-S)@0.1d, F1, BOP19 AR,
    each accuracy with its 95 % Wilson interval.
@@ -27,7 +29,7 @@ Stages, each reused when its output is present and complete, so a killed run res
 Time per object: the wall time of one target (cutting its cloud from the mask and estimating it),
 seconds, from the runner's ``.timings.jsonl``.
 
-Modules: ``config`` (what is measured), ``data`` (stage 1), ``training`` (2), ``evaluation`` (3, 4),
+Modules: ``config`` (what is measured), ``data`` (stage 1), ``training`` and ``segmentation`` (2), ``evaluation`` (3, 4),
 ``report`` (5); this one runs them (:func:`run_bench`, :func:`run_ablations`).
 """
 from __future__ import annotations
@@ -40,6 +42,7 @@ from patchvote.bench.config import (BASELINES, BIN_INSTANCES, K_SWEEP, LM_MIN_VI
                                     TINY_TRAIN, BenchConfig, config_hash, say)
 from patchvote.bench.data import chosen_objects, dataset_configs, make_datasets, merged_masks, model_ids, restrict_targets
 from patchvote.bench.evaluation import compare, estimate_and_evaluate, method_hash, summary
+from patchvote.bench.segmentation import ensure_segmenter, predicted_masks
 from patchvote.bench.report import format_bench_table, format_object_table, machine_info, make_plots, write_results_md
 from patchvote.bench.training import ablation_configs, ensure_trained, train_config, train_seconds
 from patchvote.bop import io
@@ -78,11 +81,17 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     if "3dpvnet" in cfg.methods:
         results["training"]["main"] = ensure_trained(models, obj_ids, main_root, tcfg, infos, cfg.workers)
 
+    if cfg.segmenter:
+        results["segmenter"] = ensure_segmenter(cfg, obj_ids, out)
+
     results["results"], results["comparison"], evals = {}, {}, {}
     for name, data, masks in RUNS:
+        if masks == "predicted" and not cfg.segmenter:
+            continue
         root = Path(results["datasets"][data]["path"])
         ids = obj_ids[:1] if data == "bin" else obj_ids
-        masks_spec = str(merged_masks(root, ids)) if masks == "merged" else masks
+        masks_spec = {"merged": lambda: str(merged_masks(root, ids)), "gt": lambda: "gt",
+                      "predicted": lambda: str(predicted_masks(root, Path(results["segmenter"]["checkpoint"])))}[masks]()
         results["results"][name] = {}
         for method in (m for m in METHODS if m in cfg.methods):
             source = str(main_root) if method == "3dpvnet" else str(root / "models")

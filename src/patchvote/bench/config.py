@@ -6,18 +6,22 @@ import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
+from pathlib import Path
 
 from patchvote.errors import ConfigError
 
 __all__ = ["RUNS", "DATASET_TITLES", "METHODS", "BASELINES", "LM_MIN_VISIB", "BIN_INSTANCES", "K_SWEEP", "PAPER_TABLE4",
            "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "BenchConfig", "say", "config_hash"]
 
-# What is estimated: (name, dataset, masks); "merged" = one mask per object and image.
-RUNS = (("lm", "lm", "gt"), ("lmo", "lmo", "gt"), ("bin", "bin", "gt"), ("bin-merged", "bin", "merged"))
+# What is estimated: (name, dataset, masks); "merged" = one mask per object and image; "predicted" =
+# the segmenter's masks (only with --segmenter).
+RUNS = (("lm", "lm", "gt"), ("lmo", "lmo", "gt"), ("lmo-predicted", "lmo", "predicted"), ("bin", "bin", "gt"),
+        ("bin-merged", "bin", "merged"))
 
 
 DATASET_TITLES = {"lm": "LM-style (unoccluded)", "lmo": "LM-O-style (occluded)", "bin": "bin-picking (multi-instance)",
-                  "bin-merged": "bin-picking, one mask for all instances"}
+                  "bin-merged": "bin-picking, one mask for all instances",
+                  "lmo-predicted": "LM-O-style, predicted masks"}
 
 
 METHODS = ("3dpvnet", "ppf", "fpfh")
@@ -69,7 +73,9 @@ class BenchConfig:
     ablations: also run Table 4 and the k sweep (on ``lmo``, object ``ablation_object``, default the
     first of ``objects``); k_sweep: the k values (None: K_SWEEP, or 0 and the
     configured k with ``tiny``); tiny: the tiny training configuration
-    (TINY_TRAIN); results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
+    (TINY_TRAIN); segmenter: a Mask R-CNN checkpoint folder, or 'train' to train one (see
+    patchvote.bench.segmentation), whose masks the ``lmo-predicted`` run uses (None: no such run);
+    segmenter_minutes: the training budget of 'train'; results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
     ``lmo`` layout (None: MODELS/../test/000002/scene_gt.json when it exists); workers: estimation
     processes; seed: data seed.
     """
@@ -88,6 +94,8 @@ class BenchConfig:
     scene_gt: str | None = None
     workers: int = 1
     seed: int = 0
+    segmenter: str | None = None
+    segmenter_minutes: float = 60.0
 
     def check(self) -> None:
         if self.frames < 1:
@@ -98,6 +106,11 @@ class BenchConfig:
             raise ConfigError(f"bench: --methods: expected some of {','.join(METHODS)}, got {','.join(self.methods) or 'none'}")
         if self.k_sweep is not None and (not self.k_sweep or any(k < 0 for k in self.k_sweep)):
             raise ConfigError(f"bench: --k-sweep values must be >= 0, got {self.k_sweep}")
+        if self.segmenter not in (None, "train") and not (Path(self.segmenter) / "config.json").is_file():
+            raise ConfigError(f"bench: --segmenter {self.segmenter}: not a checkpoint folder of `patchvote segment train` "
+                              "(no config.json); or pass 'train'")
+        if self.segmenter_minutes <= 0:
+            raise ConfigError(f"bench: --segmenter-minutes must be > 0, got {self.segmenter_minutes}")
         if self.workers < 1:
             raise ConfigError(f"bench: --workers must be >= 1, got {self.workers}")
 

@@ -176,6 +176,15 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
     return out
 
 
+def _segmenter_words(seg: dict | None) -> str:
+    if not seg:
+        return "."
+    how = ("trained by this benchmark" if seg["trained_here"] else "given by --segmenter") + \
+          f", {seg['backbone']} on {seg['inputs'].upper()}, {seg['steps']} steps ({seg['images_seen']} images)"
+    return (f"; but for the run `lmo-predicted`, which gets the masks a Mask R-CNN predicts on the `lmo` frames "
+            f"(`{seg['checkpoint']}`, {how}), as a user without ground truth would.")
+
+
 def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     """The RESULTS.md page: command, machine, date, the data, the table, ablations and the figures
     (copied to PATH's folder/img/PAGE/, so that two pages in one folder keep their own figures)."""
@@ -199,7 +208,7 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         "## Data", "",
         f"Synthetic BOP datasets rendered from the models in `{c['models']}` (depth with structured-light noise), "
         f"objects {', '.join(map(str, results['objects']))}. Every method gets the same frames and the same ground-truth "
-        "visible masks, so the table compares pose estimation alone.", "",
+        "visible masks, so the table compares pose estimation alone" + _segmenter_words(results.get("segmenter")), "",
         "| dataset | images | targets | GT instances | mean visib. | min visib. | how |", "|---|---|---|---|---|---|---|",
     ]
     how = {"lm": f"objects on a table, 2 distractors, camera 45-85 deg above it; only targets >= {LM_MIN_VISIB:g} visible",

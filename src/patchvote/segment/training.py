@@ -28,6 +28,8 @@ __all__ = ["TrainOptions", "frame_targets", "augment", "train_segmenter"]
 
 log = logging.getLogger(__name__)
 
+TIME_DECAY = 0.75  # with a time limit, the fraction of it after which the rate is divided by 10
+
 
 @dataclass(frozen=True)
 class TrainOptions:
@@ -36,7 +38,9 @@ class TrainOptions:
     3/4 of the epochs when there are at least 4, see ``steps``);
     weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance filter; jitter:
     colour-jitter strength in [0, 1); flip: horizontal flips; seed; time_limit_s: stop (with a
-    checkpoint, resumable mid-epoch) once training has run this long."""
+    checkpoint, resumable mid-epoch) once training has run this long; the rate is then also divided
+    by 10 once ``TIME_DECAY`` of it has passed, if no epoch of ``steps`` came first, so that a budget
+    shorter than the epochs still ends at the low rate."""
 
     epochs: int = 12
     batch: int = 2
@@ -170,6 +174,8 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                     images.append(image)
                     targets.append(target)
                 decay = 0.1 ** sum(epoch >= e for e in opt.steps)
+                if decay == 1 and opt.time_limit_s is not None and time.monotonic() - start > TIME_DECAY * opt.time_limit_s:
+                    decay = 0.1
                 for g in optimizer.param_groups:
                     g["lr"] = opt.lr * decay * min(1.0, (state.step + 1) / max(opt.warmup_steps, 1))
                 losses = model(images, targets)

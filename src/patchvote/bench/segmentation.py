@@ -1,0 +1,71 @@
+"""Stage 2b, segmentation: the Mask R-CNN whose predicted masks the ``lmo-predicted`` run uses, so
+the report shows what a user without ground-truth masks gets.
+
+``--segmenter CKPT`` takes a checkpoint of ``patchvote segment train``; ``--segmenter train`` trains
+one here (EfficientNet-Lite0-FPN from ImageNet, RGB) on ``SEGMENTER_SCENES`` x 4 random-layout
+synthetic frames of the benchmarked objects (``OUT/data/segment-train``, another seed than the test
+frames), for ``segmenter_minutes`` of wall time at most (``OUT/segmenter``, resumed when
+interrupted, reused once finished). Its masks for a dataset's frames are written once to
+``ROOT/predicted_masks-HASH.json`` (HASH: the checkpoint's weights).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from patchvote.bench.config import BenchConfig, config_hash, say
+from patchvote.bop.dataset import BopDataset
+from patchvote.errors import ConfigError
+
+__all__ = ["SEGMENTER_SCENES", "SEGMENTER_TRAIN", "ensure_segmenter", "predicted_masks"]
+
+SEGMENTER_SCENES = 200
+SEGMENTER_SEED = 11
+DONE = "bench_done"  # written when --segmenter train has finished, so a re-run does not train on
+# The network and schedule of --segmenter train (docs/DECISIONS.md, "Mask R-CNN from ImageNet weights").
+SEGMENTER_TRAIN = dict(min_size=400, max_size=533, roi_batch=64, epochs=8, lr_steps=(6,))
+
+
+def ensure_segmenter(cfg: BenchConfig, obj_ids: tuple[int, ...], out: Path) -> dict:
+    """The checkpoint folder of the bench's segmenter, trained first when ``cfg.segmenter`` is 'train'.
+    Returns: what the page says of it (checkpoint, backbone, inputs, obj_ids, epochs, steps, ...). Raises ConfigError when the
+    checkpoint does not segment every benchmarked object."""
+    from patchvote.segment.maskrcnn import MaskRCNNConfig, load_segmenter
+    from patchvote.segment.training import TrainOptions, train_segmenter
+    from patchvote.synth.scenes import SynthConfig, generate_dataset
+
+    trained_here = cfg.segmenter == "train"
+    folder = out / "segmenter" if trained_here else Path(cfg.segmenter)
+    if trained_here and not (folder / DONE).is_file():
+        data = out / "data" / "segment-train"
+        if not data.is_dir():
+            generate_dataset(cfg.models, data, SynthConfig(scenes=2 if cfg.tiny else SEGMENTER_SCENES, images=4,
+                                                           objects=obj_ids, seed=SEGMENTER_SEED))
+        t = SEGMENTER_TRAIN
+        config = MaskRCNNConfig("efficientnet_lite0", obj_ids, min_size=t["min_size"], max_size=t["max_size"], frozen_bn=True,
+                                trainable_layers=3, roi_batch=t["roi_batch"])
+        opts = TrainOptions(epochs=1 if cfg.tiny else t["epochs"], lr_steps=() if cfg.tiny else t["lr_steps"],
+                            time_limit_s=60 * cfg.segmenter_minutes)
+        resume = (folder / "config.json").exists()
+        say(f"segmenter: Mask R-CNN on {data}, at most {cfg.segmenter_minutes:g} min -> {folder}")
+        train_segmenter(BopDataset(data), folder, None if resume else config, opts, weights=None if resume else "imagenet",
+                        resume=resume)
+        (folder / DONE).write_text("training finished: its epochs or its time limit\n")
+    _, config, state, _ = load_segmenter(folder)
+    missing = sorted(set(obj_ids) - set(config.obj_ids))
+    if missing:
+        raise ConfigError(f"bench: --segmenter {folder} segments objects {list(config.obj_ids)}, not {missing}")
+    return {"checkpoint": str(folder), "backbone": config.backbone, "inputs": config.inputs, "obj_ids": list(config.obj_ids),
+            "epochs": state.epoch, "steps": state.step, "images_seen": state.step * state.batch, "trained_here": trained_here}
+
+
+def predicted_masks(root: Path, checkpoint: Path) -> Path:
+    """ROOT/predicted_masks-HASH.json, the checkpoint's detections on every frame of the dataset
+    (written once; atomically)."""
+    from patchvote.segment.maskrcnn import predict_dataset
+    from patchvote.train.checkpoint import file_sha256
+
+    path = root / f"predicted_masks-{config_hash(file_sha256(checkpoint / 'weights.safetensors'))}.json"
+    if not path.is_file():
+        say(f"segment {root} with {checkpoint} -> {path}")
+        predict_dataset(BopDataset(root), checkpoint, path)
+    return path
