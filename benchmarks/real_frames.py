@@ -1,8 +1,11 @@
 """The real frames of ../shared/data/real through the CLI (docs/REAL.md): ``patchvote estimate --masks
 plane`` on each dataset, then ``patchvote show --no-gt``; prints, per frame and mode, every pose's score
 and depth-to-model distance (SurfaceCheck) and the time, and writes the overlays as JPEG for the docs.
+With ``--segmenter`` (a Mask R-CNN of LM-O objects), also ``patchvote segment predict`` on the LM
+frame: the predicted masks drawn over it, and the poses estimated from them (``--masks SEGM.json``).
 
-    python benchmarks/real_frames.py --cup CKPTS [--lm CKPTS --lm-objects 6] [--work DIR] [--img docs/img/REAL]
+    python benchmarks/real_frames.py --cup CKPTS [--lm CKPTS --lm-objects 6] [--segmenter CKPT]
+        [--work DIR] [--img docs/img/REAL]
 """
 from __future__ import annotations
 
@@ -15,7 +18,10 @@ from pathlib import Path
 
 import cv2
 
+from patchvote.bop.dataset import BopDataset
 from patchvote.cli import main as cli
+from patchvote.segment.coco import rle_decode
+from patchvote.show import mask_overlay
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
@@ -54,11 +60,49 @@ def one(name: str, dataset: Path, ckpts: str, objects: str, instances: int, mode
     return rows
 
 
+def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objects: str, work: Path, img: Path,
+              models: str | None) -> list[str]:
+    """The segmenter's masks of every frame drawn over it; with checkpoints, the poses from those masks."""
+    tag = f"{name}-maskrcnn"
+    shutil.rmtree(work / tag, ignore_errors=True)
+    (work / tag).mkdir(parents=True)
+    segm = work / tag / "segm.json"
+    run(["segment", "predict", "--dataset", str(dataset), "--checkpoint", segmenter, "--out", str(segm)])
+    dets = json.loads(segm.read_text())
+    rows = []
+    img.mkdir(parents=True, exist_ok=True)
+    for frame in BopDataset(dataset).frames(load_masks=False):
+        mine = sorted((d for d in dets if (d["scene_id"], d["image_id"]) == (frame.scene_id, frame.im_id)), key=lambda d: -d["score"])
+        drawn = mask_overlay(frame.rgb, [(f"obj {d['category_id']} {d['score']:.2f}", rle_decode(d["segmentation"]).astype(bool))
+                                         for d in mine])
+        jpg = img / f"{tag}_{frame.scene_id:06d}_{frame.im_id:06d}.jpg"
+        cv2.imwrite(str(jpg), cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 88])
+        found = ", ".join(f"{d['category_id']} ({d['score']:.2f}, {rle_decode(d['segmentation']).sum()} px)" for d in mine)
+        print(f"{name} {frame.scene_id}/{frame.im_id}: {len(mine)} masks: {found or 'none'} -> {jpg}")
+    if ckpts:
+        csv = work / tag / f"3dpvnet_{name}-test.csv"
+        run(["estimate", "--dataset", str(dataset), "--checkpoints", ckpts, "--objects", objects, "--masks", str(segm),
+             "--out", str(csv), "--quiet"])
+        show = ["show", "--dataset", str(dataset), "--results", str(csv), "--out", str(work / tag / "show"), "--no-gt", "--quiet"]
+        run(show + (["--models", models] if models else []))
+        index = json.loads((work / tag / "show" / "index.json").read_text())
+        for e in index["images"]:
+            jpg = img / f"{tag}-poses_{e['scene_id']:06d}_{e['im_id']:06d}.jpg"
+            cv2.imwrite(str(jpg), cv2.imread(str(work / tag / "show" / e["png"])), [cv2.IMWRITE_JPEG_QUALITY, 88])
+            poses = ", ".join(f"obj {p['obj_id']}: {p['score']:.2f}/" + ("–" if p["surface_mm"] is None else f"{p['surface_mm']:.1f}")
+                              for p in e["poses"])
+            rows.append(f"| {name} {e['scene_id']}/{e['im_id']} | predicted masks | {len(e['poses'])} | "
+                        f"{sum(p['surface_mm'] is not None and p['surface_mm'] < 3.0 for p in e['poses'])} | {poses} | - | {jpg.name} |")
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cup", required=True, help="checkpoints of the IC-BIN cup (object 1)")
     p.add_argument("--lm", help="checkpoints of LM objects, for lm-scene6")
     p.add_argument("--lm-objects", default="6")
+    p.add_argument("--segmenter", help="a Mask R-CNN checkpoint of LM-O objects (patchvote segment train), for lm-scene6")
+    p.add_argument("--segmenter-objects", default="1,5,6,9", help="the objects estimated from its masks")
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_real"))
     p.add_argument("--img", type=Path, default=Path("docs/img/REAL"))
     a = p.parse_args()
@@ -70,6 +114,8 @@ def main() -> None:
         rows += one("icbin", REAL / "icbin-cups", a.cup, "1", 12, mode, a.work, a.img, None)
     if a.lm:  # its models are LM-O's: ../../lmo/models from the dataset's folder
         rows += one("lm6", REAL / "lm-scene6", a.lm, a.lm_objects, 1, "components", a.work, a.img, "../../lmo/models")
+    if a.segmenter:
+        rows += predicted("lm6", REAL / "lm-scene6", a.segmenter, a.lm, a.segmenter_objects, a.work, a.img, "../../lmo/models")
     print("\n".join(rows))
 
 

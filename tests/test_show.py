@@ -17,7 +17,7 @@ from patchvote.bop.results import ResultRow, write_results
 from patchvote.errors import EstimationError, PatchvoteError
 from patchvote.estimate import FrameContext, PatchVoteEstimator
 from patchvote.segment.masks import object_cloud
-from patchvote.show import CORRECT, UNKNOWN, WRONG, show_results, vote_picture
+from patchvote.show import CORRECT, PALETTE, UNKNOWN, WRONG, mask_overlay, show_results, vote_picture
 from patchvote.synth.scenes import SynthConfig, generate_dataset
 
 SHIFT = 0.3  # of the diameter
@@ -191,3 +191,15 @@ def test_legend_is_capped(dataset):
     few = overlay(frame.rgb, frame.K, renderer, rows[:3], verdicts[:3])
     many = overlay(frame.rgb, frame.K, renderer, rows, verdicts, legend=12)
     assert few.shape[0] == 480 + 3 * 18 + 8 and many.shape[0] == 480 + 12 * 18 + 8
+
+
+def test_mask_overlay_tints_each_mask_in_its_colour():
+    image = np.full((60, 80, 3), 100, np.uint8)
+    a, b = np.zeros((60, 80), bool), np.zeros((60, 80), bool)
+    a[10:30, 10:30], b[35:55, 40:70] = True, True
+    out = mask_overlay(image, [("obj 1 0.90", a), ("obj 5 0.70", b)], alpha=0.5)
+    assert out.shape == image.shape and out.dtype == np.uint8
+    np.testing.assert_array_equal(out[20, 20], ((100 + np.array(PALETTE[0])) / 2).astype(np.uint8))  # inside, tinted
+    np.testing.assert_array_equal(out[45, 55], ((100 + np.array(PALETTE[1])) / 2).astype(np.uint8))
+    np.testing.assert_array_equal(out[5, 75], image[5, 75])  # outside every mask, untouched
+    np.testing.assert_array_equal(image, 100)  # the input is not drawn on

@@ -34,11 +34,14 @@ from patchvote.metrics import check_rows, match_greedy
 from patchvote.pose_error import add_or_adi
 from patchvote.synth.render import Renderer
 
-__all__ = ["colormap_depth", "PoseVerdict", "judge", "overlay", "show_results", "SurfaceCheck", "VotePicture",
+__all__ = ["colormap_depth", "PoseVerdict", "judge", "overlay", "mask_overlay", "show_results", "SurfaceCheck", "VotePicture",
            "vote_picture", "BASIN_DEG", "BASIN_D"]
 
 # Colours, RGB.
 CORRECT, WRONG, UNKNOWN, GT = (40, 220, 40), (235, 40, 40), (250, 210, 0), (235, 235, 235)
+# Distinct colours for the masks of one image (matplotlib's tab10), RGB.
+PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194),
+           (127, 127, 127), (188, 189, 34), (23, 190, 207))
 BASIN_DEG, BASIN_D = 15.0, 0.1  # the ICP basin: rotation error deg, translation error / d
 
 
@@ -158,6 +161,22 @@ def overlay(image: np.ndarray, K: np.ndarray, renderer: Renderer, rows: list[Res
     for i, (text, colour) in enumerate(lines):
         _text(band, text, (6, row_h * (i + 1)), colour, outline=False)
     return np.vstack([img, band])
+
+
+def mask_overlay(image: np.ndarray, masks: list[tuple[str, np.ndarray]], alpha: float = 0.45) -> np.ndarray:
+    """Draw masks over an image: each (label, mask (H, W) bool) filled translucent (``alpha``) in its
+    own colour, outlined, labelled at its top-left. Args: image (H, W, 3) uint8 RGB.
+    Returns: (H, W, 3) uint8 RGB."""
+    img = np.ascontiguousarray(image.copy())
+    for i, (label, mask) in enumerate(masks):
+        colour = PALETTE[i % len(PALETTE)]
+        img[mask] = ((1 - alpha) * img[mask] + alpha * np.array(colour)).astype(np.uint8)
+        found = _contours(mask)
+        cv2.drawContours(img, found, -1, colour, 2, cv2.LINE_AA)
+        if found:
+            x, y, _, _ = cv2.boundingRect(np.vstack(found))
+            _text(img, label, (x, max(y - 4, 12)), colour)
+    return img
 
 
 def _text(img: np.ndarray, text: str, at: tuple[int, int], colour: tuple[int, int, int], outline: bool = True) -> None:
