@@ -5,7 +5,8 @@ GT masks on the same targets.
 
 Data: ``patchvote.synth.generate_dataset`` with the LM-O models (../shared/data/lmo): random layouts
 of the objects with 3 distractors on a textured table, structured-light depth noise, the LineMOD
-camera; training set --train-scenes x 4 images (seed 11), held-out set 15 x 4 images (seed 12).
+camera; training set --train-scenes x 4 images (seed 11; --randomise-appearance: SynthConfig's), held-out set
+15 x 4 images (seed 12).
 Training stops at --epochs or at the budget (mid-epoch, resumable), whichever comes first; re-running
 the command reuses the data and the finished checkpoint (WORK/maskrcnn-NAME, one per --name, so
 variants share the data).
@@ -117,6 +118,8 @@ def main() -> None:
     p.add_argument("--backbone", default="efficientnet_lite0")
     p.add_argument("--weights", default="imagenet", help="imagenet | coco | none | a state dict file")
     p.add_argument("--inputs", default="rgb", help="rgb | rgbd")
+    p.add_argument("--randomise-appearance", action="store_true",
+                   help="train on frames with randomised colours and light (WORK/train-randomised)")
     p.add_argument("--trainable-layers", type=int, default=None,
                    help="backbone stages trained (default: 3 with pretrained weights, all otherwise)")
     p.add_argument("--train-scenes", type=int, default=100)
@@ -135,10 +138,12 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     obj_ids = [int(x) for x in a.objects.split(",")]
     a.work.mkdir(parents=True, exist_ok=True)
-    data = {"train": (a.train_scenes, 11), "test": (15, 12)}
-    for name, (scenes, seed) in data.items():
+    train = "train-randomised" if a.randomise_appearance else "train"
+    data = {train: (a.train_scenes, 11, a.randomise_appearance), "test": (15, 12, False)}
+    for name, (scenes, seed, randomise) in data.items():
         if not (a.work / name).is_dir():
-            generate_dataset(LMO / "models", a.work / name, SynthConfig(scenes=scenes, images=4, objects=tuple(obj_ids), seed=seed))
+            generate_dataset(LMO / "models", a.work / name, SynthConfig(scenes=scenes, images=4, objects=tuple(obj_ids), seed=seed,
+                                                                        randomise_appearance=randomise))
     ckpt = a.work / f"maskrcnn-{a.name}"
     weights = None if a.weights == "none" else a.weights
     layers = a.trainable_layers if a.trainable_layers is not None else (3 if weights and a.inputs == "rgb" else None)
@@ -147,7 +152,7 @@ def main() -> None:
     opt = TrainOptions(epochs=a.epochs, batch=a.batch, lr=a.lr, lr_steps=tuple(int(x) for x in a.lr_steps.split(",") if x),
                        time_limit_s=a.budget_min * 60)
     start = time.time()
-    state = train_segmenter(BopDataset(a.work / "train"), ckpt, config, opt, weights=weights,
+    state = train_segmenter(BopDataset(a.work / train), ckpt, config, opt, weights=weights,
                             resume=(ckpt / "config.json").exists())
     wall = time.time() - start
     test = BopDataset(a.work / "test")

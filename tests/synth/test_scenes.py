@@ -137,6 +137,20 @@ def test_deterministic_and_scene_k_independent_of_the_count(models, small_camera
     assert d["test/000000/depth/000000.png"] != a["test/000000/depth/000000.png"]
 
 
+def test_randomised_appearance_changes_colours_only(models, small_camera, tmp_path):
+    cfg = SynthConfig(scenes=1, images=1, instances=2, distractors=0, noise="none", camera=small_camera, seed=5)
+    plain = BopDataset(generate_dataset(models, tmp_path / "plain", cfg))
+    varied = BopDataset(generate_dataset(models, tmp_path / "varied", SynthConfig(**{**cfg.__dict__, "randomise_appearance": True})))
+    a, b = next(plain.frames()), next(varied.frames())
+    np.testing.assert_array_equal(a.depth, b.depth)  # the same layout, camera and geometry
+    masks = [i.mask_visib for i in a.instances]
+    assert len(masks) == len(b.instances) > 2 and all(np.array_equal(m, i.mask_visib) for m, i in zip(masks, b.instances))
+    # each instance's mean colour moved, by its own cast: two copies of one part no longer look alike
+    shift = [b.rgb[m].mean(0) / np.maximum(a.rgb[m].mean(0), 1) for m in masks if m.sum() > 50]
+    assert len(shift) >= 2 and all(np.abs(s - 1).max() > 0.03 for s in shift)
+    assert np.abs(shift[0] - shift[1]).max() > 0.03
+
+
 def test_atomic_overwrite_and_resume(models, small_camera, tmp_path, monkeypatch):
     cfg = SynthConfig(scenes=2, images=1, distractors=1, camera=small_camera, seed=5)
     out = tmp_path / "ds"

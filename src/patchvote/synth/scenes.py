@@ -58,6 +58,9 @@ class SynthConfig:
     layout: "random" or "lmo-gt" (then layout_file is a BOP scene_gt.json). camera: a BOP camera.json
     (None: LineMOD's). distance_mm / elevation_deg: camera ranges (random layout). depth_scale: mm per
     depth-PNG unit (0.1: sub-mm precision, up to 6553 mm). table_mm: half-extent range of the table.
+    randomise_appearance: besides the light direction, ambient level, camera gain and textures every
+    image draws, give each instance its own colour cast (per-channel gain 0.6-1.4), the light its own
+    colour (0.7-1.3 per channel) and the ambient level a wider range (0.15-0.7 instead of 0.3-0.5).
     """
 
     scenes: int = 1
@@ -74,6 +77,7 @@ class SynthConfig:
     elevation_deg: tuple[float, float] = (30.0, 85.0)
     depth_scale: float = 0.1
     table_mm: tuple[float, float] = (450.0, 800.0)
+    randomise_appearance: bool = False
     overwrite: bool = False
 
     def check(self) -> None:
@@ -383,7 +387,14 @@ class _Generator:
         np.copyto(albedo, t_colour, where=on_table[..., None])
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
-        rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5))
+        if self.cfg.randomise_appearance:
+            cast = rng.uniform(0.6, 1.4, (len(insts), 3)).astype(np.float32)
+            seen = obj & ~on_table
+            albedo[seen] = np.clip(albedo[seen] * cast[r.visible[seen]], 0.0, 1.0)
+            rgb = appearance.shade(albedo, normals, light, rng.uniform(0.15, 0.7))
+            rgb = np.clip(rgb * rng.uniform(0.7, 1.3, 3).astype(np.float32), 0.0, 1.0)
+        else:
+            rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5))
         np.copyto(rgb, background, where=(depth == 0)[..., None])
         rgb = appearance.finish_rgb(rgb, rng)
         return rgb, depth.astype(np.float32), r
