@@ -35,13 +35,14 @@ from torchvision.ops import misc as misc_ops
 from tqdm import tqdm
 
 from patchvote.bop import io
-from patchvote.bop.dataset import BopDataset
+from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.segment.coco import Segmentation, write_segmentations
 from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, EfficientNetLiteFPN
 
 __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
-           "load_weights_file", "save_segmenter", "load_segmenter", "image_tensor", "predict", "predict_dataset"]
+           "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "image_tensor", "frame_tensor", "predict",
+           "predict_dataset"]
 
 BACKBONES = ("efficientnet_lite0", "mobilenet", "resnet50")
 INPUTS = ("rgb", "rgbd")
@@ -338,7 +339,7 @@ def image_tensor(rgb: np.ndarray, depth: np.ndarray | None = None) -> torch.Tens
     return torch.cat([image, torch.from_numpy(channel)[None]])
 
 
-def frame_tensor(frame, config: MaskRCNNConfig) -> torch.Tensor:
+def frame_tensor(frame: Frame, config: MaskRCNNConfig) -> torch.Tensor:
     """``image_tensor`` of a frame (rgb, and depth for an 'rgbd' network). Raises ConfigError naming
     the image when one is missing."""
     if frame.rgb is None:
