@@ -101,7 +101,7 @@ def pose_accuracy(root: Path, checkpoints: Path, segm: Path, obj_ids: list[int],
     dataset = BopDataset(root)
     res = {}
     for name, masks in (("gt", "gt"), ("predicted", str(segm))):
-        csv = out / f"3dpvnet-{name}-{segm.stem}_synth-test.csv"
+        csv = out / f"3dpvnet-{name}-{segm.stem.replace('_', '-')}_synth-test.csv"
         estimate_dataset(root, MethodSpec("3dpvnet", str(checkpoints), tuple(obj_ids)), masks, csv)
         ev = evaluate(dataset, read_results(csv), metrics=("add",), progress=False)
         res[name] = {"mean": ev["mean"]["add"]["accuracy"], "pooled": ev["all"]["add"]["accuracy"],
@@ -152,8 +152,12 @@ def main() -> None:
     opt = TrainOptions(epochs=a.epochs, batch=a.batch, lr=a.lr, lr_steps=tuple(int(x) for x in a.lr_steps.split(",") if x),
                        time_limit_s=a.budget_min * 60)
     start = time.time()
-    state = train_segmenter(BopDataset(a.work / train), ckpt, config, opt, weights=weights,
-                            resume=(ckpt / "config.json").exists())
+    if (ckpt / "bench_done").is_file():  # finished: its epochs or its budget
+        state = load_segmenter(ckpt)[2]
+    else:
+        state = train_segmenter(BopDataset(a.work / train), ckpt, config, opt, weights=weights,
+                                resume=(ckpt / "config.json").exists())
+        (ckpt / "bench_done").write_text("training finished\n")
     wall = time.time() - start
     test = BopDataset(a.work / "test")
     segm = a.work / f"segm_test-{a.name}.json"

@@ -4,7 +4,7 @@ and depth-to-model distance (SurfaceCheck) and the time, and writes the overlays
 With ``--segmenter`` (a Mask R-CNN of LM-O objects), also ``patchvote segment predict`` on the LM
 frame: the predicted masks drawn over it, and the poses estimated from them (``--masks SEGM.json``).
 
-    python benchmarks/real_frames.py --cup CKPTS [--lm CKPTS --lm-objects 6] [--segmenter CKPT]
+    python benchmarks/real_frames.py [--cup CKPTS] [--lm CKPTS --lm-objects 6] [--segmenter CKPT]
         [--work DIR] [--img docs/img/REAL]
 """
 from __future__ import annotations
@@ -98,7 +98,7 @@ def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objec
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cup", required=True, help="checkpoints of the IC-BIN cup (object 1)")
+    p.add_argument("--cup", help="checkpoints of the IC-BIN cup (object 1)")
     p.add_argument("--lm", help="checkpoints of LM objects, for lm-scene6")
     p.add_argument("--lm-objects", default="6")
     p.add_argument("--segmenter", help="a Mask R-CNN checkpoint of LM-O objects (patchvote segment train), for lm-scene6")
@@ -110,7 +110,7 @@ def main() -> None:
         sys.exit(f"needs the real frames at {REAL}")
     rows = ["| frame | targets | poses | depth-to-model < 3 mm | score / depth-to-model mm, per pose | s | overlay |",
             "|---|---|---|---|---|---|---|"]
-    for mode in ("components", "whole"):
+    for mode in ("components", "whole") if a.cup else ():
         rows += one("icbin", REAL / "icbin-cups", a.cup, "1", 12, mode, a.work, a.img, None)
     if a.lm:  # its models are LM-O's: ../../lmo/models from the dataset's folder
         rows += one("lm6", REAL / "lm-scene6", a.lm, a.lm_objects, 1, "components", a.work, a.img, "../../lmo/models")
