@@ -277,6 +277,8 @@ def _segment(sub) -> None:
     t.add_argument("--inputs", choices=["rgb", "rgbd"], default="rgb",
                    help="rgbd: a depth channel beside RGB into the first convolution (efficientnet_lite0)")
     t.add_argument("--epochs", type=int, default=12, help="total epochs (a resumed run continues up to this)")
+    t.add_argument("--minutes", type=float, help="stop after this many minutes, with a resumable checkpoint; the rate "
+                                                  "is divided by 10 at 3/4 of them (if no --lr-steps epoch came first)")
     t.add_argument("--batch", type=int, default=2, help="images per step")
     t.add_argument("--lr", type=float, default=6e-4, help="AdamW learning rate")
     t.add_argument("--lr-steps", type=_int_list, default=None,
@@ -319,7 +321,10 @@ def _segment_train(args) -> int:
                                 frozen_bn=weights is not None, inputs=args.inputs,
                                 trainable_layers=3 if weights is not None and args.inputs == "rgb" else None)
     lr_steps = None if args.lr_steps is None else tuple(args.lr_steps)
-    opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed)
+    if args.minutes is not None and args.minutes <= 0:
+        raise ConfigError(f"--minutes: expected a positive number, got {args.minutes}")
+    opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed,
+                        time_limit_s=None if args.minutes is None else 60 * args.minutes)
     state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,
                             scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")

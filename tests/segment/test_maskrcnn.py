@@ -188,3 +188,14 @@ def test_coco_weights_come_from_torchvisions_cache(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="fits the resnet50 backbone, not efficientnet_lite0"):
         light = MaskRCNNConfig("efficientnet_lite0", (1, 2), **SMALL)
         initialise(build_model(light), light, "coco")
+
+
+def test_cli_train_refuses_bad_budget_and_weights(tiny_dataset, tmp_path, capsys):
+    base = ["segment", "train", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "ck"), "--min-size", "120"]
+    assert main(base + ["--minutes", "0"]) == 2
+    assert "--minutes: expected a positive number, got 0" in capsys.readouterr().err
+    assert main(base + ["--backbone", "mobilenet", "--weights", "imagenet"]) == 2
+    assert "fits the efficientnet_lite0 backbone, not mobilenet" in capsys.readouterr().err
+    assert main(base + ["--backbone", "mobilenet", "--inputs", "rgbd"]) == 2
+    assert "needs the efficientnet_lite0 backbone" in capsys.readouterr().err
+    assert not (tmp_path / "ck").exists()  # nothing written
