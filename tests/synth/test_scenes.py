@@ -151,6 +151,15 @@ def test_randomised_appearance_changes_colours_only(models, small_camera, tmp_pa
     assert np.abs(shift[0] - shift[1]).max() > 0.03
 
 
+def test_a_record_without_a_newer_field_means_its_default(models, tmp_path):
+    cfg = SynthConfig(scenes=2, seed=4)
+    record = scenes._config_json(cfg, models)
+    old = {k: v for k, v in record.items() if k != "randomise_appearance"}  # written before the field existed
+    assert scenes.same_config(old, cfg, models) and scenes.same_config(record, cfg, models)
+    assert not scenes.same_config(old, SynthConfig(scenes=2, seed=4, randomise_appearance=True), models)
+    assert not scenes.same_config({**record, "seed": 5}, cfg, models)
+
+
 def test_atomic_overwrite_and_resume(models, small_camera, tmp_path, monkeypatch):
     cfg = SynthConfig(scenes=2, images=1, distractors=1, camera=small_camera, seed=5)
     out = tmp_path / "ds"

@@ -103,7 +103,7 @@ def _visibility(root: Path, targets: list[dict[str, int]]) -> dict:
 
 def make_datasets(cfg: BenchConfig, obj_ids: tuple[int, ...], available: list[int]) -> dict:
     """Generate (or reuse) the three datasets. Returns: name -> record (path, config, targets...)."""
-    from patchvote.synth.scenes import _config_json, generate_dataset
+    from patchvote.synth.scenes import _config_json, generate_dataset, same_config
 
     models = Path(cfg.models)
     out = {}
@@ -111,7 +111,7 @@ def make_datasets(cfg: BenchConfig, obj_ids: tuple[int, ...], available: list[in
         root = Path(cfg.out) / "data" / name
         done = root / "synth_config.json"
         if done.exists():
-            if json.loads(done.read_text()) != _config_json(synth, models):
+            if not same_config(json.loads(done.read_text()), synth, models):
                 raise ConfigError(f"bench: {root} was generated with other options; delete it or choose another --out")
             say(f"data {name}: reusing {root}")
         else:

@@ -492,6 +492,13 @@ def _config_json(cfg: SynthConfig, models_dir: Path) -> dict:
     return json.loads(json.dumps(d))
 
 
+def same_config(stored: dict, cfg: SynthConfig, models_dir: Path) -> bool:
+    """Whether a dataset's synth_config.json record ``stored`` is that of ``cfg``; a field the record
+    lacks (written before the field existed) counts as its default."""
+    defaults = _config_json(SynthConfig(), models_dir)
+    return {**defaults, **stored} == _config_json(cfg, models_dir)
+
+
 def generate_dataset(models_dir: str | Path, out_dir: str | Path, config: SynthConfig = SynthConfig()) -> Path:
     """Write a synthetic BOP dataset.
 
@@ -511,7 +518,7 @@ def generate_dataset(models_dir: str | Path, out_dir: str | Path, config: SynthC
     record = _config_json(config, models_dir)
     if work.exists():
         try:
-            same = json.loads((work / "synth_config.json").read_text()) == record
+            same = same_config(json.loads((work / "synth_config.json").read_text()), config, models_dir)
         except (OSError, json.JSONDecodeError):
             same = False
         if not same:
