@@ -4,7 +4,7 @@ and depth-to-model distance (SurfaceCheck) and the time, and writes the overlays
 With ``--segmenter`` (a Mask R-CNN of LM-O objects), also ``patchvote segment predict`` on the LM
 frame: the predicted masks drawn over it, and the poses estimated from them (``--masks SEGM.json``).
 
-    python benchmarks/real_frames.py [--cup CKPTS] [--lm CKPTS --lm-objects 6] [--segmenter CKPT]
+    python benchmarks/real_frames.py [--cup CKPTS] [--lm CKPTS --lm-objects 6] [--segmenter CKPT ...]
         [--work DIR] [--img docs/img/REAL]
 """
 from __future__ import annotations
@@ -63,7 +63,7 @@ def one(name: str, dataset: Path, ckpts: str, objects: str, instances: int, mode
 def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objects: str, work: Path, img: Path,
               models: str | None) -> list[str]:
     """The segmenter's masks of every frame drawn over it; with checkpoints, the poses from those masks."""
-    tag = f"{name}-maskrcnn"
+    tag = f"{name}-{Path(segmenter).name}"
     shutil.rmtree(work / tag, ignore_errors=True)
     (work / tag).mkdir(parents=True)
     segm = work / tag / "segm.json"
@@ -81,7 +81,7 @@ def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objec
         print(f"{name} {frame.scene_id}/{frame.im_id}: {len(mine)} masks: {found or 'none'} -> {jpg}")
     if ckpts:
         csv = work / tag / f"3dpvnet_{name}-test.csv"
-        run(["estimate", "--dataset", str(dataset), "--checkpoints", ckpts, "--objects", objects, "--masks", str(segm),
+        run(["estimate", "--dataset", str(dataset), "--checkpoints", ckpts, "--objects", objects, "--instances", "1", "--masks", str(segm),
              "--out", str(csv), "--quiet"])
         show = ["show", "--dataset", str(dataset), "--results", str(csv), "--out", str(work / tag / "show"), "--no-gt", "--quiet"]
         run(show + (["--models", models] if models else []))
@@ -96,12 +96,25 @@ def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objec
     return rows
 
 
+def with_models(dataset: Path, models: Path, work: Path) -> Path:
+    """A BOP dataset folder in ``work`` linking ``dataset``'s frames and camera and the models folder
+    ``models`` (the LM frame comes without models; they are LM-O's)."""
+    root = work / f"{dataset.name}-with-models"
+    shutil.rmtree(root, ignore_errors=True)
+    root.mkdir(parents=True)
+    for name in ("camera.json", "test"):
+        (root / name).symlink_to((dataset / name).resolve())
+    (root / "models").symlink_to(models.resolve())
+    return root
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cup", help="checkpoints of the IC-BIN cup (object 1)")
     p.add_argument("--lm", help="checkpoints of LM objects, for lm-scene6")
     p.add_argument("--lm-objects", default="6")
-    p.add_argument("--segmenter", help="a Mask R-CNN checkpoint of LM-O objects (patchvote segment train), for lm-scene6")
+    p.add_argument("--segmenter", nargs="+", default=[],
+                   help="Mask R-CNN checkpoints of LM-O objects (patchvote segment train), for lm-scene6; poses from the first's masks")
     p.add_argument("--segmenter-objects", default="1,5,6,9", help="the objects estimated from its masks")
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_real"))
     p.add_argument("--img", type=Path, default=Path("docs/img/REAL"))
@@ -112,10 +125,11 @@ def main() -> None:
             "|---|---|---|---|---|---|---|"]
     for mode in ("components", "whole") if a.cup else ():
         rows += one("icbin", REAL / "icbin-cups", a.cup, "1", 12, mode, a.work, a.img, None)
-    if a.lm:  # its models are LM-O's: ../../lmo/models from the dataset's folder
-        rows += one("lm6", REAL / "lm-scene6", a.lm, a.lm_objects, 1, "components", a.work, a.img, "../../lmo/models")
-    if a.segmenter:
-        rows += predicted("lm6", REAL / "lm-scene6", a.segmenter, a.lm, a.segmenter_objects, a.work, a.img, "../../lmo/models")
+    lm6 = with_models(REAL / "lm-scene6", REAL.parent / "lmo" / "models", a.work)
+    if a.lm:
+        rows += one("lm6", lm6, a.lm, a.lm_objects, 1, "components", a.work, a.img, None)
+    for i, segmenter in enumerate(a.segmenter):
+        rows += predicted("lm6", lm6, segmenter, a.lm if i == 0 else None, a.segmenter_objects, a.work, a.img, None)
     print("\n".join(rows))
 
 
