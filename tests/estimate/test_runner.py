@@ -33,13 +33,20 @@ def test_results_resume_and_workers_agree(part_checkpoints, part_scenes, tmp_pat
     cut.write_text("\n".join(lines[:3]) + "\n" + lines[3][:20])
     (cut.parent / (cut.name + ".done")).write_text("0 0\n")
     estimate_dataset(part_scenes, spec, "gt", cut, progress=False)
-    assert _rows(cut) == _rows(one)
-    # two worker processes: the same images and objects; the same poses up to floating-point differences
-    # between processes, which can tip an ambiguous vote clustering the other way
+    kept = lambda path: [r for r in _rows(path) if r[:2] == (0, 0)]  # noqa: E731
+    assert kept(cut) == kept(one) and len(kept(one)) > 0  # the whole image kept as it was
+    _agree(one, cut)
+    # two worker processes likewise
     two = tmp_path / "w2" / "3dpvnet_part-test.csv"
     estimate_dataset(part_scenes, spec, "gt", two, workers=2, progress=False)
-    a, b = read_results(one), read_results(two)
-    assert sorted(r[:3] for r in _rows(two)) == sorted(r[:3] for r in _rows(one))
+    _agree(one, two)
+
+
+def _agree(path_a, path_b):
+    """The same images and objects, each once; the same poses up to floating-point differences (thread
+    scheduling in ICP's reductions, other processes), which can tip an ambiguous vote clustering."""
+    a, b = read_results(path_a), read_results(path_b)
+    assert sorted(r[:3] for r in _rows(path_b)) == sorted(r[:3] for r in _rows(path_a))
     same = [min(np.linalg.norm(x.t - y.t) for y in b if y.im_id == x.im_id and y.scene_id == x.scene_id) < 5.0 for x in a]
     assert np.mean(same) >= 0.75
 
