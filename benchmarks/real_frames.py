@@ -2,9 +2,10 @@
 plane`` on each dataset, then ``patchvote show --no-gt``; prints, per frame and mode, every pose's score
 and depth-to-model distance (SurfaceCheck) and the time, and writes the overlays as JPEG for the docs.
 With ``--segmenter`` (a Mask R-CNN of LM-O objects), also ``patchvote segment predict`` on the LM
-frame: the predicted masks drawn over it, and the poses estimated from them (``--masks SEGM.json``).
+frame: the predicted masks drawn over it, and the poses estimated from them (``--masks SEGM.json``);
+with ``--cup-segmenter``, the masks of a cup network on the IC-BIN frames.
 
-    python benchmarks/real_frames.py [--cup CKPTS] [--lm CKPTS --lm-objects 6] [--segmenter CKPT ...]
+    python benchmarks/real_frames.py [--cup CKPTS] [--lm CKPTS --lm-objects 6] [--segmenter CKPT ...] [--cup-segmenter CKPT]
         [--work DIR] [--img docs/img/REAL]
 """
 from __future__ import annotations
@@ -116,6 +117,7 @@ def main() -> None:
     p.add_argument("--segmenter", nargs="+", default=[],
                    help="Mask R-CNN checkpoints of LM-O objects (patchvote segment train), for lm-scene6; poses from the first's masks")
     p.add_argument("--segmenter-objects", default="1,5,6,9", help="the objects estimated from its masks")
+    p.add_argument("--cup-segmenter", help="a Mask R-CNN checkpoint of the IC-BIN cup: its masks of the bin frames")
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_real"))
     p.add_argument("--img", type=Path, default=Path("docs/img/REAL"))
     a = p.parse_args()
@@ -128,6 +130,8 @@ def main() -> None:
     lm6 = with_models(REAL / "lm-scene6", REAL.parent / "lmo" / "models", a.work)
     if a.lm:
         rows += one("lm6", lm6, a.lm, a.lm_objects, 1, "components", a.work, a.img, None)
+    if a.cup_segmenter:
+        rows += predicted("icbin", REAL / "icbin-cups", a.cup_segmenter, None, "1", a.work, a.img, None)
     for i, segmenter in enumerate(a.segmenter):
         rows += predicted("lm6", lm6, segmenter, a.lm if i == 0 else None, a.segmenter_objects, a.work, a.img, None)
     print("\n".join(rows))
