@@ -127,10 +127,7 @@ def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dic
     offered to several objects goes to the one whose best pose scores highest. Per object, the
     ``wanted`` best poses are kept. Returns: estimates grouped by object, best first; skips; timings."""
     try:  # a frame the source finds nothing usable in (no support plane...): a skip, not a failure
-        if masks.name == "plane":
-            detections = masks.masks(frame, set(wanted), counts=dict(wanted))
-        else:
-            detections = masks.masks(frame, set(wanted))
+        detections = masks.masks(frame, set(wanted), counts=dict(wanted))
     except EstimationError as e:
         return [], [Skip(o, str(e)) for o in wanted], []
     by_obj = defaultdict(list)

@@ -41,8 +41,8 @@ from patchvote.segment.coco import Segmentation, write_segmentations
 from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, EfficientNetLiteFPN
 
 __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
-           "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "image_tensor", "frame_tensor", "predict",
-           "predict_dataset"]
+           "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "image_tensor", "missing_input",
+           "frame_tensor", "predict", "predict_dataset"]
 
 BACKBONES = ("efficientnet_lite0", "mobilenet", "resnet50")
 INPUTS = ("rgb", "rgbd")
@@ -339,13 +339,22 @@ def image_tensor(rgb: np.ndarray, depth: np.ndarray | None = None) -> torch.Tens
     return torch.cat([image, torch.from_numpy(channel)[None]])
 
 
+def missing_input(frame: Frame, config: MaskRCNNConfig) -> str | None:
+    """What the network needs of ``frame`` and it lacks (rgb; depth for an 'rgbd' network), in words
+    naming the image; None when nothing is missing."""
+    if frame.rgb is None:
+        return f"scene {frame.scene_id} image {frame.im_id}: no rgb image for Mask R-CNN"
+    if config.inputs == "rgbd" and frame.depth is None:
+        return f"scene {frame.scene_id} image {frame.im_id}: no depth image for the RGB-D Mask R-CNN"
+    return None
+
+
 def frame_tensor(frame: Frame, config: MaskRCNNConfig) -> torch.Tensor:
     """``image_tensor`` of a frame (rgb, and depth for an 'rgbd' network). Raises ConfigError naming
     the image when one is missing."""
-    if frame.rgb is None:
-        raise ConfigError(f"scene {frame.scene_id} image {frame.im_id}: no rgb image for Mask R-CNN")
-    if config.inputs == "rgbd" and frame.depth is None:
-        raise ConfigError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for the RGB-D Mask R-CNN")
+    missing = missing_input(frame, config)
+    if missing:
+        raise ConfigError(missing)
     return image_tensor(frame.rgb, frame.depth if config.inputs == "rgbd" else None)
 
 
@@ -381,8 +390,9 @@ def predict_dataset(dataset: BopDataset, checkpoint: str | Path, out: str | Path
     segs = []
     frames = dataset.frames(scene_ids, load_masks=False)
     for frame in tqdm(frames, desc="segmenting", unit="image", disable=not progress):
-        if frame.rgb is None or (config.inputs == "rgbd" and frame.depth is None):
-            raise BopFormatError(dataset.scene_dir(frame.scene_id), f"no rgb or depth image for image {frame.im_id}")
+        missing = missing_input(frame, config)
+        if missing:
+            raise BopFormatError(dataset.scene_dir(frame.scene_id), missing)
         start = time.perf_counter()
         dets = predict(model, config, frame.rgb, frame.depth, score_threshold)
         elapsed = time.perf_counter() - start

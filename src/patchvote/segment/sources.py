@@ -17,7 +17,7 @@ import numpy as np
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.segment.coco import Segmentation, read_segmentations
-from patchvote.segment.maskrcnn import load_segmenter, predict
+from patchvote.segment.maskrcnn import load_segmenter, missing_input, predict
 from patchvote.segment.plane import PlaneParams, expected_instances, segment_plane
 
 __all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "open_mask_source"]
@@ -45,9 +45,11 @@ class MaskSource(abc.ABC):
     name: str = ""
 
     @abc.abstractmethod
-    def masks(self, frame: Frame, obj_ids: list[int] | set[int]) -> list[Detection]:
+    def masks(self, frame: Frame, obj_ids: list[int] | set[int], counts: dict[int, int] | None = None) -> list[Detection]:
         """Detections of the objects ``obj_ids`` in ``frame``, best score first; [] when none.
-        Masks have the frame's image shape. Raises EstimationError when the frame cannot be used."""
+        ``counts``: obj_id -> the instances asked for (a class-agnostic source scores its segments by
+        them; None: one each). Masks have the frame's image shape. Raises EstimationError when the
+        frame cannot be used."""
 
     def cannot(self, obj_id: int) -> str | None:
         """Why this source can never give masks of ``obj_id``; None when it can."""
@@ -71,7 +73,7 @@ class GtMasks(MaskSource):
 
     name = "gt"
 
-    def masks(self, frame: Frame, obj_ids) -> list[Detection]:
+    def masks(self, frame: Frame, obj_ids, counts=None) -> list[Detection]:
         wanted = set(obj_ids)
         out = []
         for inst in frame.instances:
@@ -98,7 +100,7 @@ class SegmentationFile(MaskSource):
         for s in read_segmentations(self.path):
             self._index.setdefault((s.scene_id, s.image_id), []).append(s)
 
-    def masks(self, frame: Frame, obj_ids) -> list[Detection]:
+    def masks(self, frame: Frame, obj_ids, counts=None) -> list[Detection]:
         wanted, shape = set(obj_ids), _frame_shape(frame)
         out = []
         for s in self._index.get((frame.scene_id, frame.im_id), []):
@@ -133,14 +135,13 @@ class MaskRCNNMasks(MaskSource):
             return None
         return f"{self.checkpoint}: the Mask R-CNN was trained for objects {list(self.config.obj_ids)}, not {obj_id}"
 
-    def masks(self, frame: Frame, obj_ids) -> list[Detection]:
+    def masks(self, frame: Frame, obj_ids, counts=None) -> list[Detection]:
         wanted = set(obj_ids) & set(self.config.obj_ids)
         if not wanted:
             return []
-        if frame.rgb is None:
-            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no rgb image for Mask R-CNN")
-        if self.config.inputs == "rgbd" and frame.depth is None:
-            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for the RGB-D Mask R-CNN")
+        missing = missing_input(frame, self.config)
+        if missing:
+            raise EstimationError(missing)
         dets = predict(self.model, self.config, frame.rgb, frame.depth, self.score_threshold)
         return _ranked([Detection(o, m, s) for o, s, m in dets if o in wanted])
 
