@@ -21,6 +21,7 @@ from patchvote.errors import CheckpointError, ConfigError, EstimationError, Patc
 from patchvote.geometry.camera import check_K, project
 from patchvote.geometry.mesh import Mesh, load_mesh, sample_surface
 from patchvote.geometry.se3 import invert, make_T, transform_points
+from patchvote.geometry.symmetry import near_symmetries
 from patchvote.model.net import PatchVoteNet
 from patchvote.patches import Patches, cut_patches, occupied_voxels
 from patchvote.refine import ModelCloud, refine_icp, scene_cloud
@@ -165,9 +166,13 @@ class EstimatorConfig:
     view of the object, at most this many times m per expected instance (the K-means seeds and
     check points grow with it); hypotheses: cluster centres per expected instance, the best by how
     much of the segment they explain, given a coarse ICP (one stage at 0.1 D, coarse_iterations) and
-    scored; refined: the best coarse hypotheses per expected instance then given the full ICP;
-    inlier: distance / D within which a segment point counts as explained; check_points: segment points used for that; model_points: dense model
-    samples for ICP; score_tolerance: depth agreement / D for the depth-consistency score; duplicate:
+    scored; near_symmetries: the model's near-symmetries (``geometry.symmetry``, ADD-S within
+    near_symmetry_tolerance x D) applied to each instance's best coarse hypothesis, each one more
+    coarse hypothesis (a flat part upside down, a shaft turned about its axis); refined: poses per
+    expected instance given the full ICP: its best coarse hypothesis and the next best of the same
+    instance whose pose differs (ADD up to the symmetries above ``duplicate`` x D); inlier: distance / D
+    within which a segment point counts as explained; check_points: segment points used for that;
+    model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the depth-consistency score; duplicate:
     refined poses closer than this (ADD-S / D) are one instance; seed: patch sampling seed
     (estimates are deterministic)."""
 
@@ -176,7 +181,9 @@ class EstimatorConfig:
     max_patch_factor: float = 2.0
     hypotheses: int = 10
     coarse_iterations: int = 3
-    refined: int = 1
+    refined: int = 2
+    near_symmetries: int = 8
+    near_symmetry_tolerance: float = 0.05
     inlier: float = 0.05
     check_points: int = 200
     model_points: int = 3000
@@ -202,6 +209,7 @@ class TrainedObject:
     symmetries: np.ndarray
     tree: cKDTree
     view_voxels: float
+    near_symmetries: np.ndarray
 
 
 class PatchVoteEstimator(PoseEstimator):
@@ -234,8 +242,9 @@ class PatchVoteEstimator(PoseEstimator):
             pts, nrm = sample_surface(mesh, config.model_points, rng)
             symmetries = np.asarray(info.symmetries, dtype=np.float64).reshape(-1, 4, 4)
             voxel = VOXEL * cfg.patch.radius * info.diameter
+            near = near_symmetries(pts, info.diameter, config.near_symmetry_tolerance, config.near_symmetries, symmetries)
             objects[info.obj_id] = TrainedObject(net, cfg, info, mesh, ModelCloud(pts, nrm, info.diameter), nrm,
-                                               pts[:500], symmetries, cKDTree(pts), occupied_voxels(pts, voxel) / 2)
+                                               pts[:500], symmetries, cKDTree(pts), occupied_voxels(pts, voxel) / 2, near)
         return cls(objects, config)
 
     def check_models(self, dataset) -> None:
@@ -348,8 +357,13 @@ class PatchVoteEstimator(PoseEstimator):
             res = refine_icp(o.cloud, scene, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
                              iterations=self.config.coarse_iterations)
             coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, len(clusters[i].members)))
+        chosen = self._distinct(o, coarse, max_instances, check)
+        for _, T, support in chosen:  # the model's near-symmetries: poses that fit a partial view almost as well
+            for S in o.near_symmetries[: self.config.near_symmetries]:
+                res = refine_icp(o.cloud, scene, T @ S, schedule=COARSE_SCHEDULE, iterations=self.config.coarse_iterations)
+                coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, support))
         hyps = []
-        for _, T, support in self._distinct(o, coarse, self.config.refined * max_instances, check):
+        for _, T, support in self._alternatives(o, coarse, chosen):
             res = refine_icp(o.cloud, scene, T)
             hyps.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, support))
         t3 = time.perf_counter()
@@ -376,6 +390,32 @@ class PatchVoteEstimator(PoseEstimator):
             out.append(hyps[i])
             covered |= inl[i]
         return out
+
+    def _alternatives(self, o: TrainedObject, hyps: list[tuple[float, np.ndarray, int]],
+                      chosen: list[tuple[float, np.ndarray, int]]) -> list[tuple[float, np.ndarray, int]]:
+        """Each chosen hypothesis followed by the best-scoring others of the same instance whose pose
+        differs from those already taken (e.g. a flat part upside down, which occupies the same space):
+        ``refined`` poses per instance at most."""
+        ranked = sorted(hyps, key=lambda h: -h[0])
+        centroid = o.points.mean(axis=0)
+        centres = transform_points(np.array([h[1] for h in ranked]).reshape(-1, 4, 4), centroid[None])[:, 0]
+        out = []
+        for c in chosen:
+            taken = [c]
+            near = np.linalg.norm(centres - transform_points(c[1], centroid[None])[0], axis=1) < o.info.diameter
+            for h in (h for h, close in zip(ranked, near) if close):  # centroids D apart: another instance
+                if len(taken) >= self.config.refined:
+                    break
+                if self._same_instance(o, c[1], h[1]) and not any(self._same_pose(o, h[1], t[1]) for t in taken):
+                    taken.append(h)
+            out += taken
+        return out
+
+    def _same_pose(self, o: TrainedObject, T_a: np.ndarray, T_b: np.ndarray) -> bool:
+        """ADD up to the object's symmetries below ``duplicate`` x D."""
+        b = transform_points(T_b, o.points)
+        d = [np.linalg.norm(transform_points(T_a @ S, o.points) - b, axis=1).mean() for S in o.symmetries]
+        return min(d) < self.config.duplicate * o.info.diameter
 
     def _same_instance(self, o: TrainedObject, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         a = transform_points(T_a, o.points)

@@ -137,3 +137,24 @@ def test_votes_that_agree_on_no_pose_are_a_skip(estimator, part_scenes):
 def test_target_refuses_a_bad_instance_count(bad):
     with pytest.raises(ConfigError, match="max_instances: expected an integer of at least 1"):
         Target(1, cloud=np.zeros((100, 3)), max_instances=bad)
+
+
+def test_a_pose_upside_down_is_turned_back_by_the_near_symmetries(estimator, part_scenes, monkeypatch):
+    """Every vote says the instance is upside down (its pose composed with the part's best
+    near-symmetry): ICP alone keeps that pose; with the near-symmetries tried, the truth wins."""
+    fr, inst = max(_visible(BopDataset(part_scenes)), key=lambda f_i: f_i[1].info.visib_fract)
+    o = estimator.objects[1]
+    assert len(o.near_symmetries) > 0
+    wrong = inst.T_m2c @ o.near_symmetries[0]
+    errors = {}
+    for n in (0, len(o.near_symmetries)):
+        est = PatchVoteEstimator(estimator.objects, EstimatorConfig(near_symmetries=n))
+
+        def vote(obj_id, cloud, max_instances=1, timings=None, est=est):
+            patches, P, w = PatchVoteEstimator.vote(est, obj_id, cloud, max_instances, timings)
+            return patches, np.repeat(wrong[None], len(P), axis=0), w
+
+        monkeypatch.setattr(est, "vote", vote)
+        e = est.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])[0]
+        errors[n] = add_or_adi(e.R, e.t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], o.points, False) / o.info.diameter
+    assert errors[0] > 0.1 and errors[len(o.near_symmetries)] < 0.1, errors
