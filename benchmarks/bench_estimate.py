@@ -1,13 +1,15 @@
 """Time per object of 3DPVNet estimation, split into cloud / patches / network / clustering / ICP
 (p50, p95), and the network's achieved GFLOP/s against a plain torch matmul measured in the same run.
 
-    python benchmarks/bench_estimate.py --checkpoints CKPTS --dataset BOP_DIR [--objects 1,6,10]
+    python benchmarks/bench_estimate.py --checkpoints CKPTS --dataset BOP_DIR [--objects 1,6,10] \
+        [--estimator '{"near_symmetries": 0, "refined": 1}']
 
 Uses the ground-truth visible masks of instances with visib_fract > 0.3.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -15,7 +17,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from patchvote.bop.dataset import BopDataset
-from patchvote.estimate import PatchVoteEstimator, Target
+from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, Target
 from patchvote.segment.masks import object_cloud
 
 
@@ -54,9 +56,10 @@ def main() -> None:
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--objects", default=None, help="comma-separated ids (default: all checkpoints)")
     ap.add_argument("--max-targets", type=int, default=60, help="per object")
+    ap.add_argument("--estimator", default="{}", help="EstimatorConfig fields as JSON (default: the defaults)")
     a = ap.parse_args()
     ids = [int(x) for x in a.objects.split(",")] if a.objects else None
-    est = PatchVoteEstimator.load(a.checkpoints, ids)
+    est = PatchVoteEstimator.load(a.checkpoints, ids, EstimatorConfig(**json.loads(a.estimator)))
     ds = BopDataset(a.dataset)
     stages = ("cloud", "patches", "network", "clustering", "icp")
     per: dict[int, list[dict]] = {o: [] for o in est.obj_ids}

@@ -173,6 +173,31 @@ def test_minutes_scales_the_schedule_and_stops_within_the_budget(part_models, tm
         _train(part_models, tmp_path / "x", cfg, minutes=0)
 
 
+def test_a_resumed_run_spends_what_is_left_of_its_budget(part_models, tmp_path):
+    cfg = tiny(train={"epochs": 1000, "lr_steps": (600, 900)})
+
+    class Killed(Exception):
+        pass
+
+    def kill(line):
+        if line["epoch"] == 2:
+            raise Killed
+
+    with pytest.raises(Killed):  # killed after 3 epochs
+        _train(part_models, tmp_path, cfg, on_epoch=kill)
+    path = tmp_path / "obj_000001" / "metrics.jsonl"
+    log = lambda: [json.loads(line) for line in path.read_text().splitlines()]  # noqa: E731
+    spent = log()[-1]["seconds"]
+    assert len(log()) == 3
+    again = _train(part_models, tmp_path, cfg, resume=True, minutes=spent / 60)  # all of it spent: no epoch more
+    assert again.epochs == 3 and len(log()) == 3
+    more = _train(part_models, tmp_path, cfg, resume=True, minutes=(spent + 5) / 60)  # 5 s more, not a new budget
+    lines = log()
+    assert more.epochs == len(lines) > 3
+    epoch_s = max(b["seconds"] - a["seconds"] for a, b in zip(lines, lines[1:]))
+    assert spent < lines[-1]["seconds"] < spent + 5 + 2 * epoch_s + 2, (spent, lines[-1]["seconds"], epoch_s)
+
+
 def test_budget_epochs():
     from patchvote.train.loop import budget_epochs
 

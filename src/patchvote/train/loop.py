@@ -178,7 +178,8 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     cfg: configuration; resume: continue from ``resume.safetensors`` if present (the configuration
     must equal the saved one); progress: show a progress bar; minutes: a wall-clock budget: after the
     first epoch the schedule is scaled to the epochs that fit (``Config.with_epochs``, saved with the
-    checkpoint, so ``resume`` goes on with it), and training stops early if epochs slow down;
+    checkpoint, so ``resume`` goes on with it), and training stops early if epochs slow down; a
+    resumed run counts the time already logged (its clock, and so its budget, goes on);
     on_epoch: called with each epoch's log line (rank 0).
     Returns: TrainResult. Launched by torchrun (WORLD_SIZE > 1), trains with DDP; rank 0 writes.
     """
@@ -215,13 +216,22 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
 
         writer = SummaryWriter(str(folder / "tensorboard"), purge_step=first)
     log_path = folder / "metrics.jsonl"
+    kept = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["epoch"] < first] if log_path.exists() else []
     if rank == 0 and log_path.exists():  # drop lines of epochs that were logged but not saved
-        kept = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["epoch"] < first]
         log_path.write_text("".join(line + "\n" for line in kept))
+    start -= json.loads(kept[-1])["seconds"] if kept else 0.0  # a resumed run's clock and budget go on
     bar = tqdm(desc=f"train obj {obj_id}", disable=not progress or rank != 0, initial=first, total=cfg.train.epochs, unit="epoch")
     last: dict = {}
     epoch, epoch_s = first, 0.0
     while epoch < cfg.train.epochs:
+        out_of_time = minutes is not None and time.perf_counter() - start + epoch_s > 60 * minutes
+        if world > 1:
+            flag = torch.tensor([int(out_of_time)])
+            dist.broadcast(flag, 0)
+            out_of_time = bool(flag)
+        if out_of_time:
+            log.warning("obj %d: the %.1f-minute budget is spent after %d of %d epochs", obj_id, minutes, epoch, cfg.train.epochs)
+            break
         t_epoch = time.perf_counter()
         for g in optimizer.param_groups:
             g["lr"] = _lr(cfg, epoch)
@@ -266,14 +276,6 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
             if on_epoch is not None:
                 on_epoch({**last, "epochs": cfg.train.epochs})
         epoch += 1
-        out_of_time = minutes is not None and time.perf_counter() - start + epoch_s > 60 * minutes
-        if world > 1:
-            flag = torch.tensor([int(out_of_time)])
-            dist.broadcast(flag, 0)
-            out_of_time = bool(flag)
-        if out_of_time and epoch < cfg.train.epochs:
-            log.warning("obj %d: the %.1f-minute budget is spent after %d of %d epochs", obj_id, minutes, epoch, cfg.train.epochs)
-            break
     bar.close()
     if writer is not None:
         writer.close()
