@@ -42,7 +42,7 @@ def test_format_errors(tmp_path):
     cases = {
         f"2,3,1,0.5,{R},0 0 500\n": "expected 7 columns, got 6",
         f"2,3,1,0.5,{R},0 0,0.1\n": "line 2 column t.*expected 3 values",
-        f"2,3,1,0.5,1 0 0,0 0 500,0.1\n": "line 2 column R.*expected 9 values",
+        "2,3,1,0.5,1 0 0,0 0 500,0.1\n": "line 2 column R.*expected 9 values",
         f"2,x,1,0.5,{R},0 0 500,0.1\n": "line 2.*unparsable",
         f"2,3,1,0.5,{R},0 0 500,0.1\n2,3,5,0.5,{R},0 0 500,0.2\n": "field 'time'.*different times",
     }

@@ -109,7 +109,6 @@ def test_placements_rest_on_the_table_without_overlap(models):
     assert len(placed) == 17 and [p.gt for p in placed] == [True] * 12 + [False] * 5
     discs = []
     for p in placed:
-        body = bodies.get(p.key) or distractors[p.key]
         mesh_pts = transform_points(p.T_m2w, body_vertices(p.key, models))
         assert abs(mesh_pts[:, 2].min()) < 1e-6
         c = p.T_m2w[:2, 3]
