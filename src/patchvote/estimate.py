@@ -172,9 +172,9 @@ class EstimatorConfig:
     expected instance given the full ICP: its best coarse hypothesis and the next best of the same
     instance whose pose differs (ADD up to the symmetries above ``duplicate`` x D); inlier: distance / D
     within which a segment point counts as explained; check_points: segment points used for that;
-    model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the depth-consistency score; duplicate:
-    refined poses closer than this (ADD-S / D) are one instance; seed: patch sampling seed
-    (estimates are deterministic)."""
+    model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the
+    depth-consistency score; duplicate: refined poses closer than this (ADD-S / D) are one instance;
+    seed: patch sampling seed (estimates are deterministic)."""
 
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
     votes_per_patch: int = 0

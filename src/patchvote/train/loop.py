@@ -216,7 +216,8 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
 
         writer = SummaryWriter(str(folder / "tensorboard"), purge_step=first)
     log_path = folder / "metrics.jsonl"
-    kept = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["epoch"] < first] if log_path.exists() else []
+    lines = log_path.read_text().splitlines() if log_path.exists() else []
+    kept = [line for line in lines if line and json.loads(line)["epoch"] < first]
     if rank == 0 and log_path.exists():  # drop lines of epochs that were logged but not saved
         log_path.write_text("".join(line + "\n" for line in kept))
     start -= json.loads(kept[-1])["seconds"] if kept else 0.0  # a resumed run's clock and budget go on
