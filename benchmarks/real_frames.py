@@ -127,7 +127,7 @@ def main() -> None:
             "|---|---|---|---|---|---|---|"]
     for mode in ("components", "whole") if a.cup else ():
         rows += one("icbin", REAL / "icbin-cups", a.cup, "1", 12, mode, a.work, a.img, None)
-    lm6 = with_models(REAL / "lm-scene6", REAL.parent / "lmo" / "models", a.work)
+    lm6 = with_models(REAL / "lm-scene6", REAL.parent / "lmo" / "models", a.work) if a.lm or a.segmenter else None
     if a.lm:
         rows += one("lm6", lm6, a.lm, a.lm_objects, 1, "components", a.work, a.img, None)
     if a.cup_segmenter:

@@ -413,9 +413,8 @@ class PatchVoteEstimator(PoseEstimator):
 
     def _same_pose(self, o: TrainedObject, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         """ADD up to the object's symmetries below ``duplicate`` x D."""
-        b = transform_points(T_b, o.points)
-        d = [np.linalg.norm(transform_points(T_a @ S, o.points) - b, axis=1).mean() for S in o.symmetries]
-        return min(d) < self.config.duplicate * o.info.diameter
+        d = np.linalg.norm(transform_points(T_a @ o.symmetries, o.points) - transform_points(T_b, o.points), axis=-1)
+        return float(d.mean(axis=-1).min()) < self.config.duplicate * o.info.diameter
 
     def _same_instance(self, o: TrainedObject, T_a: np.ndarray, T_b: np.ndarray) -> bool:
         a = transform_points(T_a, o.points)
