@@ -2,6 +2,7 @@
 RESULTS.md, plots, resumption), and its pieces against known answers."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -115,6 +116,20 @@ def test_train_seconds_adds_resumed_segments(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     assert bench.train_seconds(tmp_path) == pytest.approx(16.5)
     assert bench.train_seconds(tmp_path / "none") is None
+
+
+def test_a_noise_preset_retuned_under_its_name_names_another_training(monkeypatch):
+    from patchvote.bench.config import config_hash, training_record
+    from patchvote.bench.evaluation import method_hash
+    from patchvote.synth import noise
+
+    cfg = Config.preset("fast")
+    before = config_hash(training_record(cfg)), method_hash("3dpvnet", cfg)
+    retuned = dataclasses.replace(noise.PRESETS["structured-light"], sigma0_mm=1.0)
+    monkeypatch.setitem(noise.PRESETS, "structured-light", retuned)
+    after = config_hash(training_record(cfg)), method_hash("3dpvnet", cfg)
+    assert before[0] != after[0] and before[1] != after[1]
+    assert training_record(cfg)["noise_model"]["sigma0_mm"] == 1.0
 
 
 def test_ablation_configs():

@@ -10,6 +10,7 @@ from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
 from patchvote.geometry.se3 import transform_points
 from patchvote.synth import scenes
+from patchvote.synth.noise import DepthNoise
 from patchvote.synth.objects import write_demo_models
 from patchvote.synth.render import Renderer
 from patchvote.synth.scenes import SynthConfig, generate_dataset, visib_mask
@@ -157,6 +158,15 @@ def test_a_record_without_a_newer_field_means_its_default(models, tmp_path):
     assert scenes.same_config(old, cfg, models) and scenes.same_config(record, cfg, models)
     assert not scenes.same_config(old, SynthConfig(scenes=2, seed=4, randomise_appearance=True), models)
     assert not scenes.same_config({**record, "seed": 5}, cfg, models)
+
+
+def test_a_record_of_another_version_of_the_noise_preset_is_another_dataset(models):
+    cfg = SynthConfig(scenes=2, seed=4)
+    record = scenes._config_json(cfg, models)
+    assert record["noise_model"]["sigma0_mm"] == DepthNoise.preset("structured-light").sigma0_mm
+    retuned = {**record, "noise_model": {**record["noise_model"], "sigma0_mm": 2 * record["noise_model"]["sigma0_mm"]}}
+    assert not scenes.same_config(retuned, cfg, models)
+    assert not scenes.same_config({k: v for k, v in record.items() if k != "noise_model"}, cfg, models)
 
 
 def test_atomic_overwrite_and_resume(models, small_camera, tmp_path, monkeypatch):

@@ -39,7 +39,7 @@ import datetime
 from pathlib import Path
 
 from patchvote.bench.config import (BASELINES, BIN_INSTANCES, K_SWEEP, LM_MIN_VISIB, METHODS, PAPER_SUFFIX, RUNS,
-                                    TINY_TRAIN, BenchConfig, config_hash, say)
+                                    TINY_TRAIN, BenchConfig, config_hash, say, training_record)
 from patchvote.bench.data import chosen_objects, dataset_configs, make_datasets, merged_masks, model_ids, restrict_targets
 from patchvote.bench.evaluation import compare, estimate_and_evaluate, method_hash, summary
 from patchvote.bench.segmentation import ensure_segmenter, predicted_masks
@@ -77,7 +77,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
 
     tcfg = train_config(cfg)
     results["training"] = {"epochs": tcfg.train.epochs, "config": tcfg.to_dict()}
-    main_root = out / "checkpoints" / config_hash(tcfg.to_dict())
+    main_root = out / "checkpoints" / config_hash(training_record(tcfg))
     if "3dpvnet" in cfg.methods:
         results["training"]["main"] = ensure_trained(models, obj_ids, main_root, tcfg, infos, cfg.workers)
 
@@ -129,7 +129,7 @@ def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos
     done: dict[str, dict] = {}
 
     def measure(tcfg: Config) -> dict:
-        h = config_hash(tcfg.to_dict())
+        h = config_hash(training_record(tcfg))
         if h not in done:
             root = out / "checkpoints" / h
             trained = ensure_trained(models, (obj_id,), root, tcfg, infos)[str(obj_id)]

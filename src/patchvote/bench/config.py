@@ -8,10 +8,11 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from patchvote.config import Config
 from patchvote.errors import ConfigError
 
 __all__ = ["RUNS", "DATASET_TITLES", "METHODS", "BASELINES", "LM_MIN_VISIB", "BIN_INSTANCES", "K_SWEEP", "PAPER_TABLE4",
-           "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "BenchConfig", "say", "config_hash"]
+           "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "BenchConfig", "say", "training_record", "config_hash"]
 
 # What is estimated: (name, dataset, masks); "merged" = one mask per object and image; "predicted" =
 # the segmenter's masks (only with --segmenter).
@@ -117,6 +118,14 @@ class BenchConfig:
 
 def say(text: str) -> None:
     print(f"[bench] {text}", flush=True)
+
+
+def training_record(tcfg: Config) -> dict:
+    """What names a training in the bench's caches: its configuration and the parameters of its
+    noise preset (a preset re-tuned under the same name trains another network)."""
+    from patchvote.synth.noise import DepthNoise
+
+    return {**tcfg.to_dict(), "noise_model": dataclasses.asdict(DepthNoise.preset(tcfg.data.noise))}
 
 
 def config_hash(obj) -> str:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from patchvote.bench.config import config_hash, say
+from patchvote.bench.config import config_hash, say, training_record
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.config import Config
@@ -20,7 +20,7 @@ def method_hash(method: str, tcfg: Config | None) -> str:
     if method == "3dpvnet":
         from patchvote.estimate import EstimatorConfig
 
-        return config_hash({"train": tcfg.to_dict(), "estimator": dataclasses.asdict(EstimatorConfig())})
+        return config_hash({"train": training_record(tcfg), "estimator": dataclasses.asdict(EstimatorConfig())})
     if method == "ppf":
         from patchvote.baselines.ppf import PPFConfig
 

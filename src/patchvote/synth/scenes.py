@@ -486,16 +486,21 @@ def render_views(models_dir: str | Path, config: SynthConfig = SynthConfig()):
 
 
 def _config_json(cfg: SynthConfig, models_dir: Path) -> dict:
+    """The synth_config.json record: the configuration, the models folder and the parameters of the
+    noise preset (``noise_model``: a preset re-tuned under the same name makes other frames)."""
     d = dataclasses.asdict(cfg)
     d.pop("overwrite")
     d["models_dir"] = str(models_dir.resolve())
+    d["noise_model"] = dataclasses.asdict(DepthNoise.preset(cfg.noise))
     return json.loads(json.dumps(d))
 
 
 def same_config(stored: dict, cfg: SynthConfig, models_dir: Path) -> bool:
     """Whether a dataset's synth_config.json record ``stored`` is that of ``cfg``; a field the record
-    lacks (written before the field existed) counts as its default."""
+    lacks (written before the field existed) counts as its default, except ``noise_model``: a record
+    without it may hold another version of the preset."""
     defaults = _config_json(SynthConfig(), models_dir)
+    defaults.pop("noise_model")
     return {**defaults, **stored} == _config_json(cfg, models_dir)
 
 
