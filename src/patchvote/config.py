@@ -149,7 +149,7 @@ class TrainConfig:
     lr_steps: tuple[int, ...] = (40, 52)
     batch: int = 32
     relax: float = 0.05
-    confidence_weight: float = 0.1
+    confidence_weight: float = 0.5
     seed: int = 0
 
     def __post_init__(self):

@@ -43,7 +43,8 @@ def _complete(folder: Path) -> bool:
 
 
 def _train_one(job: tuple, events) -> ObjectRun:
-    """One object, in a worker: one torch thread, progress sent to ``events`` as (obj_id, epoch, epochs, ok)."""
+    """One object, in a worker: one torch thread, progress sent to ``events`` as (obj_id, epoch, epochs, ok),
+    first (obj_id, None, None, None) when it starts."""
     import torch
 
     from patchvote.train.loop import train
@@ -57,6 +58,7 @@ def _train_one(job: tuple, events) -> ObjectRun:
         events.put((obj_id, line["epoch"] + 1, line["epochs"], v.get("within_15deg_0.1d")))
 
     folder = checkpoint_dir(out_root, obj_id)
+    events.put((obj_id, None, None, None))
     try:
         r = train(mesh, obj_id, info, out_root, cfg, resume=resume, progress=False, minutes=minutes, on_epoch=report)
         return ObjectRun(obj_id, r.folder, r.epochs, r.seconds, r.metrics)
@@ -85,9 +87,17 @@ def train_objects(models: str | Path, infos: dict[int, ModelInfo], obj_ids: list
     bars = {j[1]: tqdm(total=cfg.train.epochs, desc=f"train obj {j[1]}", unit="epoch", position=i, disable=not progress, leave=True)
             for i, j in enumerate(jobs)}
 
+    started: set[int] = set()
+
     def show(event) -> None:
         obj_id, epoch, epochs, ok = event
         bar = bars[obj_id]
+        if epoch is None:  # a worker takes the object up: its clock starts now, not when it was queued
+            bar.reset()
+            return
+        if obj_id not in started:  # the epochs of an earlier run (resumed) do not count in the rate
+            started.add(obj_id)
+            bar.initial = bar.n = bar.last_print_n = epoch - 1
         bar.total = epochs
         bar.update(epoch - bar.n)
         if ok is not None:
