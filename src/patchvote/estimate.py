@@ -180,7 +180,7 @@ class EstimatorConfig:
     votes_per_patch: int = 0
     max_patch_factor: float = 2.0
     hypotheses: int = 10
-    coarse_iterations: int = 3
+    coarse_iterations: int = 10
     refined: int = 2
     near_symmetries: int = 8
     near_symmetry_tolerance: float = 0.05
