@@ -17,7 +17,8 @@ from safetensors.torch import load_file
 
 from patchvote.bop.io import load_models_info
 from patchvote.config import Config
-from patchvote.errors import CheckpointError, PatchvoteError
+from patchvote.errors import CheckpointError, ConfigError, PatchvoteError
+from patchvote.synth import noise
 from patchvote.train.checkpoint import load_checkpoint
 from patchvote.train.loop import train
 from tests.tiny import tiny
@@ -77,6 +78,16 @@ def test_checkpoint_round_trip_and_refusals(part_models, tmp_path):
     (bad / "weights.safetensors").write_bytes((res.folder / "weights.safetensors").read_bytes())
     with pytest.raises(CheckpointError, match="do not fit"):
         load_checkpoint(bad)
+
+
+def test_resuming_views_rendered_with_another_version_of_the_noise_preset_is_refused(part_models, tmp_path):
+    res = _train(part_models, tmp_path, tiny(train={"epochs": 1}))
+    meta = json.loads((res.folder / "config.json").read_text())
+    assert meta["noise_model"]["sigma0_mm"] == noise.PRESETS[meta["config"]["data"]["noise"]].sigma0_mm
+    meta["noise_model"]["sigma0_mm"] += 1.0
+    (res.folder / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ConfigError, match="other parameters of the noise preset"):
+        _train(part_models, tmp_path, tiny(train={"epochs": 1}), resume=True)
 
 
 def _cli(*args: str) -> list[str]:

@@ -123,9 +123,9 @@ def say(text: str) -> None:
 def training_record(tcfg: Config) -> dict:
     """What names a training in the bench's caches: its configuration and the parameters of its
     noise preset (a preset re-tuned under the same name trains another network)."""
-    from patchvote.synth.noise import DepthNoise
+    from patchvote.synth.noise import preset_parameters
 
-    return {**tcfg.to_dict(), "noise_model": dataclasses.asdict(DepthNoise.preset(tcfg.data.noise))}
+    return {**tcfg.to_dict(), "noise_model": preset_parameters(tcfg.data.noise)}
 
 
 def config_hash(obj) -> str:

@@ -26,7 +26,7 @@ returns the depth unchanged.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 from scipy import special
@@ -34,7 +34,7 @@ from scipy import special
 from patchvote.errors import ConfigError
 from patchvote.geometry.camera import check_K, pixel_rays
 
-__all__ = ["DepthNoise", "apply_depth_noise", "PRESETS"]
+__all__ = ["DepthNoise", "apply_depth_noise", "PRESETS", "preset_parameters"]
 
 
 # The angular term diverges at 90 degrees; surfaces this oblique are mostly dropped as grazing anyway.
@@ -81,6 +81,12 @@ PRESETS = {
     "none": DepthNoise(**{f.name: (np.inf if f.name == "max_range_mm" else type(f.default)(0))
                           for f in fields(DepthNoise)}),
 }
+
+
+def preset_parameters(name: str) -> dict:
+    """The parameters of preset ``name`` (a dict of DepthNoise's fields): what the records of frames
+    and trainings keep beside the name, since a preset may be re-tuned under its name."""
+    return asdict(DepthNoise.preset(name))
 
 
 def _rounded_normal(shape: tuple[int, ...], sigma: float, rng: np.random.Generator) -> np.ndarray:

@@ -33,7 +33,7 @@ from patchvote.geometry.camera import LM_K, LM_SIZE, check_K, pixel_rays
 from patchvote.geometry.mesh import Mesh
 from patchvote.geometry.se3 import compose, invert, make_T, transform_points
 from patchvote.synth import appearance
-from patchvote.synth.noise import DepthNoise, apply_depth_noise
+from patchvote.synth.noise import DepthNoise, apply_depth_noise, preset_parameters
 from patchvote.synth.objects import compute_model_info
 from patchvote.synth.render import Renderer
 
@@ -491,7 +491,7 @@ def _config_json(cfg: SynthConfig, models_dir: Path) -> dict:
     d = dataclasses.asdict(cfg)
     d.pop("overwrite")
     d["models_dir"] = str(models_dir.resolve())
-    d["noise_model"] = dataclasses.asdict(DepthNoise.preset(cfg.noise))
+    d["noise_model"] = preset_parameters(cfg.noise)
     return json.loads(json.dumps(d))
 
 

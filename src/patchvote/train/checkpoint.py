@@ -18,6 +18,7 @@ from patchvote.bop.io import atomic_write, save_json
 from patchvote.config import Config
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.model.net import PatchVoteNet
+from patchvote.synth.noise import preset_parameters
 
 __all__ = ["FORMAT_VERSION", "CheckpointInfo", "checkpoint_dir", "file_sha256", "save_checkpoint", "load_checkpoint",
            "save_resume", "load_resume"]
@@ -47,12 +48,13 @@ def file_sha256(path: str | Path) -> str:
 
 def save_checkpoint(folder: Path, net: PatchVoteNet, cfg: Config, info: CheckpointInfo) -> None:
     """Write weights then config, each atomically (config.json last: its presence marks a usable
-    checkpoint)."""
+    checkpoint); config.json keeps the parameters of the noise preset the views were rendered with."""
     state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     atomic_write(folder / "weights.safetensors", lambda tmp: save_file(state, str(tmp), metadata={"format_version": str(FORMAT_VERSION)}))
     save_json(folder / "config.json", {"format_version": FORMAT_VERSION, "obj_id": info.obj_id, "diameter": info.diameter,
                                        "model_sha256": info.model_sha256, "symmetries": info.symmetries,
-                                       "epoch": info.epoch, "config": cfg.to_dict()})
+                                       "epoch": info.epoch, "config": cfg.to_dict(),
+                                       "noise_model": preset_parameters(cfg.data.noise)})
 
 
 def load_checkpoint(folder: str | Path, map_location: str = "cpu") -> tuple[PatchVoteNet, Config, CheckpointInfo]:

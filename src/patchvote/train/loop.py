@@ -27,6 +27,7 @@ from patchvote.errors import ConfigError, PatchvoteError
 from patchvote.geometry.mesh import load_mesh, sample_surface
 from patchvote.geometry.rotations import rotation_angle
 from patchvote.model.net import PatchVoteNet
+from patchvote.synth.noise import preset_parameters
 from patchvote.train import data
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_resume, save_checkpoint, save_resume
 from patchvote.train.loss import hypotheses_loss, point_matching_distances
@@ -176,7 +177,8 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
 
     Args: mesh_path: the object model (PLY, mm); info: its models_info entry (diameter, symmetries);
     cfg: configuration; resume: continue from ``resume.safetensors`` if present (the configuration
-    must equal the saved one); progress: show a progress bar; minutes: a wall-clock budget: after the
+    must equal the saved one, and so must the noise preset's parameters where the checkpoint records
+    them); progress: show a progress bar; minutes: a wall-clock budget: after the
     first epoch the schedule is scaled to the epochs that fit (``Config.with_epochs``, saved with the
     checkpoint, so ``resume`` goes on with it), and training stops early if epochs slow down; a
     resumed run counts the time already logged (its clock, and so its budget, goes on);
@@ -193,11 +195,15 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     rank, world = _distributed()
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     if resume and cfg_file.exists():
-        saved = Config.from_dict(json.loads(cfg_file.read_text())["config"])
+        meta = json.loads(cfg_file.read_text())
+        saved = Config.from_dict(meta["config"])
         if minutes is not None:  # the budget fixed the epochs of the saved schedule
             cfg = cfg.with_epochs(saved.train.epochs)
         if saved != cfg:
             raise ConfigError(f"{cfg_file}: the saved configuration differs from the requested one; resume with the same options")
+        if meta.get("noise_model", preset_parameters(cfg.data.noise)) != preset_parameters(cfg.data.noise):
+            raise ConfigError(f"{cfg_file}: its views were rendered with other parameters of the noise preset "
+                              f"'{cfg.data.noise}' than this version's; train into another --out")
     torch.manual_seed(cfg.train.seed)
     trainer = _Trainer(Path(mesh_path), obj_id, info, cfg, device, rank, world)
     net = PatchVoteNet(cfg.net, cfg.patch.neighbours).to(device)
