@@ -201,7 +201,8 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
             cfg = cfg.with_epochs(saved.train.epochs)
         if saved != cfg:
             raise ConfigError(f"{cfg_file}: the saved configuration differs from the requested one; resume with the same options")
-        if meta.get("noise_model", preset_parameters(cfg.data.noise)) != preset_parameters(cfg.data.noise):
+        noise = preset_parameters(cfg.data.noise)
+        if meta.get("noise_model", noise) != noise:  # a checkpoint without the record is taken as it is
             raise ConfigError(f"{cfg_file}: its views were rendered with other parameters of the noise preset "
                               f"'{cfg.data.noise}' than this version's; train into another --out")
     torch.manual_seed(cfg.train.seed)
