@@ -607,7 +607,7 @@ def _add_bench(sub) -> None:
     p.add_argument("--epochs", type=int, help="3DPVNet training epochs (default: the fast preset's)")
     p.add_argument("--methods", default="3dpvnet,ppf,fpfh", help="comma-separated (default 3dpvnet,ppf,fpfh)")
     p.add_argument("--ablations", action="store_true", help="also Table 4 (k=0, concat, WNFF) and the k sweep")
-    p.add_argument("--k-sweep", type=_int_list, help="k values of the sweep (default 0,4,8,12)")
+    p.add_argument("--k-sweep", type=_int_list, help="k values of the sweep (default 0,4,8,16,24)")
     p.add_argument("--ablation-object", type=int, help="object of the ablations (default: the first of --objects)")
     p.add_argument("--scene-gt", help="BOP scene_gt.json whose poses lay out the occluded dataset "
                                       "(default: MODELS/../test/000002/scene_gt.json when present)")

@@ -63,7 +63,7 @@ def _validate(section: Any) -> None:
 
 # Configurations saved by earlier versions: renamed fields, and what an absent field meant then.
 RENAMED = {("data", "point_dropout"): "occlusion"}
-ABSENT_MEANT = {("net", "hypotheses"): 1}
+ABSENT_MEANT = {("net", "hypotheses"): 1, ("train", "bf16"): False}
 
 
 @dataclass(frozen=True)
@@ -78,7 +78,7 @@ class PatchConfig:
     radius: float = 0.25
     points: int = 32
     patches: int = 64
-    neighbours: int = 12
+    neighbours: int = 24
     min_points: int = 12
 
     def __post_init__(self):
@@ -141,8 +141,10 @@ class DataConfig:
 class TrainConfig:
     """Optimisation. lr divided by 10 at each epoch of lr_steps; batch: neighbourhoods per step for
     the 'model' source (views are one batch each); relax: the loss weight the losing hypotheses share
-    (net.hypotheses > 1); confidence_weight: of the confidence cross-entropy; seed for every random
-    choice."""
+    (net.hypotheses > 1); confidence_weight: of the confidence cross-entropy; bf16: the PointNet
+    backbone in bfloat16 while training, where the device computes it natively (a CPU with AMX or
+    AVX-512 BF16, a GPU that supports it; float32 elsewhere and always when estimating); seed for
+    every random choice."""
 
     epochs: int = 60
     lr: float = 2e-3
@@ -150,6 +152,7 @@ class TrainConfig:
     batch: int = 32
     relax: float = 0.05
     confidence_weight: float = 0.5
+    bf16: bool = True
     seed: int = 0
 
     def __post_init__(self):

@@ -76,3 +76,20 @@ def test_wnff_mask_statistics_and_eval_expectation():
     f = torch.zeros(1, 3, 4)
     f[0, 1] = 2.0
     torch.testing.assert_close(wnff(f, omega[:1]), torch.full((1, 4), 1.4))  # 2 x 0.7, its expectation
+
+
+def test_pointnet_is_the_shared_mlp_and_bf16_only_while_training():
+    torch.manual_seed(0)
+    net = PointNet((16, 32, 64)).eval()
+    x = torch.randn(6, 32, 3)
+    conv = net.mlp(x.transpose(1, 2)).amax(dim=2)  # the kernel-1 convolutions as saved
+    torch.testing.assert_close(net(x), conv)
+    net.bf16 = True
+    torch.testing.assert_close(net(x), conv)  # evaluating: float32
+    net.train()
+    out = net(x)
+    assert out.dtype == torch.float32
+    relative = float((out - net.mlp(x.transpose(1, 2)).amax(dim=2)).norm().detach() / out.norm().detach())
+    assert 1e-5 < relative < 0.02  # bfloat16 rounding: visible, small
+    out.sum().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in net.parameters())

@@ -38,9 +38,10 @@ def test_with_epochs_keeps_the_schedule_shape():
 
 
 def test_overfits_a_tiny_set(part_models, tmp_path):
-    # 48 fixed patches of the complete mesh (the paper's source), seen 150 times each
+    # 48 fixed patches of the complete mesh (the paper's source), seen 150 times each; in float32:
+    # bfloat16's rounding leaves this 16-32-wide backbone short of the fit in 150 epochs
     cfg = tiny(data={"source": "model", "model_patches": 60, "val_fraction": 0.2},
-               train={"epochs": 150, "lr": 3e-3, "batch": 16, "lr_steps": (120,)})
+               train={"epochs": 150, "lr": 3e-3, "batch": 16, "lr_steps": (120,), "bf16": False})
     res = _train(part_models, tmp_path, cfg)
     log = [json.loads(line) for line in (res.folder / "metrics.jsonl").read_text().splitlines()]
     assert len(log) == 150

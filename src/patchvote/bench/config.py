@@ -40,7 +40,7 @@ BIN_INSTANCES = 5
 IMAGES_PER_SCENE = 4
 
 
-K_SWEEP = (0, 4, 8, 12)
+K_SWEEP = (0, 4, 8, 16, 24)
 
 
 # The paper's Table 4 (ADD on LineMOD, real images, 600 epochs), for the page's comparison.

@@ -74,6 +74,17 @@ def _distributed() -> tuple[int, int]:
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 natively: a CUDA GPU that supports it, or a CPU with AMX
+    or AVX-512 BF16 (elsewhere bfloat16 is emulated, slower than float32)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:
+        return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    except AttributeError:  # a torch without these probes
+        return False
+
+
 def _lr(cfg: Config, epoch: int) -> float:
     return cfg.train.lr * 0.1 ** sum(epoch >= s for s in cfg.train.lr_steps)
 
@@ -208,6 +219,7 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     torch.manual_seed(cfg.train.seed)
     trainer = _Trainer(Path(mesh_path), obj_id, info, cfg, device, rank, world)
     net = PatchVoteNet(cfg.net, cfg.patch.neighbours).to(device)
+    net.backbone.bf16 = cfg.train.bf16 and native_bf16(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.train.lr)
     first = 0
     if resume and (folder / "resume.safetensors").exists():
@@ -267,7 +279,8 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
             cfg = cfg.with_epochs(int(E))
             bar.total = cfg.train.epochs
         if rank == 0:
-            last = {"epoch": epoch, "lr": _lr(cfg, epoch), "train_loss": float(np.mean(losses)) if losses else math.nan,
+            last = {"epoch": epoch, "lr": _lr(cfg, epoch), "bf16": net.backbone.bf16,
+                    "train_loss": float(np.mean(losses)) if losses else math.nan,
                     "val_views": val, "val_model": val_model, "seconds": time.perf_counter() - start}
             with open(log_path, "a") as f:
                 f.write(json.dumps(last) + "\n")
