@@ -255,3 +255,18 @@ def test_a_configuration_saved_before_hypotheses_and_occlusion_reads_as_it_meant
     cfg = Config.from_dict(old)
     assert cfg.net.hypotheses == 1 and cfg.data.occlusion == Config.preset("fast").data.occlusion
     assert Config.from_dict(Config.preset("fast").to_dict()) == Config.preset("fast")
+
+
+def test_jobs_of_one_object_under_two_configurations_train_side_by_side(part_models, tmp_path):
+    from patchvote.train.catalog import TrainJob, train_jobs
+
+    info = load_models_info(part_models / "models_info.json")[1]
+    cfgs = [tiny(data={"views": 6}, train={"epochs": 2}), tiny(data={"views": 6}, train={"epochs": 2}, patch={"neighbours": 2})]
+    jobs = [TrainJob(part_models / "obj_000001.ply", 1, info, tmp_path / f"root{i}", c, f"k = {c.patch.neighbours}")
+            for i, c in enumerate(cfgs)]
+    runs = train_jobs(jobs, workers=2, progress=False)
+    assert [r.folder for r in runs] == [tmp_path / "root0" / "obj_000001", tmp_path / "root1" / "obj_000001"]
+    for run, job in zip(runs, jobs):
+        assert run.error is None and run.epochs == 2
+        assert load_checkpoint(run.folder)[1] == job.cfg  # each network under its own configuration
+    assert [r.seconds for r in train_jobs(jobs, workers=2, resume=True, progress=False)] == [0.0, 0.0]  # complete: left

@@ -79,7 +79,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     results["training"] = {"epochs": tcfg.train.epochs, "config": tcfg.to_dict()}
     main_root = out / "checkpoints" / config_hash(training_record(tcfg))
     if "3dpvnet" in cfg.methods:
-        results["training"]["main"] = ensure_trained(models, obj_ids, main_root, tcfg, infos, cfg.workers)
+        results["training"]["main"] = ensure_trained(models, obj_ids, {main_root: tcfg}, infos, cfg.workers)[main_root]
 
     if cfg.segmenter:
         results["segmenter"] = ensure_segmenter(cfg, obj_ids, out)
@@ -126,21 +126,24 @@ def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos
     and training seconds of each."""
     ks = cfg.k_sweep or ((0, base.patch.neighbours) if cfg.tiny else K_SWEEP)
     variants, sweep = ablation_configs(base, tuple(ks))
-    done: dict[str, dict] = {}
+    roots = {out / "checkpoints" / config_hash(training_record(c)): c for c in (*variants.values(), *sweep.values())}
+    say(f"ablations: object {obj_id} on lmo; variants {', '.join(variants)}; k sweep {list(ks)}; "
+        f"{len(roots)} networks, {cfg.workers} at a time")
+    trained = ensure_trained(models, (obj_id,), roots, infos, cfg.workers)
+
+    done: dict[Path, dict] = {}
 
     def measure(tcfg: Config) -> dict:
-        h = config_hash(training_record(tcfg))
-        if h not in done:
-            root = out / "checkpoints" / h
-            trained = ensure_trained(models, (obj_id,), root, tcfg, infos)[str(obj_id)]
+        root = out / "checkpoints" / config_hash(training_record(tcfg))
+        if root not in done:
             folder = out / "ablations" / f"3dpvnet-{method_hash('3dpvnet', tcfg)}"
             ev = estimate_and_evaluate("lmo", lmo, "3dpvnet", str(root), (obj_id,), folder / "3dpvnet_lmo-test.csv",
                                        ("add",), cfg.workers)
             add = ev["objects"].get(str(obj_id), {}).get("add") or {}
-            done[h] = {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "train_seconds": trained["seconds"], "fusion": tcfg.net.fusion,
-                       "k": tcfg.patch.neighbours, "checkpoint": trained["folder"]}
-        return done[h]
+            t = trained[root][str(obj_id)]
+            done[root] = {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "train_seconds": t["seconds"],
+                          "fusion": tcfg.net.fusion, "k": tcfg.patch.neighbours, "checkpoint": t["folder"]}
+        return done[root]
 
-    say(f"ablations: object {obj_id} on lmo; variants {', '.join(variants)}; k sweep {list(ks)}")
     return {"object": obj_id, "dataset": "lmo", "variants": {n: measure(c) for n, c in variants.items()},
             "k_sweep": [{"k": k, **measure(c)} for k, c in sweep.items()]}

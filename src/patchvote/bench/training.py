@@ -54,33 +54,36 @@ def train_seconds(folder: Path) -> float | None:
     return total + prev
 
 
-def ensure_trained(models: Path, obj_ids: tuple[int, ...], root: Path, tcfg: Config, infos: dict, workers: int = 1) -> dict:
-    """Train 3DPVNet for each object into ``root`` unless a complete checkpoint of ``tcfg`` is there
-    (an interrupted one is resumed), ``workers`` objects at a time.
-    Returns: obj_id (str) -> {"folder", "epochs", "seconds", "reused"}."""
-    from patchvote.train.catalog import train_objects
+def ensure_trained(models: Path, obj_ids: tuple[int, ...], roots: dict[Path, Config], infos: dict, workers: int = 1) -> dict:
+    """Train 3DPVNet for each object under each configuration, into its root (``roots``: root ->
+    configuration), unless a complete checkpoint of it is there (an interrupted one is resumed),
+    ``workers`` trainings at a time.
+    Returns: root -> obj_id (str) -> {"folder", "epochs", "seconds", "reused", "validation"}."""
+    from patchvote.train.catalog import TrainJob, train_jobs
     from patchvote.train.checkpoint import checkpoint_dir
 
-    reused = {}
-    for o in obj_ids:
-        cfg_file = checkpoint_dir(root, o) / "config.json"
-        reused[o] = False
-        if cfg_file.exists():
-            meta = json.loads(cfg_file.read_text())
-            if Config.from_dict(meta["config"]) != tcfg:
-                raise ConfigError(f"bench: {cfg_file} holds another configuration than the one asked for")
-            reused[o] = meta["epoch"] >= tcfg.train.epochs - 1
-    todo = [o for o in obj_ids if not reused[o]]
-    for o in obj_ids:
-        say(f"train obj {o}: " + ("reusing " if reused[o] else f"{tcfg.train.epochs} epochs into ") + str(checkpoint_dir(root, o)))
-    if todo:
-        io.save_json(root / "bench_config.json", tcfg.to_dict())
-        failed = [r for r in train_objects(models, infos, todo, root, tcfg, workers=workers, resume=True) if r.error]
-        if failed:
-            raise ConfigError(f"bench: training failed for object {failed[0].obj_id}: {failed[0].error}")
-    return {str(o): {"folder": str(checkpoint_dir(root, o)), "epochs": tcfg.train.epochs,
-                     "seconds": train_seconds(checkpoint_dir(root, o)), "reused": reused[o],
-                     "validation": last_validation(checkpoint_dir(root, o))} for o in obj_ids}
+    jobs, reused = [], {}
+    for root, tcfg in roots.items():
+        for o in obj_ids:
+            cfg_file = checkpoint_dir(root, o) / "config.json"
+            reused[root, o] = False
+            if cfg_file.exists():
+                meta = json.loads(cfg_file.read_text())
+                if Config.from_dict(meta["config"]) != tcfg:
+                    raise ConfigError(f"bench: {cfg_file} holds another configuration than the one asked for")
+                reused[root, o] = meta["epoch"] >= tcfg.train.epochs - 1
+            say(f"train obj {o}: " + ("reusing " if reused[root, o] else f"{tcfg.train.epochs} epochs into ") + str(checkpoint_dir(root, o)))
+            if not reused[root, o]:
+                io.save_json(root / "bench_config.json", tcfg.to_dict())
+                label = f"train obj {o}" + (f" ({root.name})" if len(roots) > 1 else "")
+                jobs.append(TrainJob(models / f"obj_{o:06d}.ply", o, infos[o], root, tcfg, label))
+    failed = [r for r in train_jobs(jobs, workers=workers, resume=True) if r.error]
+    if failed:
+        raise ConfigError(f"bench: training failed for object {failed[0].obj_id}: {failed[0].error}")
+    return {root: {str(o): {"folder": str(checkpoint_dir(root, o)), "epochs": tcfg.train.epochs,
+                            "seconds": train_seconds(checkpoint_dir(root, o)), "reused": reused[root, o],
+                            "validation": last_validation(checkpoint_dir(root, o))} for o in obj_ids}
+            for root, tcfg in roots.items()}
 
 
 def last_validation(folder: Path) -> dict:
