@@ -18,8 +18,7 @@ import torch
 
 from patchvote.bop import io
 from patchvote.config import Config
-from patchvote.model.net import PatchVoteNet
-from patchvote.train.loop import _Trainer, native_bf16
+from patchvote.train.loop import _Trainer, native_bf16, training_network
 
 
 def main() -> None:
@@ -38,8 +37,7 @@ def main() -> None:
     for s in a.settings:
         cfg = Config.preset("fast").replace(**json.loads(s)).replace(data={"views": a.views})
         trainer = _Trainer(models / f"obj_{a.obj:06d}.ply", a.obj, info, cfg, device, 0, 1)
-        net = PatchVoteNet(cfg.net, cfg.patch.neighbours)
-        net.backbone.bf16 = cfg.train.bf16 and native_bf16(device)
+        net = training_network(cfg, device)
         runs[s] = (trainer, net, torch.optim.Adam(net.parameters(), cfg.train.lr), [0.0, 0.0, 0])
     for epoch in range(a.epochs):
         for trainer, net, optimizer, total in runs.values():

@@ -74,9 +74,10 @@ def ensure_trained(models: Path, obj_ids: tuple[int, ...], roots: dict[Path, Con
                 reused[root, o] = meta["epoch"] >= tcfg.train.epochs - 1
             say(f"train obj {o}: " + ("reusing " if reused[root, o] else f"{tcfg.train.epochs} epochs into ") + str(checkpoint_dir(root, o)))
             if not reused[root, o]:
-                io.save_json(root / "bench_config.json", tcfg.to_dict())
                 label = f"train obj {o}" + (f" ({root.name})" if len(roots) > 1 else "")
                 jobs.append(TrainJob(models / f"obj_{o:06d}.ply", o, infos[o], root, tcfg, label))
+    for root in {j.out_root for j in jobs}:
+        io.save_json(root / "bench_config.json", roots[root].to_dict())
     failed = [r for r in train_jobs(jobs, workers=workers, resume=True) if r.error]
     if failed:
         raise ConfigError(f"bench: training failed for object {failed[0].obj_id}: {failed[0].error}")

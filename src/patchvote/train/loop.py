@@ -33,7 +33,7 @@ from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha2
 from patchvote.train.loss import hypotheses_loss, point_matching_distances
 from patchvote.voting import votes
 
-__all__ = ["TrainResult", "train", "budget_epochs", "vote_errors"]
+__all__ = ["TrainResult", "train", "training_network", "native_bf16", "budget_epochs", "vote_errors"]
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +83,14 @@ def native_bf16(device: torch.device) -> bool:
         return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
     except AttributeError:  # a torch without these probes
         return False
+
+
+def training_network(cfg: Config, device: torch.device) -> PatchVoteNet:
+    """The network as training builds it: ``cfg``'s architecture on ``device``, its backbone in
+    bfloat16 while training where ``cfg.train.bf16`` asks for it and the device has it natively."""
+    net = PatchVoteNet(cfg.net, cfg.patch.neighbours).to(device)
+    net.backbone.bf16 = cfg.train.bf16 and native_bf16(device)
+    return net
 
 
 def _lr(cfg: Config, epoch: int) -> float:
@@ -218,8 +226,7 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
                               f"'{cfg.data.noise}' than this version's; train into another --out")
     torch.manual_seed(cfg.train.seed)
     trainer = _Trainer(Path(mesh_path), obj_id, info, cfg, device, rank, world)
-    net = PatchVoteNet(cfg.net, cfg.patch.neighbours).to(device)
-    net.backbone.bf16 = cfg.train.bf16 and native_bf16(device)
+    net = training_network(cfg, device)
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.train.lr)
     first = 0
     if resume and (folder / "resume.safetensors").exists():
