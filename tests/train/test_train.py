@@ -248,12 +248,13 @@ def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_
     assert load_checkpoint(out / "obj_000002")[2].epoch == 1
 
 
-def test_a_configuration_saved_before_hypotheses_and_occlusion_reads_as_it_meant():
+def test_a_configuration_saved_before_hypotheses_occlusion_and_bf16_reads_as_it_meant():
     old = Config.preset("fast").to_dict()
-    del old["net"]["hypotheses"]
+    del old["net"]["hypotheses"], old["train"]["bf16"]
     old["data"]["point_dropout"] = old["data"].pop("occlusion")
     cfg = Config.from_dict(old)
     assert cfg.net.hypotheses == 1 and cfg.data.occlusion == Config.preset("fast").data.occlusion
+    assert cfg.train.bf16 is False
     assert Config.from_dict(Config.preset("fast").to_dict()) == Config.preset("fast")
 
 
