@@ -1,10 +1,11 @@
 """3DPVNet's accuracy under several estimator settings, on the same checkpoints and frames: ADD(-S)@0.1d
 of the best-scoring pose per ground-truth instance at least 10 % visible (its GT visible mask), per
 object, by visibility and in all, with the median time per object. Each setting is a JSON object of
-EstimatorConfig fields; the estimator is loaded anew for each (the near-symmetries are computed at load).
+EstimatorConfig fields (``cluster``: an object of ClusterConfig fields); the estimator is loaded anew for
+each (the near-symmetries are computed at load).
 
     python benchmarks/bench_estimator.py --checkpoints CKPTS --dataset BOP_DIR [--objects 1,6,10] [--lost] \\
-        '{"coarse_iterations": 3}' '{}'
+        '{"coarse_iterations": 3}' '{"cluster": {"tau_t": 0.07}}' '{}'
 
 --lost: a line for each target missed, saying where it was lost: the share of the votes (by weight) within
 0.15 d of the truth (ADD(-S)), the best coarse and the best fully refined hypothesis (ADD(-S) / d), the pose
@@ -30,6 +31,7 @@ from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator
 from patchvote.pose_error import add_or_adi
 from patchvote.refine import refine_icp, scene_cloud
 from patchvote.segment.masks import object_cloud
+from patchvote.voting import ClusterConfig
 
 VISIBILITY_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.01)
 
@@ -78,7 +80,10 @@ def main() -> None:
     ids = [int(x) for x in a.objects.split(",")] if a.objects else None
     frames = list(BopDataset(a.dataset).frames())
     for setting in a.settings:
-        est = TracedEstimator.load(a.checkpoints, ids, dataclasses.replace(EstimatorConfig(), **json.loads(setting)))
+        fields = json.loads(setting)
+        if "cluster" in fields:
+            fields["cluster"] = ClusterConfig(**fields["cluster"])
+        est = TracedEstimator.load(a.checkpoints, ids, dataclasses.replace(EstimatorConfig(), **fields))
         right: dict[int, list[bool]] = {}
         by_visib: dict[int, list[bool]] = {}
         seconds, lost = [], []
