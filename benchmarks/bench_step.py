@@ -45,10 +45,7 @@ def main() -> None:
             batches = trainer.epoch_batches(epoch)
             t1 = time.perf_counter()
             for b in batches:
-                loss = trainer.loss(net, trainer.forward(net, b), b)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
+                trainer.step(net, net, optimizer, b, epoch)
             total[0] += t1 - t0
             total[1] += time.perf_counter() - t1
             total[2] += len(batches)

@@ -152,6 +152,16 @@ class _Trainer:
         dist = point_matching_distances(R, t, b.T_l2o.to(self.device), self.loss_points)
         return hypotheses_loss(dist, logits, self.cfg.train.relax, self.cfg.train.confidence_weight)
 
+    def step(self, net: PatchVoteNet, model, optimizer: torch.optim.Optimizer, b: data.Batch, epoch: int) -> float:
+        """One optimisation step on batch ``b`` (``model``: ``net`` or its DDP wrapper). Returns the loss."""
+        loss = self.loss(net, self.forward(model, b), b)
+        if not torch.isfinite(loss):
+            raise PatchvoteError(f"training diverged at epoch {epoch} (non-finite loss); lower --lr")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return float(loss.detach())
+
     @torch.no_grad()
     def validate(self, net: PatchVoteNet, batches: list[data.Batch]) -> dict:
         """The votes of held-out patches against the truth: the loss, median errors and the share
@@ -266,15 +276,7 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
         if net.wnff is not None:
             net.wnff.generator = gen
         net.train()
-        losses = []
-        for b in trainer.epoch_batches(epoch):
-            loss = trainer.loss(net, trainer.forward(model, b), b)
-            if not torch.isfinite(loss):
-                raise PatchvoteError(f"training diverged at epoch {epoch} (non-finite loss); lower --lr")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            losses.append(float(loss.detach()))
+        losses = [trainer.step(net, model, optimizer, b, epoch) for b in trainer.epoch_batches(epoch)]
         if rank == 0:
             val = trainer.validate(net, trainer.val_batches)
             val_model = trainer.validate(net, trainer.val_model)
