@@ -235,11 +235,10 @@ class PatchVoteEstimator(PoseEstimator):
         else:
             folders = [checkpoint_dir(root, i) for i in obj_ids]
         objects = {}
-        rng = np.random.default_rng(config.seed)
         for folder in folders:
             net, cfg, info = load_checkpoint(folder)
-            mesh = load_mesh(folder / "model.ply")
-            pts, nrm = sample_surface(mesh, config.model_points, rng)
+            mesh = load_mesh(folder / "model.ply")  # its samples depend on the object alone, not on those loaded beside it
+            pts, nrm = sample_surface(mesh, config.model_points, np.random.default_rng([config.seed, info.obj_id]))
             symmetries = np.asarray(info.symmetries, dtype=np.float64).reshape(-1, 4, 4)
             voxel = VOXEL * cfg.patch.radius * info.diameter
             near = near_symmetries(pts, info.diameter, config.near_symmetry_tolerance, config.near_symmetries, symmetries)

@@ -158,3 +158,19 @@ def test_a_pose_upside_down_is_turned_back_by_the_near_symmetries(estimator, par
         e = est.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])[0]
         errors[n] = add_or_adi(e.R, e.t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], o.points, False) / o.info.diameter
     assert errors[0] > 0.1 and errors[len(o.near_symmetries)] < 0.1, errors
+
+
+def test_an_object_is_estimated_alike_whatever_is_loaded_beside_it(part_models, tmp_path):
+    """The model samples an object's ICP and scores use depend on that object alone: loading object
+    2 first does not change object 1's (its estimates would otherwise change with the catalogue)."""
+    from patchvote.bop.io import load_models_info
+    from patchvote.train.loop import train
+    from tests.tiny import tiny
+
+    info = load_models_info(part_models / "models_info.json")[1]
+    for obj_id in (1, 2):
+        train(part_models / "obj_000001.ply", obj_id, info, tmp_path, tiny(train={"epochs": 1}), progress=False)
+    alone = PatchVoteEstimator.load(tmp_path, [1]).objects[1]
+    beside = PatchVoteEstimator.load(tmp_path, [2, 1]).objects[1]
+    np.testing.assert_array_equal(alone.cloud.points, beside.cloud.points)
+    np.testing.assert_array_equal(alone.near_symmetries, beside.near_symmetries)
