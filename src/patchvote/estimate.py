@@ -174,7 +174,8 @@ class EstimatorConfig:
     within which a segment point counts as explained; check_points: segment points used for that;
     model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the
     depth-consistency score; duplicate: refined poses closer than this (ADD-S / D) are one instance;
-    seed: patch sampling seed (estimates are deterministic)."""
+    seed: of the patch sampling and, with the object id, of each model's samples (estimates are
+    deterministic, and an object's do not depend on the objects loaded beside it)."""
 
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
     votes_per_patch: int = 0
@@ -237,7 +238,8 @@ class PatchVoteEstimator(PoseEstimator):
         objects = {}
         for folder in folders:
             net, cfg, info = load_checkpoint(folder)
-            mesh = load_mesh(folder / "model.ply")  # its samples depend on the object alone, not on those loaded beside it
+            mesh = load_mesh(folder / "model.ply")
+            # seeded by the object: its samples do not depend on the objects loaded beside it
             pts, nrm = sample_surface(mesh, config.model_points, np.random.default_rng([config.seed, info.obj_id]))
             symmetries = np.asarray(info.symmetries, dtype=np.float64).reshape(-1, 4, 4)
             voxel = VOXEL * cfg.patch.radius * info.diameter
