@@ -34,6 +34,14 @@ from patchvote.segment.masks import object_cloud
 from patchvote.voting import ClusterConfig
 
 VISIBILITY_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.01)
+NEAR = 0.15  # a vote within this ADD(-S) / d of the truth is near it
+
+
+def votes_near(P: np.ndarray, weights: np.ndarray, error, diameter: float) -> float:
+    """The share (by weight) of the votes P (V, 4, 4) T_m2c whose ``error`` (T_m2c -> ADD(-S) mm from the
+    truth) is within NEAR x ``diameter`` mm; 0 without votes."""
+    near = np.array([error(T) for T in P]) < NEAR * diameter
+    return float(weights[near].sum() / max(weights.sum(), 1e-12)) if len(P) else 0.0
 
 
 class TracedEstimator(PatchVoteEstimator):
@@ -57,14 +65,12 @@ def lost_line(est: TracedEstimator, inst, cloud, frame: FrameContext, pose, erro
     """Where a missed target was lost (see the module's docstring)."""
     o, tr = est.objects[inst.obj_id], est.trace
     D = o.info.diameter
-    w = tr["weights"]
-    near = np.array([error(T) for T in tr["votes"]]) < 0.15 * D
     best = {k: min((error(T) for T in tr.get(k, [])), default=np.inf) / D for k in ("coarse", "refined")}
     icp = refine_icp(o.cloud, scene_cloud(cloud, D), inst.T_m2c)
     truth = icp.fitness * est.depth_consistency(o, icp.T_m2c, frame)
     got = f"returned {error(pose.T_m2c) / D:.2f} d, score {pose.score:.2f}" if pose is not None else "no pose"
     return (f"  obj {inst.obj_id} visib {inst.info.visib_fract:.2f} ({len(cloud)} points): votes near the truth "
-            f"{100 * w[near].sum() / max(w.sum(), 1e-12):4.1f} %; best coarse {best['coarse']:.2f} d, refined "
+            f"{100 * votes_near(tr['votes'], tr['weights'], error, D):4.1f} %; best coarse {best['coarse']:.2f} d, refined "
             f"{best['refined']:.2f} d; {got}; truth-started ICP score {truth:.2f}")
 
 

@@ -11,6 +11,7 @@ Several checkpoint roots are compared on the same views.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,8 @@ from patchvote.estimate import PatchVoteEstimator
 from patchvote.pose_error import add_or_adi
 from patchvote.train.data import render_views
 
-NEAR = 0.15  # a vote within this ADD(-S) / d of the truth is right
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_estimator import NEAR, votes_near  # noqa: E402
 
 
 def cut_to(points: np.ndarray, kept: float, rng: np.random.Generator) -> np.ndarray:
@@ -61,9 +63,8 @@ def main() -> None:
                 share = []
                 for cloud, G in clouds:
                     _, P, w = est.vote(obj_id, cloud)
-                    e = np.array([add_or_adi(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], o.points, len(o.symmetries) > 1)
-                                  for T in P])
-                    share.append(w[e < NEAR * o.info.diameter].sum() / max(w.sum(), 1e-12) if len(P) else 0.0)
+                    error = lambda T: add_or_adi(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], o.points, len(o.symmetries) > 1)
+                    share.append(votes_near(P, w, error, o.info.diameter))
                 share = np.array(share)
                 cells.append(f"{100 * share.mean():5.1f} % ({100 * np.mean(share < 0.01):3.0f} % < 1 %)")
             points = np.median([len(c) for c, _ in clouds])
