@@ -66,8 +66,8 @@ def lost_line(est: TracedEstimator, inst, cloud, frame: FrameContext, pose, erro
     o, tr = est.objects[inst.obj_id], est.trace
     D = o.info.diameter
     best = {k: min((error(T) for T in tr.get(k, [])), default=np.inf) / D for k in ("coarse", "refined")}
-    icp = refine_icp(o.cloud, scene_cloud(cloud, D), inst.T_m2c)
-    truth = icp.fitness * est.depth_consistency(o, icp.T_m2c, frame)
+    scene = scene_cloud(cloud, D)
+    truth = est.score(o, refine_icp(o.cloud, scene, inst.T_m2c), frame, np.asarray(scene.points))
     got = f"returned {error(pose.T_m2c) / D:.2f} d, score {pose.score:.2f}" if pose is not None else "no pose"
     return (f"  obj {inst.obj_id} visib {inst.info.visib_fract:.2f} ({len(cloud)} points): votes near the truth "
             f"{100 * votes_near(tr['votes'], tr['weights'], error, D):4.1f} %; best coarse {best['coarse']:.2f} d, refined "

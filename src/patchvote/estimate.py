@@ -24,7 +24,7 @@ from patchvote.geometry.se3 import invert, make_T, transform_points
 from patchvote.geometry.symmetry import near_symmetries
 from patchvote.model.net import PatchVoteNet
 from patchvote.patches import Patches, cut_patches, occupied_voxels
-from patchvote.refine import ModelCloud, refine_icp, scene_cloud
+from patchvote.refine import IcpResult, ModelCloud, refine_icp, scene_cloud
 from patchvote.segment.masks import object_cloud
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.voting import ClusterConfig, cluster_votes, votes
@@ -173,9 +173,11 @@ class EstimatorConfig:
     instance whose pose differs (ADD up to the symmetries above ``duplicate`` x D); inlier: distance / D
     within which a segment point counts as explained; check_points: segment points used for that;
     model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the
-    depth-consistency score; duplicate: refined poses closer than this (ADD-S / D) are one instance;
-    seed: of the patch sampling and, with the object id, of each model's samples (estimates are
-    deterministic, and an object's do not depend on the objects loaded beside it)."""
+    depth-consistency score; fit_tolerance: / D, of the soft fit that scores the fully refined poses
+    (0: ICP's share of segment points within its last correspondence distance, as the coarse hypotheses
+    are scored); duplicate: refined poses closer than this (ADD-S / D) are one instance; seed: of the
+    patch sampling and, with the object id, of each model's samples (estimates are deterministic, and
+    an object's do not depend on the objects loaded beside it)."""
 
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
     votes_per_patch: int = 0
@@ -189,6 +191,7 @@ class EstimatorConfig:
     check_points: int = 200
     model_points: int = 3000
     score_tolerance: float = 0.05
+    fit_tolerance: float = 0.025
     duplicate: float = 0.1
     seed: int = 0
 
@@ -314,6 +317,24 @@ class PatchVoteEstimator(PoseEstimator):
         d, _ = o.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
         return d < tol
 
+    def soft_fit(self, o: TrainedObject, points: np.ndarray, T_m2c: np.ndarray) -> float:
+        """How closely the model at T_m2c (4, 4) fits ``points`` (S, 3) mm: the mean over the points of
+        1 - (e / tol)^2, clipped at 0 (MSAC's truncated quadratic), e their point-to-plane distance to the
+        nearest model sample and tol ``fit_tolerance`` x D. Returns: [0, 1]."""
+        tol = self.config.fit_tolerance * o.info.diameter
+        p = transform_points(invert(T_m2c), points)
+        d, i = o.tree.query(p, distance_upper_bound=3 * tol)  # a point farther from every sample fits not at all
+        near = np.isfinite(d)
+        e = np.abs(np.einsum("ij,ij->i", p[near] - o.cloud.points[i[near]], o.normals[i[near]]))
+        return float(np.clip(1 - (e / tol) ** 2, 0, None).sum() / max(len(p), 1))
+
+    def score(self, o: TrainedObject, res: IcpResult, frame: FrameContext, segment: np.ndarray | None = None) -> float:
+        """A hypothesis' score after ICP: its fit to the segment times its depth consistency. The fit is
+        ICP's share of segment points within its last correspondence distance, or, given the segment
+        (S, 3) mm and a ``fit_tolerance``, the soft fit (the fully refined poses). Returns: [0, 1]."""
+        fit = self.soft_fit(o, segment, res.T_m2c) if segment is not None and self.config.fit_tolerance > 0 else res.fitness
+        return fit * self.depth_consistency(o, res.T_m2c, frame)
+
     def depth_consistency(self, o: TrainedObject, T_m2c: np.ndarray, frame: FrameContext) -> float:
         """Fraction of the model's camera-facing surface points, projected into the image, whose
         observed depth agrees with them or lies in front of them (an occluder): a pose whose model
@@ -353,20 +374,21 @@ class PatchVoteEstimator(PoseEstimator):
         explained = self.explained(o, check, np.array([cl.T_m2c for cl in clusters]).reshape(-1, 4, 4))
         t2 = time.perf_counter()
         scene = scene_cloud(cloud, o.info.diameter)
+        scene_points = np.asarray(scene.points)
         coarse = []
         for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
             res = refine_icp(o.cloud, scene, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
                              iterations=self.config.coarse_iterations)
-            coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, len(clusters[i].members)))
+            coarse.append((self.score(o, res, frame), res.T_m2c, len(clusters[i].members)))
         chosen = self._distinct(o, coarse, max_instances, check)
         for _, T, support in chosen:  # the model's near-symmetries: poses that fit a partial view almost as well
             for S in o.near_symmetries[: self.config.near_symmetries]:
                 res = refine_icp(o.cloud, scene, T @ S, schedule=COARSE_SCHEDULE, iterations=self.config.coarse_iterations)
-                coarse.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, support))
+                coarse.append((self.score(o, res, frame), res.T_m2c, support))
         hyps = []
         for _, T, support in self._alternatives(o, coarse, chosen):
             res = refine_icp(o.cloud, scene, T)
-            hyps.append((res.fitness * self.depth_consistency(o, res.T_m2c, frame), res.T_m2c, support))
+            hyps.append((self.score(o, res, frame, scene_points), res.T_m2c, support))
         t3 = time.perf_counter()
         timings.update(clustering=t2 - t1, icp=t3 - t2)
         return [PoseEstimate(obj_id, T, score, support, dict(timings))

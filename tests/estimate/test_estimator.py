@@ -174,3 +174,24 @@ def test_an_object_is_estimated_alike_whatever_is_loaded_beside_it(part_models, 
     beside = PatchVoteEstimator.load(tmp_path, [2, 1]).objects[1]
     np.testing.assert_array_equal(alone.cloud.points, beside.cloud.points)
     np.testing.assert_array_equal(alone.near_symmetries, beside.near_symmetries)
+
+
+def test_the_soft_fit_prefers_the_pose_closest_to_the_segment(estimator):
+    """Two poses 0.015 d apart both hold every segment point within ICP's last distance (0.025 d), so the
+    share of inliers cannot tell them apart; the soft fit (``fit_tolerance``) ranks the truth first."""
+    from patchvote.estimate import FrameContext
+    from patchvote.geometry.se3 import make_T, transform_points
+    from patchvote.refine import IcpResult
+
+    o = estimator.objects[1]
+    d = o.info.diameter
+    truth = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
+    rng = np.random.default_rng(0)
+    facing = o.normals[:, 2] < 0  # the half the camera sees, with a little noise
+    segment = transform_points(truth, o.cloud.points[facing] + rng.normal(0, 0.002 * d, (int(facing.sum()), 3)))
+    shifted = truth @ make_T(np.eye(3), np.array([0.0, 0.0, 0.015 * d]))
+    frame = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # an occluder
+    for tolerance, prefers_truth in ((0.0, False), (0.025, True)):
+        est = PatchVoteEstimator(estimator.objects, EstimatorConfig(fit_tolerance=tolerance))
+        s_truth, s_shifted = (est.score(o, IcpResult(T, 1.0, 0.0), frame, segment) for T in (truth, shifted))
+        assert (s_truth > s_shifted + 0.05) if prefers_truth else (s_truth == s_shifted == 1.0), (tolerance, s_truth, s_shifted)

@@ -202,8 +202,10 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         f"# {title}", "",
         f"Measured by `patchvote bench` on {results['date']}.", "",
         "```", results["command"], "```", "",
-        f"Machine: {m['cpu']}, {m['cores']} logical cores, torch {m['torch']} with {m['torch_threads']} threads, "
-        f"{m['platform']}, Python {m['python']}. Wall time of this invocation: {results['wall_seconds'] / 60:.1f} min "
+        f"Machine: {m['cpu']}, {m['cores']} logical cores, torch {m['torch']}, estimation "
+        + (f"in {c['workers']} processes of 1 torch thread each, " if c.get("workers", 1) > 1
+           else f"with {m['torch_threads']} torch threads, ")
+        + f"{m['platform']}, Python {m['python']}. Wall time of this invocation: {results['wall_seconds'] / 60:.1f} min "
         "(stages reused from an earlier invocation not counted).", "",
         "## Data", "",
         f"Synthetic BOP datasets rendered from the models in `{c['models']}` (depth with structured-light noise), "
