@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 import shutil
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +112,11 @@ def _savefig(fig, path: Path) -> None:
     plt.close(fig)
 
 
+def _tick(dataset: str) -> str:
+    """A dataset's title wrapped to fit under its group of bars."""
+    return textwrap.fill(DATASET_TITLES[dataset], 14)
+
+
 def make_plots(results: dict, folder: Path) -> list[Path]:
     """PNG plots of a bench result: accuracy and time per method per dataset; the ablation bars; ADD
     and training time against k. Returns: the files written."""
@@ -124,15 +130,16 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
     methods = [m for m in METHODS if any(m in results["results"][d] for d in datasets)]
     x = np.arange(len(datasets))
     w = 0.8 / max(len(methods), 1)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4))
     for ax, key, title in ((axes[0], "add", "ADD(-S) accuracy at 0.1 d (%)"), (axes[1], "ar", "BOP19 AR (%)")):
         for i, m in enumerate(methods):
             vals = [100 * (results["results"][d].get(m, {}).get(key) or 0.0) for d in datasets]
             ax.bar(x + (i - (len(methods) - 1) / 2) * w, vals, w, label=m)
-        ax.set_xticks(x, [DATASET_TITLES[d].replace(" (", "\n(") for d in datasets], fontsize=8)
+        ax.set_xticks(x, [_tick(d) for d in datasets], fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_title(title)
-    axes[0].legend(loc="upper left", fontsize=8, framealpha=0.8)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=len(methods), fontsize=8)
     out.append(folder / "bench_accuracy.png")
     _savefig(fig, out[-1])
 
@@ -142,7 +149,7 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
         p95 = [results["results"][d].get(m, {}).get("time_p95_s") or 0.0 for d in datasets]
         ax.bar(x + (i - (len(methods) - 1) / 2) * w, 1000 * np.array(med), w, label=m,
                yerr=[np.zeros(len(med)), 1000 * (np.array(p95) - np.array(med))], capsize=3)
-    ax.set_xticks(x, [DATASET_TITLES[d].replace(" (", "\n(") for d in datasets], fontsize=8)
+    ax.set_xticks(x, [_tick(d) for d in datasets], fontsize=8)
     ax.set_yscale("log")
     ax.set_ylabel("time per object (ms): median, bar to p95")
     ax.legend(fontsize=8, framealpha=0.8)
