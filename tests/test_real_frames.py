@@ -66,7 +66,8 @@ def test_poses_lie_on_the_observed_depth_ppf(icbin):
 
 @pytest.fixture(scope="module")
 def cup_checkpoints(icbin, tmp_path_factory) -> Path:
-    """The cup's 3DPVNet: PATCHVOTE_CUP_CHECKPOINTS when set, else trained here (fast preset, ~10 min)."""
+    """The cup's 3DPVNet: PATCHVOTE_CUP_CHECKPOINTS when set, else trained here (the fast
+    preset's 60 epochs: about an hour in float32, at the minute an epoch of docs/REAL.md)."""
     if os.environ.get("PATCHVOTE_CUP_CHECKPOINTS"):
         return Path(os.environ["PATCHVOTE_CUP_CHECKPOINTS"])
     from patchvote.cli import main
@@ -91,6 +92,6 @@ def test_estimate_frame_plane_poses_lie_on_the_depth(icbin, cup_checkpoints, tmp
     medians = sorted(check.median(depth, cam.K, 1, np.r_[np.c_[np.reshape(p["cam_R_m2c"], (3, 3)), p["cam_t_m2c"]],
                                                          [[0, 0, 0, 1]]]) for p in poses)
     # The best instances lie on the depth: at least three poses within 3 mm (median point-to-surface),
-    # the cups docs/REAL.md finds on the depth of this frame (the next pose, 3.0-3.1 mm off, lies on the
-    # room's wall at the image's top edge).
+    # the cups docs/REAL.md finds on the depth of this frame (the next pose, 3.0-3.3 mm off on the
+    # networks measured, lies on the room at the image's top edge).
     assert medians[2] < 3.0, medians
