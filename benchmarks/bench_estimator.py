@@ -52,9 +52,9 @@ class TracedEstimator(PatchVoteEstimator):
         self.trace = {"votes": P, "weights": weights}
         return patches, P, weights
 
-    def _alternatives(self, o, hyps, chosen):
+    def _alternatives(self, o, hyps, chosen, check):
         self.trace["coarse"] = [h[1] for h in hyps]
-        return super()._alternatives(o, hyps, chosen)
+        return super()._alternatives(o, hyps, chosen, check)
 
     def _distinct(self, o, hyps, n, check):
         self.trace["refined"] = [h[1] for h in hyps]  # the last call's: the fully refined poses
@@ -67,7 +67,7 @@ def lost_line(est: TracedEstimator, inst, cloud, frame: FrameContext, pose, erro
     D = o.info.diameter
     best = {k: min((error(T) for T in tr.get(k, [])), default=np.inf) / D for k in ("coarse", "refined")}
     scene = scene_cloud(cloud, D)
-    truth = est.score(o, refine_icp(o.cloud, scene, inst.T_m2c), frame, np.asarray(scene.points))
+    truth = est.score(o, refine_icp(o.cloud, scene, inst.T_m2c), frame, np.asarray(scene.points), est.config.fit_tolerance)
     got = f"returned {error(pose.T_m2c) / D:.2f} d, score {pose.score:.2f}" if pose is not None else "no pose"
     return (f"  obj {inst.obj_id} visib {inst.info.visib_fract:.2f} ({len(cloud)} points): votes near the truth "
             f"{100 * votes_near(tr['votes'], tr['weights'], error, D):4.1f} %; best coarse {best['coarse']:.2f} d, refined "

@@ -169,13 +169,15 @@ class EstimatorConfig:
     scored; near_symmetries: the model's near-symmetries (``geometry.symmetry``, ADD-S within
     near_symmetry_tolerance x D) applied to each instance's best coarse hypothesis, each one more
     coarse hypothesis (a flat part upside down, a shaft turned about its axis); refined: poses per
-    expected instance given the full ICP: its best coarse hypothesis and the next best of the same
-    instance whose pose differs (ADD up to the symmetries above ``duplicate`` x D); inlier: distance / D
-    within which a segment point counts as explained; check_points: segment points used for that;
-    model_points: dense model samples for ICP; score_tolerance: depth agreement / D for the
-    depth-consistency score; fit_tolerance: / D, of the soft fit that scores the fully refined poses
-    (0: ICP's share of segment points within its last correspondence distance, as the coarse hypotheses
-    are scored); duplicate: refined poses closer than this (ADD-S / D) are one instance; seed: of the
+    expected instance given the full ICP: its best coarse hypothesis and the next best alternatives,
+    whose poses differ (ADD up to the symmetries above ``duplicate`` x D); alternative_overlap: a coarse
+    hypothesis is an alternative of a chosen one when at least this share of the check points that the
+    fewer of the two explains is explained by both (the same points, however far apart the poses);
+    inlier: distance / D within which a segment point counts as explained; check_points: segment points
+    used for that; model_points: dense model samples for ICP; score_tolerance: depth agreement / D for
+    the depth-consistency score; fit_tolerance, coarse_fit_tolerance: / D, of the soft fit that scores
+    the fully refined poses and the coarse hypotheses (0: ICP's share of segment points within its last
+    correspondence distance); duplicate: refined poses closer than this (ADD-S / D) are one instance; seed: of the
     patch sampling and, with the object id, of each model's samples (estimates are deterministic, and
     an object's do not depend on the objects loaded beside it)."""
 
@@ -184,7 +186,8 @@ class EstimatorConfig:
     max_patch_factor: float = 2.0
     hypotheses: int = 10
     coarse_iterations: int = 10
-    refined: int = 2
+    refined: int = 3
+    alternative_overlap: float = 0.5
     near_symmetries: int = 8
     near_symmetry_tolerance: float = 0.05
     inlier: float = 0.05
@@ -192,6 +195,7 @@ class EstimatorConfig:
     model_points: int = 3000
     score_tolerance: float = 0.05
     fit_tolerance: float = 0.025
+    coarse_fit_tolerance: float = 0.1
     duplicate: float = 0.1
     seed: int = 0
 
@@ -317,22 +321,22 @@ class PatchVoteEstimator(PoseEstimator):
         d, _ = o.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
         return d < tol
 
-    def soft_fit(self, o: TrainedObject, points: np.ndarray, T_m2c: np.ndarray) -> float:
+    def soft_fit(self, o: TrainedObject, points: np.ndarray, T_m2c: np.ndarray, tolerance: float) -> float:
         """How closely the model at T_m2c (4, 4) fits ``points`` (S, 3) mm: the mean over the points of
         1 - (e / tol)^2, clipped at 0 (MSAC's truncated quadratic), e their point-to-plane distance to the
-        nearest model sample and tol ``fit_tolerance`` x D. Returns: [0, 1]."""
-        tol = self.config.fit_tolerance * o.info.diameter
+        nearest model sample and tol ``tolerance`` x D. Returns: [0, 1]."""
+        tol = tolerance * o.info.diameter
         p = transform_points(invert(T_m2c), points)
         d, i = o.tree.query(p, distance_upper_bound=3 * tol)  # a point farther from every sample fits not at all
         near = np.isfinite(d)
         e = np.abs(np.einsum("ij,ij->i", p[near] - o.cloud.points[i[near]], o.normals[i[near]]))
         return float(np.clip(1 - (e / tol) ** 2, 0, None).sum() / max(len(p), 1))
 
-    def score(self, o: TrainedObject, res: IcpResult, frame: FrameContext, segment: np.ndarray | None = None) -> float:
-        """A hypothesis' score after ICP: its fit to the segment times its depth consistency. The fit is
-        ICP's share of segment points within its last correspondence distance, or, given the segment
-        (S, 3) mm and a ``fit_tolerance``, the soft fit (the fully refined poses). Returns: [0, 1]."""
-        fit = self.soft_fit(o, segment, res.T_m2c) if segment is not None and self.config.fit_tolerance > 0 else res.fitness
+    def score(self, o: TrainedObject, res: IcpResult, frame: FrameContext, segment: np.ndarray, tolerance: float) -> float:
+        """A hypothesis' score after ICP: its fit to the segment (S, 3) mm times its depth consistency.
+        The fit is the soft fit at ``tolerance`` (/ D), or with 0 ICP's share of segment points within
+        its last correspondence distance. Returns: [0, 1]."""
+        fit = self.soft_fit(o, segment, res.T_m2c, tolerance) if tolerance > 0 else res.fitness
         return fit * self.depth_consistency(o, res.T_m2c, frame)
 
     def depth_consistency(self, o: TrainedObject, T_m2c: np.ndarray, frame: FrameContext) -> float:
@@ -379,16 +383,17 @@ class PatchVoteEstimator(PoseEstimator):
         for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
             res = refine_icp(o.cloud, scene, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
                              iterations=self.config.coarse_iterations)
-            coarse.append((self.score(o, res, frame), res.T_m2c, len(clusters[i].members)))
+            coarse.append((self.score(o, res, frame, scene_points, self.config.coarse_fit_tolerance), res.T_m2c,
+                           len(clusters[i].members)))
         chosen = self._distinct(o, coarse, max_instances, check)
         for _, T, support in chosen:  # the model's near-symmetries: poses that fit a partial view almost as well
             for S in o.near_symmetries[: self.config.near_symmetries]:
                 res = refine_icp(o.cloud, scene, T @ S, schedule=COARSE_SCHEDULE, iterations=self.config.coarse_iterations)
-                coarse.append((self.score(o, res, frame), res.T_m2c, support))
+                coarse.append((self.score(o, res, frame, scene_points, self.config.coarse_fit_tolerance), res.T_m2c, support))
         hyps = []
-        for _, T, support in self._alternatives(o, coarse, chosen):
+        for _, T, support in self._alternatives(o, coarse, chosen, check):
             res = refine_icp(o.cloud, scene, T)
-            hyps.append((self.score(o, res, frame, scene_points), res.T_m2c, support))
+            hyps.append((self.score(o, res, frame, scene_points, self.config.fit_tolerance), res.T_m2c, support))
         t3 = time.perf_counter()
         timings.update(clustering=t2 - t1, icp=t3 - t2)
         return [PoseEstimate(obj_id, T, score, support, dict(timings))
@@ -415,21 +420,23 @@ class PatchVoteEstimator(PoseEstimator):
         return out
 
     def _alternatives(self, o: TrainedObject, hyps: list[tuple[float, np.ndarray, int]],
-                      chosen: list[tuple[float, np.ndarray, int]]) -> list[tuple[float, np.ndarray, int]]:
-        """Each chosen hypothesis followed by the best-scoring others of the same instance whose pose
-        differs from those already taken (e.g. a flat part upside down, which occupies the same space):
-        ``refined`` poses per instance at most."""
+                      chosen: list[tuple[float, np.ndarray, int]], check: np.ndarray) -> list[tuple[float, np.ndarray, int]]:
+        """Each chosen hypothesis followed by the best-scoring others that explain the same points of
+        ``check`` (S, 3) mm (``alternative_overlap``) with a pose that differs from those already taken
+        (a flat part upside down, or a pose slid along a face the view shows): ``refined`` poses per
+        instance at most."""
         ranked = sorted(hyps, key=lambda h: -h[0])
-        centroid = o.points.mean(axis=0)
-        centres = transform_points(np.array([h[1] for h in ranked]).reshape(-1, 4, 4), centroid[None])[:, 0]
+        inl = self.inliers(o, check, np.array([h[1] for h in ranked]).reshape(-1, 4, 4))
         out = []
         for c in chosen:
             taken = [c]
-            near = np.linalg.norm(centres - transform_points(c[1], centroid[None])[0], axis=1) < o.info.diameter
-            for h in (h for h, close in zip(ranked, near) if close):  # centroids D apart: another instance
+            mine = self.inliers(o, check, c[1][None])[0]
+            both = (inl & mine).sum(axis=1)
+            fewer = np.maximum(np.minimum(inl.sum(axis=1), mine.sum()), 1)
+            for h in (h for h, same in zip(ranked, both >= self.config.alternative_overlap * fewer) if same):
                 if len(taken) >= self.config.refined:
                     break
-                if self._same_instance(o, c[1], h[1]) and not any(self._same_pose(o, h[1], t[1]) for t in taken):
+                if not any(self._same_pose(o, h[1], t[1]) for t in taken):
                     taken.append(h)
             out += taken
         return out

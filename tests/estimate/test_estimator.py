@@ -192,6 +192,30 @@ def test_the_soft_fit_prefers_the_pose_closest_to_the_segment(estimator):
     shifted = truth @ make_T(np.eye(3), np.array([0.0, 0.0, 0.015 * d]))
     frame = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # an occluder
     for tolerance, prefers_truth in ((0.0, False), (0.025, True)):
-        est = PatchVoteEstimator(estimator.objects, EstimatorConfig(fit_tolerance=tolerance))
-        s_truth, s_shifted = (est.score(o, IcpResult(T, 1.0, 0.0), frame, segment) for T in (truth, shifted))
+        s_truth, s_shifted = (estimator.score(o, IcpResult(T, 1.0, 0.0), frame, segment, tolerance) for T in (truth, shifted))
         assert (s_truth > s_shifted + 0.05) if prefers_truth else (s_truth == s_shifted == 1.0), (tolerance, s_truth, s_shifted)
+
+
+def test_alternatives_are_the_hypotheses_that_explain_the_same_points(estimator):
+    """A pose slid 0.3 d along the part's long side explains the same segment points as the chosen
+    one and is refined beside it, though the two models overlap little; a pose 3 d away (another
+    instance) and one 0.01 d away (the same pose) are not."""
+    from patchvote.geometry.se3 import make_T, transform_points
+
+    o = estimator.objects[1]
+    d = o.info.diameter
+    chosen = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
+    long_side = np.linalg.svd(o.points - o.points.mean(axis=0), full_matrices=False)[2][0]
+
+    def moved(dist):
+        return chosen @ make_T(np.eye(3), dist * d * long_side)
+
+    slid, far, same = moved(0.3), moved(3.0), moved(0.01)
+    on_both = estimator.inliers(o, transform_points(chosen, o.cloud.points), np.stack([chosen, slid])).all(axis=0)
+    check = transform_points(chosen, o.cloud.points[on_both])
+    assert len(check) > 100
+    hyps = [(0.9, far, 10), (0.8, same, 10), (0.7, slid, 10)]
+    est = PatchVoteEstimator(estimator.objects, EstimatorConfig(refined=3))
+    taken = est._alternatives(o, hyps, [(1.0, chosen, 10)], check)
+    assert len(taken) == 2 and taken[0][1] is chosen and taken[1][1] is slid
+    assert not est._same_instance(o, chosen, slid)  # what the models' overlap alone would say
