@@ -177,9 +177,9 @@ class EstimatorConfig:
     used for that; model_points: dense model samples for ICP; score_tolerance: depth agreement / D for
     the depth-consistency score; fit_tolerance, coarse_fit_tolerance: / D, of the soft fit that scores
     the fully refined poses and the coarse hypotheses (0: ICP's share of segment points within its last
-    correspondence distance); duplicate: refined poses closer than this (ADD-S / D) are one instance; seed: of the
-    patch sampling and, with the object id, of each model's samples (estimates are deterministic, and
-    an object's do not depend on the objects loaded beside it)."""
+    correspondence distance); duplicate: refined poses closer than this (ADD-S / D) are one instance;
+    seed: of the patch sampling and, with the object id, of each model's samples (estimates are
+    deterministic, and an object's do not depend on the objects loaded beside it)."""
 
     cluster: ClusterConfig = field(default_factory=lambda: ClusterConfig())
     votes_per_patch: int = 0
