@@ -215,7 +215,6 @@ def test_alternatives_are_the_hypotheses_that_explain_the_same_points(estimator)
     check = transform_points(chosen, o.cloud.points[on_both])
     assert len(check) > 100
     hyps = [(0.9, far, 10), (0.8, same, 10), (0.7, slid, 10)]
-    est = PatchVoteEstimator(estimator.objects, EstimatorConfig(refined=3))
-    taken = est._alternatives(o, hyps, [(1.0, chosen, 10)], check)
+    taken = estimator._alternatives(o, hyps, [(1.0, chosen, 10)], check)  # refined = 3: room for all three
     assert len(taken) == 2 and taken[0][1] is chosen and taken[1][1] is slid
-    assert not est._same_instance(o, chosen, slid)  # what the models' overlap alone would say
+    assert not estimator._same_instance(o, chosen, slid)  # what the models' overlap alone would say
