@@ -418,6 +418,28 @@ def test_results_csv_resumption(data, tiny_checkpoints, reference, tmp_path, cap
     assert out.read_text() == "".join(lines)
 
 
+def test_results_csv_of_another_run_is_not_resumed(data, tiny_checkpoints, reference, tmp_path, capsys):
+    out = tmp_path / CSV
+    argv = _estimate_args(data, tiny_checkpoints, out)
+    assert _run(capsys, *argv)[0] == 0
+    run_file = out.with_name(CSV + ".run.json")
+    run = json.loads(run_file.read_text())
+    assert run["method"] == "3dpvnet" and run["source"] == str(tiny_checkpoints.resolve()) and len(run["code"]) == 12
+    # complete, though estimated by another code: reused as it is
+    run_file.write_text(json.dumps({**run, "code": "0" * 12}))
+    code, stdout, _ = _run(capsys, *argv)
+    assert code == 0 and "0 images estimated (8 already done)" in stdout and _rows(out) == reference
+    # images left to do: refused, naming what differs
+    lines = out.read_text().splitlines(keepends=True)
+    out.write_text("".join(lines[:4]))
+    _fails(capsys, *argv, says=(CSV, f"code {'0' * 12} -> {run['code']}", "move it away"))
+    assert _rows(out) and set(_rows(out)) < set(reference)  # its whole images kept, nothing added
+    # another masks source likewise
+    run_file.write_text(json.dumps(run))
+    _fails(capsys, *argv[:-1], "--masks", "plane", "--quiet", says=(CSV, "masks gt -> plane"))
+    assert _run(capsys, *argv)[0] == 0 and _rows(out) == reference  # the same run resumes
+
+
 def test_out_where_a_file_is(data, tiny_checkpoints, tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     _fails(capsys, *_estimate_args(data, tiny_checkpoints, tmp_path / "file" / CSV), says=("file",))

@@ -8,6 +8,8 @@ wall time of each target (cloud cut and estimation, seconds) and its first estim
 A line may repeat for an image that was re-run after a kill; :func:`read_timings` keeps the last."""
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import logging
 import multiprocessing as mp
@@ -28,7 +30,8 @@ from patchvote.geometry.camera import check_K
 from patchvote.segment.masks import check_scale, object_cloud
 
 __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "target_cloud", "estimate_frame",
-           "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "timings_path", "read_timings"]
+           "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
+           "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
 METHODS = ("3dpvnet", "ppf", "fpfh")
@@ -231,7 +234,8 @@ class _RayWorker:
 class RunSummary:
     """images: processed in this run; skipped_images: already in the CSV; estimates: rows written
     in this run; skips: targets without a pose, with reasons; seconds: wall time; failed: images
-    whose input could not be used (scene_id, im_id, why), not recorded as done."""
+    whose input could not be used (scene_id, im_id, why), not recorded as done; run: the run record
+    of the CSV's rows (see run_record)."""
 
     images: int
     skipped_images: int
@@ -239,6 +243,7 @@ class RunSummary:
     skips: list[tuple[int, int, Skip]]
     seconds: float
     failed: list[tuple[int, int, str]] = field(default_factory=list)
+    run: dict = field(default_factory=dict)
 
 
 def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_csv: str | Path, split: str = "test",
@@ -268,8 +273,17 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     unknown = sorted({o for v in targets.values() for o in v} - set(dataset.models_info))
     if unknown:
         raise BopFormatError(dataset.models_dir / "models_info.json", f"no entry for target object(s) {unknown}")
-    appender = ResultsAppender(out_csv)
+    run = run_record(spec, masks_spec, split, targets_file, instances)
+    appender = ResultsAppender(out_csv, run)
     jobs = [(s, i, targets[(s, i)]) for (s, i) in sorted(targets) if (s, i) not in appender.done]
+    before = appender.begun_with or run
+    changed = [f"{k} {before.get(k)} -> {v}" for k, v in run.items() if before.get(k) != v]
+    if changed and jobs:
+        raise ConfigError(f"{out_csv}: its {len(appender.done)} images done were estimated otherwise ("
+                          f"{'; '.join(changed)}); resuming would mix two runs in one file: move it away "
+                          f"or choose another --out")
+    if changed:
+        log.warning("%s: complete, reused as it is, though estimated otherwise (%s)", out_csv, "; ".join(changed))
     skips: list[tuple[int, int, Skip]] = []
     n_rows = 0
     bar = tqdm(total=len(jobs), desc=f"estimate {spec.method}", unit="image", disable=not progress)
@@ -289,7 +303,29 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
         for s in sk:
             log.info("scene %d image %d object %d: no pose: %s", scene_id, im_id, s.obj_id, s.reason)
     bar.close()
-    return RunSummary(len(jobs), len(targets) - len(jobs), n_rows, skips, time.perf_counter() - start, failed)
+    return RunSummary(len(jobs), len(targets) - len(jobs), n_rows, skips, time.perf_counter() - start, failed, before)
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """12 hex digits of a SHA-256 over patchvote's own source files: two runs of the same
+    fingerprint ran the same code."""
+    package = Path(__file__).parent
+    h = hashlib.sha256()
+    for f in sorted(package.rglob("*.py")):
+        h.update(f.relative_to(package).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
+
+
+def run_record(spec: MethodSpec, masks_spec: str, split: str, targets_file: str | Path | None,
+               instances: int | None) -> dict:
+    """What produces a results CSV's rows, kept beside it (see ResultsAppender): the method, its
+    source and objects, the masks, the split, the targets and the code."""
+    resolved = lambda p: str(Path(p).resolve()) if p is not None and Path(p).exists() else p  # noqa: E731
+    return {"method": spec.method, "source": resolved(spec.source),
+            "objects": list(spec.obj_ids) if spec.obj_ids is not None else None,
+            "masks": resolved(masks_spec), "split": split, "targets": resolved(targets_file),
+            "instances": instances, "code": code_fingerprint()}
 
 
 def timings_path(out_csv: str | Path) -> Path:

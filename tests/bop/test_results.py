@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,21 @@ def test_appender_resume(tmp_path):
     _same(read_results(path), first + second + partial)  # no duplicates, nothing lost
     c.append(2, 3, [])
     assert (2, 3) in ResultsAppender(path).done
+
+
+def test_appender_keeps_the_run_of_its_rows(tmp_path):
+    rng = np.random.default_rng(3)
+    path = tmp_path / "m_lmo-test.csv"
+    first = {"method": "m", "code": "a"}
+    a = ResultsAppender(path, first)
+    assert a.begun_with == first and json.loads(a.run_file.read_text()) == first
+    assert ResultsAppender(path, {"method": "m", "code": "b"}).begun_with == {"method": "m", "code": "b"}  # nothing done yet
+    a = ResultsAppender(path, first)
+    a.append(2, 0, _rows(rng, 2, 0, 1, 0.1))
+    later = ResultsAppender(path, {"method": "m", "code": "b"})
+    assert later.begun_with == first and json.loads(later.run_file.read_text()) == first  # kept, not overwritten
+    later.run_file.unlink()  # a file from before the record: its run is unknown
+    assert ResultsAppender(path, first).begun_with is None
+    later.run_file.write_text("{not json")
+    with pytest.raises(BopFormatError, match=r"run\.json.*not JSON"):
+        ResultsAppender(path, first)

@@ -59,6 +59,8 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     OUT/results.json; prints the table."""
     import time
 
+    from patchvote.runner import code_fingerprint
+
     cfg.check()
     start = time.perf_counter()
     models, out = Path(cfg.models), Path(cfg.out)
@@ -71,7 +73,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     if abl_obj not in obj_ids:
         raise ConfigError(f"bench: --ablation-object {abl_obj} is not one of --objects {list(obj_ids)}")
     results: dict = {"command": command, "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                     "machine": machine_info(), "config": dataclasses.asdict(cfg), "objects": list(obj_ids)}
+                     "machine": machine_info(), "code": code_fingerprint(), "config": dataclasses.asdict(cfg), "objects": list(obj_ids)}
     say(f"objects {list(obj_ids)}, {cfg.frames} frames per dataset, methods {', '.join(cfg.methods)}")
     results["datasets"] = make_datasets(cfg, obj_ids, available)
 
@@ -100,7 +102,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
                                        ("add", "f1", "bop"), cfg.workers, masks_spec)
             evals[(name, method)] = ev
             results["results"][name][method] = {**summary(ev), "csv": str(folder / f"{method}_{data}-test.csv"),
-                                                "torch_threads": ev["torch_threads"]}
+                                                "torch_threads": ev["torch_threads"], "code": ev["code"]}
         ours = results["results"][name].get("3dpvnet")
         results["comparison"][name] = {b: compare(ours, results["results"][name][b])
                                        for b in BASELINES if ours and b in results["results"][name]}
@@ -142,7 +144,8 @@ def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos
             add = ev["objects"].get(str(obj_id), {}).get("add") or {}
             t = trained[root][str(obj_id)]
             done[root] = {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "train_seconds": t["seconds"],
-                          "fusion": tcfg.net.fusion, "k": tcfg.patch.neighbours, "checkpoint": t["folder"]}
+                          "fusion": tcfg.net.fusion, "k": tcfg.patch.neighbours, "checkpoint": t["folder"],
+                          "code": ev["code"]}
         return done[root]
 
     return {"object": obj_id, "dataset": "lmo", "variants": {n: measure(c) for n, c in variants.items()},

@@ -38,7 +38,7 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
                           metrics: tuple[str, ...], workers: int, masks: str = "gt") -> dict:
     """Estimate (resuming ``csv``; ``masks`` as ``patchvote estimate --masks``) and evaluate (reusing
     ``csv.eval.json`` while the CSV is unchanged). Returns: the evaluation dict with ``times``
-    (per-target seconds) added."""
+    (per-target seconds) and ``code`` (the fingerprint of the code that estimated the CSV) added."""
     from patchvote import metrics as M
     from patchvote.bop.results import read_results
     from patchvote.runner import MethodSpec, estimate_dataset, read_timings
@@ -61,6 +61,7 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     timings = read_timings(csv)
     wanted = set(obj_ids)
     result["torch_threads"] = torch.get_num_threads() if workers == 1 else None  # worker processes use 1
+    result["code"] = s.run.get("code")
     result["times"] = {str(o): [t["seconds"] for ts in timings.values() for t in ts if t["obj_id"] == o] for o in sorted(wanted)}
     return result
 

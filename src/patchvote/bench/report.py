@@ -192,6 +192,20 @@ def _segmenter_words(seg: dict | None) -> str:
             f"(`{seg['checkpoint']}`, {how}), as a user without ground truth would.")
 
 
+def _code_words(results: dict) -> str:
+    """The code's fingerprint, and the results a former code estimated (reused complete CSVs)."""
+    code = results.get("code")
+    if not code:
+        return ""
+    rows = [f"{run} {method}" for run, methods in results.get("results", {}).items()
+            for method, r in methods.items() if r.get("code") not in (None, code)]
+    rows += [f"ablation {name}" for name, r in (results.get("ablations") or {}).get("variants", {}).items()
+             if r.get("code") not in (None, code)]
+    rows += [f"k = {r['k']}" for r in (results.get("ablations") or {}).get("k_sweep", []) if r.get("code") not in (None, code)]
+    return (f" Code fingerprint {code} (patchvote's source files)"
+            + (f"; estimated by a former code and reused: {', '.join(rows)}." if rows else "."))
+
+
 def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
     """The RESULTS.md page: command, machine, date, the data, the table, ablations and the figures
     (copied to PATH's folder/img/PAGE/, so that two pages in one folder keep their own figures)."""
@@ -213,7 +227,7 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         + (f"in {c['workers']} processes of 1 torch thread each, " if c.get("workers", 1) > 1
            else f"with {m['torch_threads']} torch threads, ")
         + f"{m['platform']}, Python {m['python']}. Wall time of this invocation: {results['wall_seconds'] / 60:.1f} min "
-        "(stages reused from an earlier invocation not counted).", "",
+        "(stages reused from an earlier invocation not counted)." + _code_words(results), "",
         "## Data", "",
         f"Synthetic BOP datasets rendered from the models in `{c['models']}` (depth with structured-light noise), "
         f"objects {', '.join(map(str, results['objects']))}. Every method gets the same frames and the same ground-truth "

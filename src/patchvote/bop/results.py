@@ -4,6 +4,7 @@ unknown). The file name is ``METHOD_DATASET-SPLIT.csv`` (METHOD without undersco
 from __future__ import annotations
 
 import csv
+import json
 import os
 import re
 from dataclasses import dataclass
@@ -124,15 +125,22 @@ class ResultsAppender:
     mid-image, a CSV cut short) are dropped, so the file never holds a partial image or a duplicate
     row and every image it lacks is estimated again. A CSV without its record (another tool's file)
     is refused rather than rewritten; a record without its CSV is started afresh.
+
+    ``run`` (JSON-able) says what produces the rows. It is written to ``RESULTS.csv.run.json``
+    while no image is done; ``begun_with`` is the run of the images done (None when unknown: a file
+    older than that record), so that the caller can refuse to mix two runs in one file.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, run: dict | None = None):
         self.path = Path(path)
         parse_result_name(self.path)
         self.log = self.path.with_name(self.path.name + ".done")
+        self.run_file = self.path.with_name(self.path.name + ".run.json")
         self.done: set[tuple[int, int]] = set()
+        self.begun_with = run
         if not self.path.exists():
             atomic_write(self.log, lambda tmp: tmp.write_text(""))
+            self._keep_run(run)
             write_results(self.path, [])
             return
         text = self.path.read_text()
@@ -157,6 +165,20 @@ class ResultsAppender:
         if len(self.done) != len(recorded):
             lines = "".join(f"{s} {i} {recorded[(s, i)]}\n" for s, i in sorted(self.done))
             atomic_write(self.log, lambda tmp: tmp.write_text(lines))
+        if not self.done:
+            self._keep_run(run)
+        elif not self.run_file.exists():
+            self.begun_with = None
+        else:
+            try:
+                self.begun_with = json.loads(self.run_file.read_text())
+            except json.JSONDecodeError:
+                raise BopFormatError(self.run_file, f"not JSON; delete it, {self.log.name} and {self.path.name} "
+                                                    f"to start afresh") from None
+
+    def _keep_run(self, run: dict | None) -> None:
+        if run is not None:
+            atomic_write(self.run_file, lambda tmp: tmp.write_text(json.dumps(run, indent=1) + "\n"))
 
     def _read_log(self) -> dict[tuple[int, int], int | None]:
         """(scene_id, im_id) -> rows recorded (None in the older 'SCENE IMAGE' lines); a torn last
