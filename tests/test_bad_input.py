@@ -475,6 +475,19 @@ def test_bench_results_page_defaults_inside_out():
 
 
 # ------------------------------------------------------------------------------------- kill, resume
+def _state(pid: int) -> list[str] | None:
+    """A process's state letter and its parent's pid (from /proc), or None once it is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[:2]
+    except (OSError, IndexError):
+        return None
+
+
+def _alive(pid: int) -> bool:
+    st = _state(pid)
+    return st is not None and st[0] not in "ZX"
+
+
 def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_path):
     from patchvote.synth.scenes import SynthConfig, generate_dataset
 
@@ -483,20 +496,34 @@ def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_pat
     argv = ["-m", "patchvote", *_estimate_args(ds, tiny_checkpoints, tmp_path / "full" / CSV, "--workers", "2")]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / "src"), str(REPO), *sys.path]), OMP_NUM_THREADS="1")
     assert subprocess.run([sys.executable, *argv], env=env, cwd=REPO, capture_output=True, timeout=600).returncode == 0
-    cut = tmp_path / "cut" / CSV
-    argv[argv.index(str(tmp_path / "full" / CSV))] = str(cut)
-    proc = subprocess.Popen([sys.executable, *argv], env=env, cwd=REPO, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    done = cut.with_name(CSV + ".done")
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if done.exists() and len(done.read_text().splitlines()) >= 3:
-            break
-        time.sleep(0.01)
-    os.killpg(proc.pid, signal.SIGKILL)  # the parent and its workers
-    proc.wait()
-    n = len(done.read_text().splitlines())
-    assert 3 <= n < 24, "the run was not interrupted mid-way"
-    assert subprocess.run([sys.executable, *argv], env=env, cwd=REPO, capture_output=True, timeout=600).returncode == 0
-    full, resumed = _rows(tmp_path / "full" / CSV), _rows(cut)
-    assert len({r[:2] for r in full}) == 24 and resumed == full  # no duplicate, none missing
+    full = _rows(tmp_path / "full" / CSV)
+    assert len({r[:2] for r in full}) == 24
+    out = argv.index(str(tmp_path / "full" / CSV))
+    for stop in ("SIGKILL to the group", "SIGTERM to the parent"):
+        cut = tmp_path / stop.split()[0] / CSV
+        argv[out] = str(cut)
+        proc = subprocess.Popen([sys.executable, *argv], env=env, cwd=REPO, start_new_session=True,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        done = cut.with_name(CSV + ".done")
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            if done.exists() and len(done.read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.01)
+        if stop == "SIGKILL to the group":
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        else:  # as a scheduler stops a job: the parent stops its workers and exits as after Ctrl-C
+            workers = [int(p.parent.name) for p in Path("/proc").glob("[0-9]*/stat")
+                       if (st := _state(int(p.parent.name))) and int(st[1]) == proc.pid]
+            assert workers, "no worker processes seen"
+            os.kill(proc.pid, signal.SIGTERM)
+            assert proc.wait(timeout=60) == 130
+            deadline = time.time() + 30
+            while time.time() < deadline and any(map(_alive, workers)):
+                time.sleep(0.1)
+            assert not any(map(_alive, workers)), "workers outlived their parent"
+        n = len(done.read_text().splitlines())
+        assert 3 <= n < 24, f"{stop}: the run was not interrupted mid-way"
+        assert subprocess.run([sys.executable, *argv], env=env, cwd=REPO, capture_output=True, timeout=600).returncode == 0
+        assert _rows(cut) == full, stop  # no duplicate, none missing

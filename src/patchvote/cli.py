@@ -1,9 +1,11 @@
 """The command line: ``patchvote SUBCOMMAND`` (also ``python -m patchvote``). Thin: it parses, calls the
 library and prints. Errors of the PatchvoteError family, and the system's (OSError: permissions, a
-full disk), are printed without a traceback (exit 2)."""
+full disk), are printed without a traceback (exit 2). SIGTERM stops a command as Ctrl-C does (exit
+130): its worker processes are stopped with it, and what it wrote is whole, so it resumes."""
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from patchvote import __version__
@@ -68,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return int(args.run(args) or 0)
     except PatchvoteError as e:
@@ -80,6 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"patchvote {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 # ------------------------------------------------------------------------------------------------ train
