@@ -66,6 +66,9 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
             c = res["comparison"][name][b]
             assert c["speedup"] == pytest.approx(methods[b]["time_median_s"] / methods["3dpvnet"]["time_median_s"])
             assert c["add_diff"] == pytest.approx(methods["3dpvnet"]["add"] - methods[b]["add"])
+            ours, base = (np.array(methods[m]["add_hits"]) for m in ("3dpvnet", b))
+            assert len(ours) == len(base) == methods[b]["n_gt"] and ours.mean() == pytest.approx(methods["3dpvnet"]["add"])
+            assert c["add_paired"]["only_a"] - c["add_paired"]["only_b"] == ours.sum() - base.sum()
     # the LM-style targets are the unoccluded ones
     assert res["datasets"]["lm"]["visib_min"] >= bench.LM_MIN_VISIB
     assert res["datasets"]["bin"]["instances"] > res["datasets"]["bin"]["targets"]
@@ -143,16 +146,17 @@ def test_ablation_configs():
 
 
 def test_compare_and_table():
-    ours = {"add": 0.8, "f1": None, "ar": 0.7, "time_median_s": 0.05}
-    ppf = {"add": 0.6, "f1": None, "ar": 0.75, "time_median_s": 1.0}
+    ours = {"add": 0.8, "f1": None, "ar": 0.7, "time_median_s": 0.05, "add_hits": [1, 1, 1, 1, 0]}
+    ppf = {"add": 0.6, "f1": None, "ar": 0.75, "time_median_s": 1.0, "add_hits": [1, 0, 1, 0, 1]}
     c = bench.compare(ours, ppf)
     assert c["speedup"] == pytest.approx(20.0) and c["add_diff"] == pytest.approx(0.2)
     assert c["ar_diff"] == pytest.approx(-0.05) and c["f1_diff"] is None
+    assert c["add_paired"] == {"only_a": 2, "only_b": 1, "p": 1.0}  # ground truth by ground truth
     blank = {"ar_vsd": None, "ar_mssd": None, "ar_mspd": None, "time_p95_s": None}
     res = {"results": {"lm": {"3dpvnet": {**blank, **ours}, "ppf": {**blank, **ppf}}}, "comparison": {"lm": {"ppf": c}}}
     rows = bench.format_bench_table(res).splitlines()
     assert rows[3].split()[:3] == ["lm", "ppf", "60.0"]
-    assert "20.0x" in rows[3] and "+20.0" in rows[3] and "-5.0" in rows[3]
+    assert "20.0x" in rows[3] and "+20.0" in rows[3] and "-5.0" in rows[3] and rows[3].endswith("2 / 1, p = 1")
 
 
 def test_restrict_targets_keeps_objects_and_visible(tmp_path):

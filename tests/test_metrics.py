@@ -421,3 +421,15 @@ def test_wilson_interval_against_known_values():
     assert metrics.wilson_interval(0, 20) == pytest.approx((0.0, 0.1611), abs=1e-4)
     assert metrics.wilson_interval(20, 20) == pytest.approx((0.8389, 1.0), abs=1e-4)
     assert metrics.wilson_interval(3, 0) is None
+
+
+def test_mcnemar_against_known_values():
+    # exact two-sided: 9 discordant against 1 -> 2 * 11 / 2^10 = 0.0215; 2 against 2 -> 1; none -> 1
+    a = [1] * 9 + [0] + [1] * 5 + [0] * 3
+    b = [0] * 9 + [1] + [1] * 5 + [0] * 3
+    assert metrics.mcnemar(a, b) == {"only_a": 9, "only_b": 1, "p": pytest.approx(22 / 1024)}
+    assert metrics.mcnemar(b, a)["p"] == pytest.approx(22 / 1024)  # symmetric
+    assert metrics.mcnemar([1, 0, 1, 0], [0, 1, 0, 1]) == {"only_a": 2, "only_b": 2, "p": 1.0}
+    assert metrics.mcnemar([1, 1], [1, 1]) == {"only_a": 0, "only_b": 0, "p": 1.0}
+    with pytest.raises(ValueError, match="3 against 2 ground truths"):
+        metrics.mcnemar([1, 0, 1], [1, 0])

@@ -11,6 +11,7 @@ threshold. Invalid ground truths neither count nor penalise.
 """
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,7 +27,7 @@ from patchvote.pose_error import (BOP19_THRESHOLDS, add_or_adi, depth_to_distanc
 from patchvote.synth.render import Renderer
 
 __all__ = [
-    "match_greedy", "precision_recall_f1", "wilson_interval", "auc", "check_rows",
+    "match_greedy", "precision_recall_f1", "wilson_interval", "mcnemar", "auc", "check_rows",
     "EvalSettings", "METRICS", "evaluate", "format_table",
 ]
 
@@ -69,6 +70,19 @@ def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, f
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
     return float(min(p, max(0.0, centre - half))), float(max(p, min(1.0, centre + half)))  # p inside, despite rounding
+
+
+def mcnemar(hits_a, hits_b) -> dict:
+    """Two methods scored on the same ground truths, paired: ``only_a`` / ``only_b``, how many each
+    gets right that the other misses, and ``p``, the exact two-sided McNemar test of their being
+    equally often right (the binomial test of the discordant pairs). hits_*: (G,) 0/1 in one order."""
+    a, b = np.asarray(hits_a, dtype=bool), np.asarray(hits_b, dtype=bool)
+    if a.shape != b.shape:
+        raise ValueError(f"mcnemar: {a.shape[0]} against {b.shape[0]} ground truths; the two must be scored on the same")
+    only_a, only_b = int((a & ~b).sum()), int((b & ~a).sum())
+    n = only_a + only_b
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2 ** n
+    return {"only_a": only_a, "only_b": only_b, "p": min(1.0, 2 * tail)}
 
 
 def auc(errors: np.ndarray, max_threshold: float) -> float:
@@ -264,7 +278,9 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
     Returns:
         A JSON-able dict: ``objects`` (per object id), ``mean`` (mean over the objects that have valid
         ground truths) and ``all`` (pooled over every ground truth; its AR is bop_toolkit's
-        ``bop19_average_recall``), with the counts and settings used. Fractions in [0, 1].
+        ``bop19_average_recall``), with the counts and settings used. Fractions in [0, 1]. ``add``'s
+        ``hits`` say which valid ground truths are right, in an order fixed by the dataset alone
+        (images, then instances), so that two methods compare ground truth by ground truth (mcnemar).
     Raises:
         ConfigError for an unknown metric; BopFormatError for rows naming unknown objects, scenes or
         images, or for missing ground-truth files or depth images.
@@ -349,7 +365,8 @@ def _scores(t: _Tally, metrics: tuple[str, ...], settings: EvalSettings, info: i
         right = int((errors < settings.add_th).sum())
         out["add"] = None if t.n_gt == 0 else {
             **({"error": "ADD-S" if info.symmetric else "ADD"} if info is not None else {}),
-            "accuracy": right / t.n_gt, "ci95": wilson_interval(right, t.n_gt), "auc": auc(errors, settings.add_th)}
+            "accuracy": right / t.n_gt, "ci95": wilson_interval(right, t.n_gt), "auc": auc(errors, settings.add_th),
+            "hits": (errors < settings.add_th).astype(int).tolist()}
     if "f1" in metrics:
         out["f1"] = None if t.tp + t.fp + t.fn == 0 else {
             "tp": t.tp, "fp": t.fp, "fn": t.fn, "ignored": t.ignored, **precision_recall_f1(t.tp, t.fp, t.fn),

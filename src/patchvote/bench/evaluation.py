@@ -16,6 +16,9 @@ from patchvote.config import Config
 __all__ = ["method_hash", "estimate_and_evaluate", "summary", "compare"]
 
 
+EVAL_FORMAT = 2  # what an evaluation file holds; one of another format is evaluated again (2: the hits)
+
+
 def method_hash(method: str, tcfg: Config | None) -> str:
     if method == "3dpvnet":
         from patchvote.estimate import EstimatorConfig
@@ -37,7 +40,7 @@ def _percentile(x: list[float], q: float) -> float | None:
 def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_ids: tuple[int, ...], csv: Path,
                           metrics: tuple[str, ...], workers: int, masks: str = "gt") -> dict:
     """Estimate (resuming ``csv``; ``masks`` as ``patchvote estimate --masks``) and evaluate (reusing
-    ``csv.eval.json`` while the CSV is unchanged). Returns: the evaluation dict with ``times``
+    ``csv.eval.json`` while the CSV and EVAL_FORMAT are unchanged). Returns: the evaluation dict with ``times``
     (per-target seconds) and ``code`` (the fingerprint of the code that estimated the CSV) added."""
     from patchvote import metrics as M
     from patchvote.bop.results import read_results
@@ -53,10 +56,10 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     eval_path = csv.with_name(csv.name + f".eval-{'-'.join(metrics)}.json")
     sha = file_sha256(csv)
     result = json.loads(eval_path.read_text()) if eval_path.exists() else None
-    if result is None or result.get("csv_sha256") != sha:
+    if result is None or result.get("csv_sha256") != sha or result.get("format") != EVAL_FORMAT:
         say(f"evaluate {method} on {name} ({', '.join(metrics)})")
         result = M.evaluate(BopDataset(root), read_results(csv), metrics, results_path=csv, progress=True)
-        result["csv_sha256"] = sha
+        result["csv_sha256"], result["format"] = sha, EVAL_FORMAT
         io.save_json(eval_path, result)
     timings = read_timings(csv)
     wanted = set(obj_ids)
@@ -80,7 +83,8 @@ def summary(result: dict) -> dict:
                 "f1": f.get("f1"), "recall": f.get("recall"), "recall_ci": f.get("recall_ci95"),
                 "precision": f.get("precision"), "precision_ci": f.get("precision_ci95"), "n_gt": v["n_gt"], "time_median_s": _percentile(result["times"].get(o, []), 50)}
 
-    return {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "add_auc": add.get("auc"), "n_gt": pooled["n_gt"],
+    return {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "add_auc": add.get("auc"), "add_hits": add.get("hits"),
+            "n_gt": pooled["n_gt"],
             "f1": f1.get("f1"), "precision_ci": f1.get("precision_ci95"), "recall_ci": f1.get("recall_ci95"),
             "ar_vsd": bop.get("ar_vsd"), "ar_mssd": bop.get("ar_mssd"), "ar_mspd": bop.get("ar_mspd"), "ar": bop.get("ar"),
             "time_median_s": _percentile(times, 50), "time_p95_s": _percentile(times, 95), "timed_targets": len(times),
@@ -88,10 +92,15 @@ def summary(result: dict) -> dict:
 
 
 def compare(ours: dict, base: dict) -> dict:
-    """3DPVNet against a baseline: speed-up (baseline median time / ours) and differences (ours -
-    baseline) of each accuracy figure, fractions."""
+    """3DPVNet against a baseline: speed-up (baseline median time / ours), differences (ours -
+    baseline) of each accuracy figure, fractions, and ``add_paired``: the ground truths only ours /
+    only the baseline gets right under ADD(-S), with the McNemar p (metrics.mcnemar)."""
+    from patchvote.metrics import mcnemar
+
     out = {"speedup": base["time_median_s"] / ours["time_median_s"]
            if ours["time_median_s"] and base["time_median_s"] is not None else None}
     for k in ("add", "f1", "ar"):
         out[f"{k}_diff"] = ours[k] - base[k] if ours[k] is not None and base[k] is not None else None
+    out["add_paired"] = (mcnemar(ours["add_hits"], base["add_hits"])
+                         if ours.get("add_hits") is not None and base.get("add_hits") is not None else None)
     return out

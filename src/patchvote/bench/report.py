@@ -33,9 +33,13 @@ def _secs(x) -> str:
     return "-" if x is None else f"{x:.0f}"
 
 
+def _paired(p: dict | None) -> str:
+    return "-" if p is None else f"{p['only_a']} / {p['only_b']}, p = {p['p']:.2g}"
+
+
 def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
     head = ["dataset", "method", "ADD(-S)@0.1d [95% CI]", "F1", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "t med ms", "t p95 ms",
-            "3DPVNet speed-up", "3DPVNet dADD", "3DPVNet dAR"]
+            "3DPVNet speed-up", "3DPVNet dADD", "3DPVNet dAR", "only 3DPVNet / only baseline right, McNemar p"]
     rows = []
     for ds, methods in results["results"].items():
         for m, s in methods.items():
@@ -43,7 +47,8 @@ def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
             diff = (lambda k: "-" if c.get(k) is None else f"{100 * c[k]:+.1f}")
             rows.append([ds, m, _ci(s["add"], s.get("add_ci")), _pct(s["f1"]), _pct(s["ar_vsd"]), _pct(s["ar_mssd"]), _pct(s["ar_mspd"]),
                          _pct(s["ar"]), _ms(s["time_median_s"]), _ms(s["time_p95_s"]),
-                         "-" if c.get("speedup") is None else f"{c['speedup']:.1f}x", diff("add_diff"), diff("ar_diff")])
+                         "-" if c.get("speedup") is None else f"{c['speedup']:.1f}x", diff("add_diff"), diff("ar_diff"),
+                         _paired(c.get("add_paired"))])
     return head, rows
 
 
@@ -79,7 +84,8 @@ def format_bench_table(results: dict, markdown: bool = False) -> str:
     """The side-by-side table of a bench ``results`` dict: per dataset and method, accuracies in
     percent pooled over every ground truth (ADD(-S) with its 95 % Wilson interval), median and p95
     time per object in ms, and on each baseline's row 3DPVNet's speed-up (baseline time / 3DPVNet
-    time) and accuracy differences (3DPVNet - baseline, points)."""
+    time), accuracy differences (3DPVNet - baseline, points) and the paired ADD(-S) comparison
+    (ground truths only one of the two gets right, McNemar p)."""
     return _format(*_table_rows(results), markdown)
 
 
@@ -248,8 +254,10 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
               "0.1·d with its 95 % Wilson interval; F1 on the multi-instance dataset "
               "(estimates matched greedily by score under ADD(-S) < 0.1·d); BOP19 AR and its VSD/MSSD/MSPD parts. Time per "
               "object: wall time of one target (cloud cut from its mask + estimation), median and 95th percentile. On a "
-              "baseline's row: 3DPVNet's speed-up (baseline median time / 3DPVNet's) and its accuracy differences "
-              "(3DPVNet − baseline, points).", "",
+              "baseline's row: 3DPVNet's speed-up (baseline median time / 3DPVNet's), its accuracy differences "
+              "(3DPVNet − baseline, points), and the two compared ground truth by ground truth: how many only "
+              "3DPVNet gets right under ADD(-S), how many only the baseline, and the exact McNemar test's p of "
+              "their being equally often right (below 0.05: a difference the frames resolve).", "",
               format_bench_table(results, markdown=True), "",
               "### Per object", "",
               "ADD(-S) accuracy at 0.1·d with its 95 % Wilson interval (F1 and the recall's interval on the "
