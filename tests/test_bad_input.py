@@ -499,8 +499,8 @@ def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_pat
     full = _rows(tmp_path / "full" / CSV)
     assert len({r[:2] for r in full}) == 24
     out = argv.index(str(tmp_path / "full" / CSV))
-    for stop in ("SIGKILL to the group", "SIGTERM to the parent"):
-        cut = tmp_path / stop.split()[0] / CSV
+    for stop in ("SIGKILL to the group", "SIGTERM to the parent", "SIGKILL to the parent"):
+        cut = tmp_path / stop.replace(" ", "-") / CSV
         argv[out] = str(cut)
         proc = subprocess.Popen([sys.executable, *argv], env=env, cwd=REPO, start_new_session=True,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -513,12 +513,12 @@ def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_pat
         if stop == "SIGKILL to the group":
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-        else:  # as a scheduler stops a job: the parent stops its workers and exits as after Ctrl-C
+        else:  # the parent alone: by SIGTERM (a scheduler) it stops its workers; by SIGKILL they end with it
             workers = [int(p.parent.name) for p in Path("/proc").glob("[0-9]*/stat")
                        if (st := _state(int(p.parent.name))) and int(st[1]) == proc.pid]
             assert workers, "no worker processes seen"
-            os.kill(proc.pid, signal.SIGTERM)
-            assert proc.wait(timeout=60) == 130
+            os.kill(proc.pid, getattr(signal, stop.split()[0]))
+            assert proc.wait(timeout=60) == (130 if stop.startswith("SIGTERM") else -signal.SIGKILL)
             deadline = time.time() + 30
             while time.time() < deadline and any(map(_alive, workers)):
                 time.sleep(0.1)

@@ -28,6 +28,7 @@ from patchvote.errors import BopFormatError, ConfigError, EstimationError, Patch
 from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
 from patchvote.segment.masks import check_scale, object_cloud
+from patchvote.workers import die_with_parent
 
 __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "target_cloud", "estimate_frame",
            "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
@@ -211,6 +212,11 @@ def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threa
     _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset, diameters=diameters), estimator=estimator)
 
 
+def _init_pool_worker(*args) -> None:
+    die_with_parent()
+    _init_worker(*args)
+
+
 def _work(job: tuple[int, int, dict[int, int]]):
     """One image in a worker: (scene_id, im_id, rows, skips, timings, failure); failure is None, or
     why the image's input could not be used (then nothing else is returned)."""
@@ -367,5 +373,5 @@ def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
         for job in jobs:
             yield _work(job)
         return
-    with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(*init, 1)) as pool:
+    with mp.get_context("spawn").Pool(workers, initializer=_init_pool_worker, initargs=(*init, 1)) as pool:
         yield from pool.imap_unordered(_work, jobs)

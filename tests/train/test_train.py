@@ -248,6 +248,52 @@ def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_
     assert load_checkpoint(out / "obj_000002")[2].epoch == 1
 
 
+def test_catalogue_workers_end_with_a_parent_killed_alone(part_models, tmp_path):
+    from patchvote.bop.io import save_models_info
+
+    models = tmp_path / "models"
+    models.mkdir()
+    info = load_models_info(part_models / "models_info.json")[1]
+    for o in (1, 2):
+        (models / f"obj_{o:06d}.ply").write_bytes((part_models / "obj_000001.ply").read_bytes())
+    save_models_info(models / "models_info.json", {1: info, 2: info})
+    out = tmp_path / "ckpts"
+    args = ["train", "--models", str(models), "--obj-id", "all", "--out", str(out), "--views", "6", "--epochs", "500",
+            "--workers", "2", "--quiet"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2] / "src"), *sys.path]))
+    proc = subprocess.Popen([sys.executable, "-m", "patchvote", *args], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        logs = [out / f"obj_{o:06d}" / "metrics.jsonl" for o in (1, 2)]
+        while time.time() < deadline and not all(f.exists() and f.read_text() for f in logs):
+            time.sleep(0.1)
+        assert all(f.exists() for f in logs), "the two trainings did not start"
+        os.kill(proc.pid, signal.SIGKILL)  # the parent alone, mid-training
+        proc.wait()
+        deadline = time.time() + 30
+        while time.time() < deadline and _group_alive(proc.pid):
+            time.sleep(0.1)
+        assert not _group_alive(proc.pid), "workers went on training after their parent died"
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def _group_alive(pgid: int) -> bool:
+    """Whether a process of the group ``pgid`` is alive (zombies left out), from /proc."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] not in "ZX":
+            return True
+    return False
+
+
 def test_a_configuration_saved_before_hypotheses_occlusion_and_bf16_reads_as_it_meant():
     old = Config.preset("fast").to_dict()
     del old["net"]["hypotheses"], old["train"]["bf16"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+from multiprocessing.managers import SyncManager
 import queue as queue_lib
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from patchvote.bop.io import ModelInfo
 from patchvote.config import Config
 from patchvote.errors import PatchvoteError
 from patchvote.train.checkpoint import checkpoint_dir
+from patchvote.workers import die_with_parent
 
 __all__ = ["ObjectRun", "TrainJob", "train_objects", "train_jobs"]
 
@@ -145,7 +147,9 @@ def train_jobs(jobs: list[TrainJob], workers: int = 1, ray_address: str | None =
             runs[i] = _train_one(*args[i], SimpleNamespace(put=show))
     elif todo:
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as manager, ctx.Pool(workers) as pool:
+        manager = SyncManager(ctx=ctx)
+        manager.start(die_with_parent)
+        with manager, ctx.Pool(workers, initializer=die_with_parent) as pool:
             events = manager.Queue()
             pending = {i: pool.apply_async(_train_one, (*args[i], events)) for i in todo}
             while pending:
