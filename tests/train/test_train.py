@@ -217,7 +217,8 @@ def test_budget_epochs():
     assert budget_epochs(10, 30, 10) == 1  # the first epoch alone overran the budget
 
 
-def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_path):
+def _two_parts(part_models: Path, tmp_path: Path) -> Path:
+    """A BOP models folder of two objects, both the test part."""
     from patchvote.bop.io import save_models_info
 
     models = tmp_path / "models"
@@ -226,7 +227,11 @@ def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_
     for o in (1, 2):
         (models / f"obj_{o:06d}.ply").write_bytes((part_models / "obj_000001.ply").read_bytes())
     save_models_info(models / "models_info.json", {1: info, 2: info})
-    out = tmp_path / "ckpts"
+    return models
+
+
+def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_path):
+    models, out = _two_parts(part_models, tmp_path), tmp_path / "ckpts"
     args = ["train", "--models", str(models), "--obj-id", "all", "--out", str(out), "--views", "6", "--epochs", "2",
             "--workers", "2", "--quiet"]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2] / "src"), *sys.path]))
@@ -249,15 +254,7 @@ def test_catalogue_trains_objects_in_parallel_and_resumes_each(part_models, tmp_
 
 
 def test_catalogue_workers_end_with_a_parent_killed_alone(part_models, tmp_path):
-    from patchvote.bop.io import save_models_info
-
-    models = tmp_path / "models"
-    models.mkdir()
-    info = load_models_info(part_models / "models_info.json")[1]
-    for o in (1, 2):
-        (models / f"obj_{o:06d}.ply").write_bytes((part_models / "obj_000001.ply").read_bytes())
-    save_models_info(models / "models_info.json", {1: info, 2: info})
-    out = tmp_path / "ckpts"
+    models, out = _two_parts(part_models, tmp_path), tmp_path / "ckpts"
     args = ["train", "--models", str(models), "--obj-id", "all", "--out", str(out), "--views", "6", "--epochs", "500",
             "--workers", "2", "--quiet"]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2] / "src"), *sys.path]))
