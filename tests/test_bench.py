@@ -90,6 +90,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert all(v["train_seconds"] > 0 for v in abl["variants"].values())
     # RESULTS.md with the command, machine, table and figures
     text = md.read_text()
+    assert text.startswith("# Results: 3DPVNet against PPF and FPFH\n") and "\n## 3DPVNet against PPF and FPFH\n" in text
     assert res["command"] in text and res["machine"]["cpu"] in text and f"`{seg['checkpoint']}`" in text
     assert bench.format_bench_table(res, markdown=True) in text
     assert bench.format_object_table(res, markdown=True) in text

@@ -222,9 +222,9 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         shutil.copyfile(p, img / p.name)
         links.append(f"![{p.stem}](img/{path.stem}/{p.name})")
     m, c = results["machine"], results["config"]
-    ablations_only = results.get("ablations") and list(results["config"]["methods"]) == ["3dpvnet"]
-    title = ("Ablations: the paper's Table 4 and Fig. 5, and this project's additions" if ablations_only
-             else "Results: 3DPVNet against the PPF and FPFH baselines")
+    baselines = [b.upper() for b in c["methods"] if b != "3dpvnet"]
+    title = ("Ablations: the paper's Table 4 and Fig. 5, and this project's additions" if results.get("ablations") and not baselines
+             else f"Results: 3DPVNet against {' and '.join(baselines)}" if baselines else "Results: 3DPVNet")
     lines = [
         f"# {title}", "",
         f"Measured by `patchvote bench` on {results['date']}.", "",
@@ -249,15 +249,15 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         lines.append(f"| {d['title']} | {d['images']} | {d['targets']} | {d['gt']} | {_pct(d['visib_mean'])} % | "
                      f"{_pct(d['visib_min'])} % | {how[name]} |")
     tr = results["training"]
-    lines += ["", "## 3DPVNet against the baselines", "",
+    lines += ["", f"## 3DPVNet against {' and '.join(baselines)}" if baselines else "## 3DPVNet on every dataset", "",
               "Accuracies in percent, pooled over every ground truth of the run (as BOP's AR); ADD(-S) accuracy at "
               "0.1·d with its 95 % Wilson interval; F1 on the multi-instance dataset "
               "(estimates matched greedily by score under ADD(-S) < 0.1·d); BOP19 AR and its VSD/MSSD/MSPD parts. Time per "
-              "object: wall time of one target (cloud cut from its mask + estimation), median and 95th percentile. On a "
-              "baseline's row: 3DPVNet's speed-up (baseline median time / 3DPVNet's), its accuracy differences "
-              "(3DPVNet − baseline, points), and the two compared ground truth by ground truth: how many only "
-              "3DPVNet gets right under ADD(-S), how many only the baseline, and the exact McNemar test's p of "
-              "their being equally often right (below 0.05: a difference the frames resolve).", "",
+              "object: wall time of one target (cloud cut from its mask + estimation), median and 95th percentile."
+              + (" On a baseline's row: 3DPVNet's speed-up (baseline median time / 3DPVNet's), its accuracy differences "
+                 "(3DPVNet − baseline, points), and the two compared ground truth by ground truth: how many only "
+                 "3DPVNet gets right under ADD(-S), how many only the baseline, and the exact McNemar test's p of "
+                 "their being equally often right (below 0.05: a difference the frames resolve)." if baselines else ""), "",
               format_bench_table(results, markdown=True), "",
               "### Per object", "",
               "ADD(-S) accuracy at 0.1·d with its 95 % Wilson interval (F1 and the recall's interval on the "
