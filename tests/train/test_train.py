@@ -129,7 +129,7 @@ def test_resume_after_kill_equals_uninterrupted(part_models, tmp_path):
 def test_ddp_two_processes(part_models, tmp_path):
     """Both ranks end with identical weights (rank 0's are the checkpoint; BatchNorm running statistics,
     buffers that each rank updates from its own last batch, are not compared); a second run into the
-    same folder stops every rank with the error instead of leaving one blocked in an all-reduce."""
+    same folder stops every rank instead of leaving one blocked in an all-reduce."""
     torchrun = Path(sys.executable).with_name("torchrun")
     cfg = tiny(train={"epochs": 2})
     # the library entry point under torchrun (the CLI offers no tiny sizes); each rank also saves the
@@ -162,7 +162,10 @@ def test_ddp_two_processes(part_models, tmp_path):
         assert torch.equal(ranks[0][k], ranks[1][k]) and torch.equal(ranks[0][k], saved[k]), k
     again = subprocess.run(run + ["-m", "patchvote", *_tiny_args(part_models, tmp_path, 1)], env=env,
                            cwd=Path(__file__).parents[2], capture_output=True, text=True, timeout=300)
-    assert again.returncode != 0 and again.stderr.count("a checkpoint exists already") == 2, again.stderr[-3000:]
+    # each rank stops on the error, or, where the other rank's failure comes first, on torchrun's SIGTERM
+    errors = again.stderr.count("a checkpoint exists already")
+    assert again.returncode != 0 and errors >= 1, again.stderr[-3000:]
+    assert errors + again.stderr.count("patchvote train: interrupted") == 2, again.stderr[-3000:]
     assert "patchvote/train" not in again.stderr  # torchrun reports the exit codes; no traceback of ours
 
 
