@@ -27,6 +27,7 @@ from patchvote.config import Config
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.estimate import PatchVoteEstimator, Target
 from patchvote.runner import MethodSpec, estimate_dataset, image_targets
+from tests.procs import alive, children
 
 REPO = Path(__file__).resolve().parents[1]
 CSV = "3dpvnet_part-test.csv"
@@ -475,19 +476,6 @@ def test_bench_results_page_defaults_inside_out():
 
 
 # ------------------------------------------------------------------------------------- kill, resume
-def _state(pid: int) -> list[str] | None:
-    """A process's state letter and its parent's pid (from /proc), or None once it is gone."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[:2]
-    except (OSError, IndexError):
-        return None
-
-
-def _alive(pid: int) -> bool:
-    st = _state(pid)
-    return st is not None and st[0] not in "ZX"
-
-
 def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_path):
     from patchvote.synth.scenes import SynthConfig, generate_dataset
 
@@ -514,15 +502,14 @@ def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_pat
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         else:  # the parent alone: by SIGTERM (a scheduler) it stops its workers; by SIGKILL they end with it
-            workers = [int(p.parent.name) for p in Path("/proc").glob("[0-9]*/stat")
-                       if (st := _state(int(p.parent.name))) and int(st[1]) == proc.pid]
+            workers = children(proc.pid)
             assert workers, "no worker processes seen"
             os.kill(proc.pid, getattr(signal, stop.split()[0]))
             assert proc.wait(timeout=60) == (130 if stop.startswith("SIGTERM") else -signal.SIGKILL)
             deadline = time.time() + 30
-            while time.time() < deadline and any(map(_alive, workers)):
+            while time.time() < deadline and any(map(alive, workers)):
                 time.sleep(0.1)
-            assert not any(map(_alive, workers)), "workers outlived their parent"
+            assert not any(map(alive, workers)), "workers outlived their parent"
         n = len(done.read_text().splitlines())
         assert 3 <= n < 24, f"{stop}: the run was not interrupted mid-way"
         assert subprocess.run([sys.executable, *argv], env=env, cwd=REPO, capture_output=True, timeout=600).returncode == 0

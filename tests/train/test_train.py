@@ -21,6 +21,7 @@ from patchvote.errors import CheckpointError, ConfigError, PatchvoteError
 from patchvote.synth import noise
 from patchvote.train.checkpoint import load_checkpoint
 from patchvote.train.loop import train
+from tests.procs import group_alive
 from tests.tiny import tiny
 
 def _train(models: Path, out: Path, cfg: Config, **kw):
@@ -272,26 +273,14 @@ def test_catalogue_workers_end_with_a_parent_killed_alone(part_models, tmp_path)
         os.kill(proc.pid, signal.SIGKILL)  # the parent alone, mid-training
         proc.wait()
         deadline = time.time() + 30
-        while time.time() < deadline and _group_alive(proc.pid):
+        while time.time() < deadline and group_alive(proc.pid):
             time.sleep(0.1)
-        assert not _group_alive(proc.pid), "workers went on training after their parent died"
+        assert not group_alive(proc.pid), "workers went on training after their parent died"
     finally:
         try:
             os.killpg(proc.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
-
-
-def _group_alive(pgid: int) -> bool:
-    """Whether a process of the group ``pgid`` is alive (zombies left out), from /proc."""
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] not in "ZX":
-            return True
-    return False
 
 
 def test_a_configuration_saved_before_hypotheses_occlusion_and_bf16_reads_as_it_meant():
