@@ -222,9 +222,9 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         shutil.copyfile(p, img / p.name)
         links.append(f"![{p.stem}](img/{path.stem}/{p.name})")
     m, c = results["machine"], results["config"]
-    baselines = [b.upper() for b in c["methods"] if b != "3dpvnet"]
+    baselines = " and ".join(b.upper() for b in c["methods"] if b != "3dpvnet")  # "" when 3DPVNet ran alone
     title = ("Ablations: the paper's Table 4 and Fig. 5, and this project's additions" if results.get("ablations") and not baselines
-             else f"Results: 3DPVNet against {' and '.join(baselines)}" if baselines else "Results: 3DPVNet")
+             else f"Results: 3DPVNet against {baselines}" if baselines else "Results: 3DPVNet")
     lines = [
         f"# {title}", "",
         f"Measured by `patchvote bench` on {results['date']}.", "",
@@ -249,7 +249,7 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         lines.append(f"| {d['title']} | {d['images']} | {d['targets']} | {d['gt']} | {_pct(d['visib_mean'])} % | "
                      f"{_pct(d['visib_min'])} % | {how[name]} |")
     tr = results["training"]
-    lines += ["", f"## 3DPVNet against {' and '.join(baselines)}" if baselines else "## 3DPVNet on every dataset", "",
+    lines += ["", f"## 3DPVNet against {baselines}" if baselines else "## 3DPVNet on every dataset", "",
               "Accuracies in percent, pooled over every ground truth of the run (as BOP's AR); ADD(-S) accuracy at "
               "0.1·d with its 95 % Wilson interval; F1 on the multi-instance dataset "
               "(estimates matched greedily by score under ADD(-S) < 0.1·d); BOP19 AR and its VSD/MSSD/MSPD parts. Time per "
