@@ -12,8 +12,6 @@ each (the near-symmetries are computed at load).
 returned with its score, and the score of the full ICP started from the truth (the pose a perfect vote
 would give): no vote near the truth is a loss of the network; a right hypothesis not returned, of the
 ranking; a truth-started ICP that scores lower than the pose returned, of the score.
-
-ICP (Open3D's threaded reductions) is not bit-reproducible: single targets can change from run to run.
 """
 from __future__ import annotations
 
@@ -67,7 +65,7 @@ def lost_line(est: TracedEstimator, inst, cloud, frame: FrameContext, pose, erro
     D = o.info.diameter
     best = {k: min((error(T) for T in tr.get(k, [])), default=np.inf) / D for k in ("coarse", "refined")}
     scene = scene_cloud(cloud, D)
-    truth = est.score(o, refine_icp(o.cloud, scene, inst.T_m2c), frame, np.asarray(scene.points), est.config.fit_tolerance)
+    truth = est.score(o, refine_icp(o.cloud, scene, inst.T_m2c[None]), frame, scene, est.config.fit_tolerance)[0]
     got = f"returned {error(pose.T_m2c) / D:.2f} d, score {pose.score:.2f}" if pose is not None else "no pose"
     return (f"  obj {inst.obj_id} visib {inst.info.visib_fract:.2f} ({len(cloud)} points): votes near the truth "
             f"{100 * votes_near(tr['votes'], tr['weights'], error, D):4.1f} %; best coarse {best['coarse']:.2f} d, refined "

@@ -149,11 +149,8 @@ def test_estimate_frame_masks_01_0255_16bit_agree(data, tiny_checkpoints, tmp_pa
         for p in poses[name]:
             assert p.pop("timings_s").keys() >= {"cloud", "network", "icp"}
     assert poses["0255"]
-    for name in ("01", "u16"):  # the same poses (Open3D's ICP may differ in the last bits between runs)
-        assert [(p["obj_id"], p["votes"]) for p in poses[name]] == [(p["obj_id"], p["votes"]) for p in poses["0255"]]
-        for a, b in zip(poses[name], poses["0255"]):
-            assert a["score"] == pytest.approx(b["score"], abs=1e-9)
-            assert np.allclose(a["cam_R_m2c"], b["cam_R_m2c"], atol=1e-9) and np.allclose(a["cam_t_m2c"], b["cam_t_m2c"], atol=1e-6)
+    for name in ("01", "u16"):  # the same cloud: the same poses, to the last bit
+        assert poses[name] == poses["0255"]
 
 
 def test_estimate_frame_bad_inputs(data, tiny_checkpoints, tmp_path, capsys):

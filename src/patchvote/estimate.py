@@ -321,41 +321,55 @@ class PatchVoteEstimator(PoseEstimator):
         d, _ = o.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
         return d < tol
 
-    def soft_fit(self, o: TrainedObject, points: np.ndarray, T_m2c: np.ndarray, tolerance: float) -> float:
-        """How closely the model at T_m2c (4, 4) fits ``points`` (S, 3) mm: the mean over the points of
-        1 - (e / tol)^2, clipped at 0 (MSAC's truncated quadratic), e their point-to-plane distance to the
-        nearest model sample and tol ``tolerance`` x D. Returns: [0, 1]."""
+    def soft_fit(self, o: TrainedObject, points: np.ndarray, T_m2c: np.ndarray, tolerance: float) -> np.ndarray:
+        """How closely the model at each pose T_m2c (H, 4, 4) fits ``points`` (S, 3) mm: the mean over the
+        points of 1 - (e / tol)^2, clipped at 0 (MSAC's truncated quadratic), e their point-to-plane
+        distance to the nearest model sample and tol ``tolerance`` x D. Returns: (H,) in [0, 1]."""
         tol = tolerance * o.info.diameter
-        p = transform_points(invert(T_m2c), points)
+        p = transform_points(invert(T_m2c), points[None])
         d, i = o.tree.query(p, distance_upper_bound=3 * tol)  # a point farther from every sample fits not at all
         near = np.isfinite(d)
-        e = np.abs(np.einsum("ij,ij->i", p[near] - o.cloud.points[i[near]], o.normals[i[near]]))
-        return float(np.clip(1 - (e / tol) ** 2, 0, None).sum() / max(len(p), 1))
+        i = np.where(near, i, 0)
+        e = np.einsum("hsi,hsi->hs", p - o.cloud.points[i], o.normals[i])
+        return np.where(near, np.clip(1 - (e / tol) ** 2, 0, None), 0.0).sum(axis=1) / max(len(points), 1)
 
-    def score(self, o: TrainedObject, res: IcpResult, frame: FrameContext, segment: np.ndarray, tolerance: float) -> float:
-        """A hypothesis' score after ICP: its fit to the segment (S, 3) mm times its depth consistency.
+    def score(self, o: TrainedObject, res: IcpResult, frame: FrameContext, segment: np.ndarray, tolerance: float) -> np.ndarray:
+        """Hypotheses' scores after ICP: their fit to the segment (S, 3) mm times their depth consistency.
         The fit is the soft fit at ``tolerance`` (/ D), or with 0 ICP's share of segment points within
-        its last correspondence distance. Returns: [0, 1]."""
+        its last correspondence distance. Returns: (H,) in [0, 1]."""
         fit = self.soft_fit(o, segment, res.T_m2c, tolerance) if tolerance > 0 else res.fitness
         return fit * self.depth_consistency(o, res.T_m2c, frame)
 
-    def depth_consistency(self, o: TrainedObject, T_m2c: np.ndarray, frame: FrameContext) -> float:
+    def depth_consistency(self, o: TrainedObject, T_m2c: np.ndarray, frame: FrameContext) -> np.ndarray:
         """Fraction of the model's camera-facing surface points, projected into the image, whose
-        observed depth agrees with them or lies in front of them (an occluder): a pose whose model
-        would hide what the camera sees behind it scores low. Returns: [0, 1]."""
-        R, t = T_m2c[:3, :3], T_m2c[:3, 3]
-        p = o.cloud.points @ R.T + t
-        facing = np.einsum("ij,ij->i", o.normals @ R.T, p) < 0
-        p = p[facing & (p[:, 2] > 0)]
-        uv = np.round(project(p, frame.K)).astype(np.int64)
+        observed depth agrees with them or lies in front of them (an occluder), at each pose T_m2c
+        (H, 4, 4): a pose whose model would hide what the camera sees behind it scores low.
+        Returns: (H,) in [0, 1]."""
+        p = transform_points(T_m2c, o.cloud.points[None])  # (H, N, 3)
+        facing = (np.einsum("hij,hnj,hni->hn", T_m2c[:, :3, :3], o.normals[None], p) < 0) & (p[..., 2] > 0)
         h, w = frame.depth.shape
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        observed = frame.depth[uv[inside, 1], uv[inside, 0]]
+        uv = np.round(project(np.where(facing[..., None], p, 1.0), frame.K)).astype(np.int64)
+        inside = facing & (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h)
+        observed = np.where(inside, frame.depth[np.where(inside, uv[..., 1], 0), np.where(inside, uv[..., 0], 0)], 0)
         seen = observed > 0
-        if not seen.any():
-            return 0.0
         tol = self.config.score_tolerance * o.info.diameter
-        return float(np.mean(observed[seen] <= p[inside, 2][seen] + tol))
+        agree = seen & (observed <= p[..., 2] + tol)
+        return agree.sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+
+    def _refined(self, o: TrainedObject, scene: np.ndarray, frame: FrameContext, starts: list[tuple[np.ndarray, int]],
+                 coarse: bool = False) -> list[tuple[float, np.ndarray, int]]:
+        """(score, T_m2c, support) of each (T_m2c, support) start after the full ICP, or with ``coarse``
+        the coarse one (one stage at 0.1 D, ``coarse_iterations``), scored on the segment ``scene`` (S, 3) mm."""
+        if not starts:
+            return []
+        T = np.array([T for T, _ in starts])
+        if coarse:
+            res = refine_icp(o.cloud, scene, T, schedule=COARSE_SCHEDULE, iterations=self.config.coarse_iterations)
+        else:
+            res = refine_icp(o.cloud, scene, T)
+        tolerance = self.config.coarse_fit_tolerance if coarse else self.config.fit_tolerance
+        return [(float(score), T, support) for score, T, (_, support)
+                in zip(self.score(o, res, frame, scene, tolerance), res.T_m2c, starts)]
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
         o = self.objects[obj_id]
@@ -378,22 +392,13 @@ class PatchVoteEstimator(PoseEstimator):
         explained = self.explained(o, check, np.array([cl.T_m2c for cl in clusters]).reshape(-1, 4, 4))
         t2 = time.perf_counter()
         scene = scene_cloud(cloud, o.info.diameter)
-        scene_points = np.asarray(scene.points)
-        coarse = []
-        for i in np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]:
-            res = refine_icp(o.cloud, scene, clusters[i].T_m2c, schedule=COARSE_SCHEDULE,
-                             iterations=self.config.coarse_iterations)
-            coarse.append((self.score(o, res, frame, scene_points, self.config.coarse_fit_tolerance), res.T_m2c,
-                           len(clusters[i].members)))
+        top = np.argsort(explained)[::-1][: self.config.hypotheses * max_instances]
+        coarse = self._refined(o, scene, frame, [(clusters[i].T_m2c, len(clusters[i].members)) for i in top], coarse=True)
         chosen = self._distinct(o, coarse, max_instances, check)
-        for _, T, support in chosen:  # the model's near-symmetries: poses that fit a partial view almost as well
-            for S in o.near_symmetries[: self.config.near_symmetries]:
-                res = refine_icp(o.cloud, scene, T @ S, schedule=COARSE_SCHEDULE, iterations=self.config.coarse_iterations)
-                coarse.append((self.score(o, res, frame, scene_points, self.config.coarse_fit_tolerance), res.T_m2c, support))
-        hyps = []
-        for _, T, support in self._alternatives(o, coarse, chosen, check):
-            res = refine_icp(o.cloud, scene, T)
-            hyps.append((self.score(o, res, frame, scene_points, self.config.fit_tolerance), res.T_m2c, support))
+        # the model's near-symmetries: poses that fit a partial view almost as well
+        coarse += self._refined(o, scene, frame, [(T @ S, support) for _, T, support in chosen
+                                                  for S in o.near_symmetries[: self.config.near_symmetries]], coarse=True)
+        hyps = self._refined(o, scene, frame, [(T, support) for _, T, support in self._alternatives(o, coarse, chosen, check)])
         t3 = time.perf_counter()
         timings.update(clustering=t2 - t1, icp=t3 - t2)
         return [PoseEstimate(obj_id, T, score, support, dict(timings))

@@ -1,7 +1,12 @@
-"""Refinement: coarse-to-fine point-to-plane ICP (Open3D) of a scene segment onto the object model.
+"""Refinement: coarse-to-fine point-to-plane ICP of a scene segment onto the object model, all of a
+segment's hypotheses at once.
 
 The scene points are registered *to* the model (whose normals are exact), so every scene point has a
 true counterpart and the model's hidden side cannot attract it; the pose is the inverse of the result.
+A scene point's counterpart is looked up, not searched: the model sample nearest to the centre of the
+grid cell it falls in (cells of ``CELL`` x D, a table built once per model, out to the schedule's
+largest distance around it). Each step is Open3D's point-to-plane step (the linearised least squares,
+its solution applied as Z-Y-X angles), for every hypothesis in one set of array operations.
 """
 from __future__ import annotations
 
@@ -9,59 +14,99 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
-from patchvote.geometry.se3 import invert
+from patchvote.geometry.se3 import invert, transform_points
 
 __all__ = ["ModelCloud", "IcpResult", "scene_cloud", "refine_icp"]
 
 # Correspondence distances of the coarse-to-fine schedule, as fractions of the object diameter.
 SCHEDULE = (0.1, 0.05, 0.025)
+CELL = 1 / 64  # closest-sample table cell, / D: its lookups miss the nearest sample by < 0.014 D
 
 
 class ModelCloud:
-    """A dense model cloud with normals in the model frame, prepared once per object for ICP.
+    """A dense model cloud with normals in the model frame and its closest-sample table, prepared once
+    per object for ICP.
 
-    Args: points (N, 3) mm and normals (N, 3) unit, model frame; diameter mm.
+    Args: points (N, 3) mm and normals (N, 3) unit, model frame; diameter mm; reach: the largest
+    correspondence distance / D the table serves.
     """
 
-    def __init__(self, points: np.ndarray, normals: np.ndarray, diameter: float):
+    def __init__(self, points: np.ndarray, normals: np.ndarray, diameter: float, reach: float = max(SCHEDULE)):
         self.points = np.asarray(points, dtype=np.float64)
+        self.normals = np.asarray(normals, dtype=np.float64)
         self.diameter = float(diameter)
-        self.cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points))
-        self.cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+        self.reach = reach * self.diameter
+        self.cell = cell = CELL * self.diameter
+        self.origin = self.points.min(axis=0) - self.reach
+        self.shape = (np.ceil((self.points.max(axis=0) + self.reach - self.origin) / cell) + 1).astype(np.int64)
+        centres = np.stack(np.meshgrid(*(self.origin[k] + (np.arange(self.shape[k]) + 0.5) * cell for k in range(3)),
+                                       indexing="ij"), axis=-1).reshape(-1, 3)
+        # A cell farther than reach from every sample keeps sample 0: any point in it is beyond reach of all.
+        _, nearest = cKDTree(self.points).query(centres, distance_upper_bound=self.reach + cell)
+        self.nearest = np.where(nearest < len(self.points), nearest, 0).astype(np.int32)
+        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
+
+    def closest(self, p: np.ndarray) -> np.ndarray:
+        """The table's sample for each point p (..., 3) mm, model frame: the nearest sample to within
+        a cell where one lies within reach. Returns: (...) indices into ``points``."""
+        ijk = np.clip(((p - self.origin) / self.cell).astype(np.int64), 0, self.shape - 1)
+        return self.nearest[ijk @ self.strides]
 
 
 @dataclass(frozen=True)
 class IcpResult:
-    """T_m2c (4, 4) refined pose; fitness: fraction of scene points within the last correspondence
-    distance of the model; rmse: their RMS distance, mm."""
+    """T_m2c (H, 4, 4) refined poses; fitness (H,): fraction of scene points within the last
+    correspondence distance of the model."""
 
     T_m2c: np.ndarray
-    fitness: float
-    rmse: float
+    fitness: np.ndarray
 
 
-def scene_cloud(scene_points: np.ndarray, diameter: float, voxel: float = 0.05) -> o3d.geometry.PointCloud:
+def scene_cloud(scene_points: np.ndarray, diameter: float, voxel: float = 0.05) -> np.ndarray:
     """A segment prepared once for the ICPs of all its hypotheses. Args: scene_points (N, 3) mm, camera
-    frame; diameter: the object's, mm; voxel: down-sampling size / diameter (0 = none)."""
+    frame; diameter: the object's, mm; voxel: down-sampling size / diameter (0 = none).
+    Returns: (M, 3) mm, a point per occupied voxel (Open3D's voxel down-sampling)."""
     scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(scene_points, dtype=np.float64)))
-    return scene.voxel_down_sample(voxel * diameter) if voxel > 0 else scene
+    return np.asarray((scene.voxel_down_sample(voxel * diameter) if voxel > 0 else scene).points)
 
 
-def refine_icp(model: ModelCloud, scene: o3d.geometry.PointCloud, T_m2c: np.ndarray,
+def _zyx(x: np.ndarray) -> np.ndarray:
+    """Rotations Rz(x2) Ry(x1) Rx(x0). Args: x (H, 3) radians. Returns: (H, 3, 3)."""
+    (ca, cb, cg), (sa, sb, sg) = np.cos(x.T), np.sin(x.T)
+    return np.stack([cg * cb, cg * sb * sa - sg * ca, cg * sb * ca + sg * sa,
+                     sg * cb, sg * sb * sa + cg * ca, sg * sb * ca - cg * sa,
+                     -sb, cb * sa, cb * ca], axis=-1).reshape(-1, 3, 3)
+
+
+def refine_icp(model: ModelCloud, scene: np.ndarray, T_m2c: np.ndarray,
                schedule: tuple[float, ...] = SCHEDULE, iterations: int = 10) -> IcpResult:
-    """Refine a pose.
+    """Refine poses.
 
-    Args: model; scene: the object's segment (``scene_cloud``); T_m2c (4, 4) initial pose; schedule:
-    correspondence distances / diameter; iterations per stage.
-    Returns: IcpResult.
+    Args: model; scene (M, 3) mm: the object's segment (``scene_cloud``); T_m2c (H, 4, 4) initial poses;
+    schedule: correspondence distances / D, each at most the model's reach; iterations per stage.
+    Returns: IcpResult of the H poses.
     """
-    T_c2m = invert(T_m2c)
-    result = None
-    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)
-    estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    if max(schedule) * model.diameter > model.reach * (1 + 1e-9):
+        raise ValueError(f"ICP schedule {schedule} reaches beyond the model table's {model.reach / model.diameter:g} D")
+    T_c2m = invert(np.asarray(T_m2c, dtype=np.float64).reshape(-1, 4, 4))
     for frac in schedule:
-        result = o3d.pipelines.registration.registration_icp(
-            scene, model.cloud, frac * model.diameter, T_c2m, estimation, criteria)
-        T_c2m = np.asarray(result.transformation)
-    return IcpResult(invert(T_c2m), float(result.fitness), float(result.inlier_rmse))
+        limit = (frac * model.diameter) ** 2
+        for step in range(iterations + 1):
+            p = transform_points(T_c2m, scene)  # (H, M, 3), model frame
+            i = model.closest(p)
+            e = p - model.points[i]
+            near = np.einsum("hmi,hmi->hm", e, e) < limit
+            if step == iterations:
+                break
+            n = model.normals[i] * near[..., None]  # a point without counterpart adds nothing
+            J = np.concatenate([np.cross(p, n), n], axis=-1)  # (H, M, 6): d residual / (angles, translation)
+            JTJ, JTr = np.swapaxes(J, 1, 2) @ J, np.einsum("hmk,hm->hk", J, np.einsum("hmi,hmi->hm", e, n))
+            solvable = (near.sum(axis=1) >= 6) & (np.abs(np.linalg.det(JTJ)) > np.finfo(float).eps)
+            x = np.zeros((len(T_c2m), 6))
+            x[solvable] = -np.linalg.solve(JTJ[solvable], JTr[solvable][..., None])[..., 0]
+            U = np.zeros_like(T_c2m)
+            U[:, :3, :3], U[:, :3, 3], U[:, 3, 3] = _zyx(x[:, :3]), x[:, 3:], 1.0
+            T_c2m = U @ T_c2m
+    return IcpResult(invert(T_c2m), near.mean(axis=1))

@@ -192,7 +192,7 @@ def test_the_soft_fit_prefers_the_pose_closest_to_the_segment(estimator):
     shifted = truth @ make_T(np.eye(3), np.array([0.0, 0.0, 0.015 * d]))
     frame = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # an occluder
     for tolerance, prefers_truth in ((0.0, False), (0.025, True)):
-        s_truth, s_shifted = (estimator.score(o, IcpResult(T, 1.0, 0.0), frame, segment, tolerance) for T in (truth, shifted))
+        s_truth, s_shifted = estimator.score(o, IcpResult(np.array([truth, shifted]), np.ones(2)), frame, segment, tolerance)
         assert (s_truth > s_shifted + 0.05) if prefers_truth else (s_truth == s_shifted == 1.0), (tolerance, s_truth, s_shifted)
 
 

@@ -159,12 +159,13 @@ class FPFHEstimator(PoseEstimator):
                     coarse.append(invert(np.asarray(ransac.transformation, dtype=np.float64)))
             mid = time.perf_counter()
             rest_cloud = scene_cloud(rest, model.icp.diameter)
-            icp = max((refine_icp(model.icp, rest_cloud, T) for T in coarse), key=lambda r: r.fitness)
+            icp = refine_icp(model.icp, rest_cloud, np.array(coarse))
+            best = int(np.argmax(icp.fitness))
             end = time.perf_counter()
             timings = {"features": features if not out else 0.0, "ransac": mid - start, "icp": end - mid}
-            share = icp.fitness * len(rest) / len(cloud)  # ICP fitness as a share of the whole object cloud
-            out.append(PoseEstimate(obj_id, icp.T_m2c, float(np.clip(share, 0.0, 1.0)), 0, timings))
-            tree = cKDTree(transform_points(icp.T_m2c, model.points))
+            share = icp.fitness[best] * len(rest) / len(cloud)  # ICP fitness as a share of the whole object cloud
+            out.append(PoseEstimate(obj_id, icp.T_m2c[best], float(np.clip(share, 0.0, 1.0)), 0, timings))
+            tree = cKDTree(transform_points(icp.T_m2c[best], model.points))
             taken = cfg.inlier_distance * model.diameter
             keep &= tree.query(points, distance_upper_bound=taken)[0] > taken
             rest = rest[tree.query(rest, distance_upper_bound=taken)[0] > taken]

@@ -67,20 +67,20 @@ def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: 
     return out
 
 
-def distinct_instances(model: SampledModel, results: list[IcpResult], max_instances: int, min_separation: float) -> list[int]:
+def distinct_instances(model: SampledModel, refined: IcpResult, max_instances: int, min_separation: float) -> list[int]:
     """The best refined hypotheses of distinct instances, best (highest ICP fitness) first.
 
     Two hypotheses are one instance when their object centres lie closer than ``min_separation``
     times the diameter (rigid instances cannot interpenetrate; this also merges the symmetric
-    equivalents of one instance). Args: model; results: refined hypotheses; max_instances.
-    Returns: indices into ``results``, at most ``max_instances``.
+    equivalents of one instance). Args: model; refined: the refined hypotheses; max_instances.
+    Returns: indices into them, at most ``max_instances``.
     """
     kept: list[int] = []
     centres: list[np.ndarray] = []
-    for i in sorted(range(len(results)), key=lambda i: -results[i].fitness):
-        c = transform_points(results[i].T_m2c, model.centre[None])[0]
+    for i in np.argsort(-refined.fitness, kind="stable"):
+        c = transform_points(refined.T_m2c[i], model.centre[None])[0]
         if all(np.linalg.norm(c - k) >= min_separation * model.diameter for k in centres):
-            kept.append(i)
+            kept.append(int(i))
             centres.append(c)
             if len(kept) == max_instances:
                 break

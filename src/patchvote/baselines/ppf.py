@@ -107,8 +107,8 @@ class PPFEstimator(PoseEstimator):
         start = time.perf_counter()
         poses = poses[: cfg.hypotheses * max_instances]
         scene = scene_cloud(cloud, model.icp.diameter)
-        refined = [refine_icp(model.icp, scene, np.asarray(p.pose, dtype=np.float64)) for p in poses]
+        refined = refine_icp(model.icp, scene, np.array([p.pose for p in poses], dtype=np.float64))
         best = distinct_instances(model, refined, max_instances, cfg.min_separation)
         icp = time.perf_counter() - start
-        return [PoseEstimate(obj_id, refined[i].T_m2c, float(np.clip(refined[i].fitness, 0.0, 1.0)), int(poses[i].numVotes),
+        return [PoseEstimate(obj_id, refined.T_m2c[i], float(np.clip(refined.fitness[i], 0.0, 1.0)), int(poses[i].numVotes),
                              {"detect": detect, "icp": icp}) for i in best]

@@ -57,9 +57,9 @@ def depth_to_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = N
 
 
 def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Args: points (N, 3) mm camera frame, z > 0; K (3, 3). Returns: (N, 2) float pixel (u, v)."""
+    """Args: points (..., 3) mm camera frame, z > 0; K (3, 3). Returns: (..., 2) float pixel (u, v)."""
     p = np.asarray(points, dtype=np.float64) @ np.asarray(K, dtype=np.float64).T
-    return p[:, :2] / p[:, 2:3]
+    return p[..., :2] / p[..., 2:3]
 
 
 @lru_cache(maxsize=8)
