@@ -18,7 +18,7 @@ import torch
 
 from patchvote.bop import io
 from patchvote.config import Config
-from patchvote.train.loop import _Trainer, native_bf16, training_network
+from patchvote.train.loop import _Trainer, native_bf16, training_network, training_optimizer
 
 
 def main() -> None:
@@ -38,7 +38,7 @@ def main() -> None:
         cfg = Config.preset("fast").replace(**json.loads(s)).replace(data={"views": a.views})
         trainer = _Trainer(models / f"obj_{a.obj:06d}.ply", a.obj, info, cfg, device, 0, 1)
         net = training_network(cfg, device)
-        runs[s] = (trainer, net, torch.optim.Adam(net.parameters(), cfg.train.lr), [0.0, 0.0, 0])
+        runs[s] = (trainer, net, training_optimizer(net, cfg), [0.0, 0.0, 0])
     for epoch in range(a.epochs):
         for trainer, net, optimizer, total in runs.values():
             t0 = time.perf_counter()

@@ -41,6 +41,33 @@ def test_distance_takes_the_best_symmetry():
     assert float(point_matching_distances(R[:, None], t[:, None], truth, sym)[0, 0]) < 1e-5
 
 
+def test_distance_is_the_mean_point_distance_it_defines_with_its_gradient():
+    """The matrix-product form against the points moved one by one: random poses, three symmetries."""
+    g = torch.Generator().manual_seed(3)
+    B, M, S, P = 5, 4, 3, 50
+    x = 2 * torch.randn(P, 3, generator=g, dtype=torch.float64)
+    R_sym = axis_angle_to_matrix(torch.randn(S, 3, generator=g, dtype=torch.float64))
+    R_sym[0] = torch.eye(3, dtype=torch.float64)
+    points = torch.einsum("sij,pj->spi", R_sym, x) + torch.randn(S, 1, 3, generator=g, dtype=torch.float64) * (torch.arange(S) > 0)[:, None, None]
+    truth = _T(axis_angle_to_matrix(torch.randn(B, 3, generator=g)), torch.randn(B, 3, generator=g)).double()
+    aa = torch.randn(B, M, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    t = torch.randn(B, M, 3, generator=g, dtype=torch.float64, requires_grad=True)
+
+    def direct():
+        R = axis_angle_to_matrix(aa)
+        pred = torch.einsum("bmji,bmpj->bmpi", R, x[None, None] - t[:, :, None])  # R^T (x - t)
+        true = torch.einsum("bji,bspj->bspi", truth[:, :3, :3], points[None] - truth[:, None, None, :3, 3])
+        return (pred[:, :, None] - true[:, None]).norm(dim=-1).mean(dim=-1).amin(dim=2)
+
+    expected = direct()
+    d = point_matching_distances(axis_angle_to_matrix(aa), t, truth, points)
+    torch.testing.assert_close(d, expected, rtol=0, atol=1e-9)
+    g_fast = torch.autograd.grad(d.sum(), (aa, t))
+    g_direct = torch.autograd.grad(expected.sum(), (aa, t))
+    for a, b in zip(g_fast, g_direct):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-9)
+
+
 def test_relaxed_wta_trains_the_best_hypothesis_and_teaches_the_confidence():
     dist = torch.tensor([[0.9, 0.1, 0.5], [0.2, 0.7, 0.05]], requires_grad=True)
     logits = torch.zeros(2, 3, requires_grad=True)

@@ -33,7 +33,7 @@ from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha2
 from patchvote.train.loss import hypotheses_loss, point_matching_distances
 from patchvote.voting import votes
 
-__all__ = ["TrainResult", "train", "training_network", "native_bf16", "budget_epochs", "vote_errors"]
+__all__ = ["TrainResult", "train", "training_network", "training_optimizer", "native_bf16", "budget_epochs", "vote_errors"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,12 @@ def training_network(cfg: Config, device: torch.device) -> PatchVoteNet:
     net = PatchVoteNet(cfg.net, cfg.patch.neighbours).to(device)
     net.backbone.bf16 = cfg.train.bf16 and native_bf16(device)
     return net
+
+
+def training_optimizer(net: PatchVoteNet, cfg: Config) -> torch.optim.Adam:
+    """Adam at ``cfg.train.lr``, fused into one kernel over all parameters (a third of the per-tensor
+    loop's cost on a CPU)."""
+    return torch.optim.Adam(net.parameters(), lr=cfg.train.lr, fused=True)
 
 
 def _lr(cfg: Config, epoch: int) -> float:
@@ -237,7 +243,7 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     torch.manual_seed(cfg.train.seed)
     trainer = _Trainer(Path(mesh_path), obj_id, info, cfg, device, rank, world)
     net = training_network(cfg, device)
-    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.train.lr)
+    optimizer = training_optimizer(net, cfg)
     first = 0
     if resume and (folder / "resume.safetensors").exists():
         first = load_resume(folder, net, optimizer) + 1
