@@ -21,7 +21,6 @@ import json
 import time
 
 import numpy as np
-import torch
 
 from patchvote.bop.dataset import VISIB_GT_MIN, BopDataset
 from patchvote.errors import PatchvoteError
@@ -30,6 +29,7 @@ from patchvote.pose_error import add_or_adi
 from patchvote.refine import refine_icp, scene_cloud
 from patchvote.segment.masks import object_cloud
 from patchvote.voting import ClusterConfig
+from patchvote.workers import use_threads
 
 VISIBILITY_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.01)
 NEAR = 0.15  # a vote within this ADD(-S) / d of the truth is near it
@@ -80,7 +80,7 @@ def main() -> None:
     ap.add_argument("--lost", action="store_true", help="say where each missed target was lost")
     ap.add_argument("settings", nargs="+", help="EstimatorConfig fields as JSON, one setting each ('{}': the defaults)")
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    use_threads(1)
     ids = [int(x) for x in a.objects.split(",")] if a.objects else None
     frames = list(BopDataset(a.dataset).frames())
     for setting in a.settings:

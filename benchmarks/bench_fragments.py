@@ -15,11 +15,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from patchvote.estimate import PatchVoteEstimator
 from patchvote.pose_error import add_or_adi
 from patchvote.train.data import render_views
+from patchvote.workers import use_threads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_estimator import NEAR, votes_near  # noqa: E402
@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--kept", default="1,0.5,0.35,0.2", help="shares of each view's points kept")
     ap.add_argument("--seed", type=int, default=123)
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    use_threads(1)
     ids = [int(x) for x in a.objects.split(",")] if a.objects else None
     roots = {root: PatchVoteEstimator.load(root, ids) for root in a.checkpoints}
     first = next(iter(roots.values()))

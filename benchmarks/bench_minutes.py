@@ -14,7 +14,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
@@ -23,6 +22,7 @@ from patchvote.config import Config
 from patchvote.metrics import evaluate
 from patchvote.runner import MethodSpec, estimate_dataset
 from patchvote.train.catalog import train_objects
+from patchvote.workers import use_threads
 
 
 def main() -> None:
@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--work", required=True)
     ap.add_argument("--plot", default=None, help="PNG to write (default WORK/minutes.png)")
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    use_threads(1)
     models, work = Path(a.models), Path(a.work)
     infos = io.load_models_info(models / "models_info.json")
     rows = []

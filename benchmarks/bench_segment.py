@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.results import read_results
@@ -39,6 +38,7 @@ from patchvote.segment.masks import object_cloud
 from patchvote.segment.sources import SegmentationFile
 from patchvote.segment.training import TrainOptions, train_segmenter
 from patchvote.synth.scenes import SynthConfig, generate_dataset
+from patchvote.workers import use_threads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from surface_distance import SurfaceDistance  # noqa: E402
@@ -135,7 +135,7 @@ def main() -> None:
     a = p.parse_args()
     if not LMO.is_dir():
         sys.exit(f"needs the LM-O models at {LMO}")
-    torch.set_num_threads(a.threads)
+    use_threads(a.threads)
     obj_ids = [int(x) for x in a.objects.split(",")]
     a.work.mkdir(parents=True, exist_ok=True)
     train = "train-randomised" if a.randomise_appearance else "train"

@@ -19,6 +19,7 @@ import torch
 from patchvote.bop import io
 from patchvote.config import Config
 from patchvote.train.loop import _Trainer, native_bf16, training_network, training_optimizer
+from patchvote.workers import use_threads
 
 
 def main() -> None:
@@ -29,7 +30,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=4, help="epochs of each setting, taking turns")
     ap.add_argument("settings", nargs="+", help="JSON objects of configuration sections")
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    use_threads(1)
     models = Path(a.models)
     info = io.load_models_info(models / "models_info.json")[a.obj]
     device = torch.device("cpu")

@@ -20,10 +20,12 @@ from patchvote.config import PatchConfig
 from patchvote.geometry.lrf import local_frames
 from patchvote.geometry.sampling import farthest_point_sampling
 
-__all__ = ["Patches", "cut_patches", "normalize_patch", "occupied_voxels", "PCA_POINTS"]
+__all__ = ["Patches", "cut_patches", "ball_samples", "occupied_voxels", "PCA_POINTS"]
 
 # At most this many points of a ball enter its PCA frame (a random subset beyond).
 PCA_POINTS = 256
+# Centres x cloud points in one block of the ball search (float64 distances: 32 MB).
+_BLOCK = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -49,12 +51,32 @@ class Patches:
         return len(self.inputs)
 
 
-def normalize_patch(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Patch Normalization's resampling: n indices drawn from ``index`` (without replacement when it
-    has at least n, else all of them plus random repeats). Args: index (p,) int. Returns: (n,) int."""
-    if len(index) >= n:
-        return rng.choice(index, size=n, replace=False)
-    return np.concatenate([index, rng.choice(index, size=n - len(index), replace=True)])
+def ball_samples(points: np.ndarray, centres: np.ndarray, r: float, limit: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``limit`` points of each r-ball: all of a smaller ball, a uniformly random subset of a
+    larger one (the balls share one random order of the cloud, so a ball's first points in that order
+    are a random subset of it). Args: points (N, 3) mm; centres (m, 3) mm; r mm.
+    Returns: index (m, limit) int64 into points, its first ``min(size, limit)`` entries valid (0
+    beyond), in random order; size (m,) int64, the points in each ball."""
+    order = rng.permutation(len(points))
+    mean = points.mean(axis=0)  # centred, the squared distances keep their precision
+    p, c = points[order] - mean, centres - mean
+    # |c - p|^2 <= r^2  <=>  |p|^2 - 2 c.p <= r^2 - |c|^2: one matrix product per block of centres.
+    P = np.concatenate([p, (p * p).sum(axis=1, keepdims=True)], axis=1)
+    C = np.concatenate([-2.0 * c, np.ones((len(c), 1))], axis=1)
+    bound = r * r - (c * c).sum(axis=1)
+    index, size = np.zeros((len(c), limit), np.int64), np.zeros(len(c), np.int64)
+    rows = max(1, _BLOCK // max(1, len(p)))
+    slot = np.arange(limit)
+    for s in range(0, len(c), rows):
+        inside = (C[s:s + rows] @ P.T) <= bound[s:s + rows, None]
+        flat = np.flatnonzero(inside)  # row-major: each ball's points in the cloud's random order
+        n_in = inside.sum(axis=1)
+        valid = slot < np.minimum(n_in, limit)[:, None]
+        pos = np.where(valid, (np.cumsum(n_in) - n_in)[:, None] + slot, 0)
+        index[s:s + rows] = np.where(valid, order[flat[pos] % len(p)] if len(flat) else 0, 0)
+        size[s:s + rows] = n_in
+    return index, size
 
 
 def occupied_voxels(points: np.ndarray, size: float) -> int:
@@ -80,16 +102,16 @@ def cut_patches(points: np.ndarray, diameter: float, cfg: PatchConfig, rng: np.r
     r = cfg.radius * diameter
     k, n = cfg.neighbours, cfg.points
     centre_idx = farthest_point_sampling(points, min(m, len(points)), start=int(rng.integers(len(points))))
-    balls = cKDTree(points).query_ball_point(points[centre_idx], r)
-    keep = [np.asarray(b) for b in balls if len(b) >= cfg.min_points]
-    sel = np.stack([normalize_patch(b, n, rng) for b in keep]) if keep else np.zeros((0, n), int)
-    pca = np.zeros((len(keep), PCA_POINTS), dtype=np.int64)
-    weights = np.zeros((len(keep), PCA_POINTS))
-    for i, b in enumerate(keep):
-        b = rng.choice(b, PCA_POINTS, replace=False) if len(b) > PCA_POINTS else b
-        pca[i, : len(b)], weights[i, : len(b)] = b, 1.0
-    ref = np.einsum("mn,mni->mi", weights, normals[pca] if normals is not None else -points[pca])
-    if len(keep):
+    index, size = ball_samples(points, points[centre_idx], r, max(n, PCA_POINTS), rng)
+    index, count = index[size >= cfg.min_points], np.minimum(size[size >= cfg.min_points], index.shape[1])
+    # Patch Normalization: a ball's first n points in random order, or all of them and random repeats.
+    slot = np.arange(n)
+    repeat = (rng.random((len(index), n)) * count[:, None]).astype(np.int64)
+    sel = np.take_along_axis(index, np.where(slot < count[:, None], slot, repeat), axis=1)
+    pca = index[:, :PCA_POINTS]
+    weights = (np.arange(pca.shape[1]) < count[:, None]).astype(np.float64)
+    ref = (weights[:, None] @ (normals[pca] if normals is not None else -points[pca]))[:, 0]
+    if len(index):
         T, degenerate = local_frames(points[pca], ref, weights)
     else:
         T, degenerate = np.zeros((0, 4, 4)), np.zeros(0, bool)
@@ -97,7 +119,7 @@ def cut_patches(points: np.ndarray, diameter: float, cfg: PatchConfig, rng: np.r
     sel, T = sel[ok], T[ok]
     dropped = m - int(ok.sum())
     R, t = T[:, :3, :3], T[:, :3, 3]
-    inputs = (np.einsum("mij,mnj->mni", R, points[sel]) + t[:, None]) / r
+    inputs = (points[sel] @ R.transpose(0, 2, 1) + t[:, None]) / r
     centres = -np.einsum("mji,mj->mi", R, t)  # the LPCF origins (ball centroids) in g
     neighbours, omega, geometry = _neighbourhoods(centres, T, diameter, r, k)
     return Patches(inputs.astype(np.float32), T, centres, neighbours, omega, geometry, dropped)

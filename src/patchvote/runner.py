@@ -28,7 +28,7 @@ from patchvote.errors import BopFormatError, ConfigError, EstimationError, Patch
 from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
 from patchvote.segment.masks import check_scale, object_cloud
-from patchvote.workers import die_with_parent
+from patchvote.workers import die_with_parent, use_threads
 
 __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "target_cloud", "estimate_frame",
            "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
@@ -199,10 +199,8 @@ _state: dict = {}
 def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threads: int | None = None) -> None:
     from patchvote.segment.sources import open_mask_source
 
-    import torch
-
     if threads:
-        torch.set_num_threads(threads)
+        use_threads(threads)
     dataset = BopDataset(root, split)
     estimator = build_estimator(spec)
     estimator.check_models(dataset)

@@ -36,14 +36,14 @@ def local_frames(patches: np.ndarray, normals: np.ndarray, weights: np.ndarray |
         raise ValueError(f"local_frames: expected patches of shape (M, n, 3), got {patches.shape}")
     w = np.ones(patches.shape[:2]) if weights is None else np.asarray(weights, dtype=np.float64)
     w = w / w.sum(axis=1, keepdims=True)
-    centroid = np.einsum("mn,mni->mi", w, patches)
+    centroid = (w[:, None] @ patches)[:, 0]
     X = patches - centroid[:, None]
-    cov = np.einsum("mn,mni,mnj->mij", w, X, X)
+    cov = (X * w[..., None]).transpose(0, 2, 1) @ X
     evals, evecs = np.linalg.eigh(cov)  # ascending
     e1, e3 = evecs[:, :, 2], evecs[:, :, 0]
     facing = np.einsum("mi,mi->m", e3, normals)
     e3 = e3 * np.where(facing < 0, -1.0, 1.0)[:, None]
-    third = np.einsum("mn,mn->m", w, np.einsum("mni,mi->mn", X, e1) ** 3)
+    third = np.einsum("mn,mn->m", w, (X @ e1[:, :, None])[..., 0] ** 3)
     e1 = e1 * np.where(third < 0, -1.0, 1.0)[:, None]
     e2 = np.cross(e3, e1)
     R = np.stack([e1, e2, e3], axis=1)

@@ -1,10 +1,8 @@
-"""Point sampling: farthest point sampling and normals (Open3D; a scipy KD-tree maps Open3D's
-sampled points back to indices). Points are (N, 3) mm."""
+"""Point sampling: farthest point sampling and normals (Open3D). Points are (N, 3) mm."""
 from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
 __all__ = ["farthest_point_sampling", "estimate_normals"]
 
@@ -22,10 +20,14 @@ def farthest_point_sampling(points: np.ndarray, m: int, start: int = 0) -> np.nd
     n = len(points)
     if m >= n:
         return np.arange(n)
-    sampled = _cloud(points).farthest_point_down_sample(m, start)
-    # Open3D returns coordinates; the sampled points are exact copies, so a KD-tree finds their indices.
-    _, idx = cKDTree(points).query(np.asarray(sampled.points), k=1)
-    return idx.astype(np.int64)
+    sampled = np.asarray(_cloud(points).farthest_point_down_sample(m, start).points)
+    # Open3D returns coordinates, exact copies of cloud points: each one's nearest cloud point is its
+    # index, the argmin over the cloud of |p|^2 / 2 - s.p (centred, blocks of 2^22 distances).
+    mean = points.mean(axis=0)
+    p, s = points - mean, sampled - mean
+    half = 0.5 * (p * p).sum(axis=1)
+    rows = max(1, (1 << 22) // n)
+    return np.concatenate([np.argmin(half - s[i:i + rows] @ p.T, axis=1) for i in range(0, m, rows)]).astype(np.int64)
 
 
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int = 30, camera: np.ndarray | None = None) -> np.ndarray:

@@ -18,7 +18,7 @@ from patchvote.bop.io import ModelInfo
 from patchvote.config import Config
 from patchvote.errors import PatchvoteError
 from patchvote.train.checkpoint import checkpoint_dir
-from patchvote.workers import die_with_parent
+from patchvote.workers import die_with_parent, use_threads
 
 __all__ = ["ObjectRun", "TrainJob", "train_objects", "train_jobs"]
 
@@ -59,14 +59,12 @@ class TrainJob:
 
 
 def _train_one(index: int, job: TrainJob, resume: bool, minutes: float | None, threads: int | None, events) -> ObjectRun:
-    """One job, in a worker: ``threads`` torch threads (None: as set), progress sent to ``events`` as
+    """One job, in a worker: ``threads`` threads (``workers.use_threads``; None: as set), progress sent to ``events`` as
     (index, epoch, epochs, ok), first (index, None, None, None) when it starts."""
-    import torch
-
     from patchvote.train.loop import train
 
     if threads:
-        torch.set_num_threads(threads)
+        use_threads(threads)
 
     def report(line: dict) -> None:
         v = line.get("val_views") or line.get("val_model") or {}
