@@ -1,6 +1,7 @@
 import numpy as np
 from scipy.spatial import cKDTree
 
+from patchvote import patches
 from patchvote.config import PatchConfig
 from patchvote.patches import ball_samples, cut_patches
 
@@ -22,6 +23,15 @@ def test_ball_samples_are_the_balls_of_a_kd_tree():
         assert len(np.unique(got)) == len(got) and set(got) <= set(ball)
         if s <= 64:
             assert set(got) == set(ball) and not row[s:].any()
+
+
+def test_ball_samples_in_blocks_are_those_in_one(monkeypatch):
+    points = _cloud(np.random.default_rng(3))
+    centres = points[:50]
+    whole = ball_samples(points, centres, 12.0, 64, np.random.default_rng(4))
+    monkeypatch.setattr(patches, "_BLOCK", 7 * len(points))  # 8 blocks of 7 centres, the last of 1
+    blocks = ball_samples(points, centres, 12.0, 64, np.random.default_rng(4))
+    assert np.array_equal(whole[0], blocks[0]) and np.array_equal(whole[1], blocks[1])
 
 
 def test_ball_samples_draw_every_point_of_a_large_ball_alike():
