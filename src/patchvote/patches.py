@@ -103,7 +103,8 @@ def cut_patches(points: np.ndarray, diameter: float, cfg: PatchConfig, rng: np.r
     k, n = cfg.neighbours, cfg.points
     centre_idx = farthest_point_sampling(points, min(m, len(points)), start=int(rng.integers(len(points))))
     index, size = ball_samples(points, points[centre_idx], r, max(n, PCA_POINTS), rng)
-    index, count = index[size >= cfg.min_points], np.minimum(size[size >= cfg.min_points], index.shape[1])
+    kept = size >= cfg.min_points
+    index, count = index[kept], np.minimum(size[kept], index.shape[1])
     # Patch Normalization: a ball's first n points in random order, or all of them and random repeats.
     slot = np.arange(n)
     repeat = (rng.random((len(index), n)) * count[:, None]).astype(np.int64)
