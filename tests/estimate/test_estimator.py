@@ -218,3 +218,57 @@ def test_alternatives_are_the_hypotheses_that_explain_the_same_points(estimator)
     taken = estimator._alternatives(o, hyps, [(1.0, chosen, 10)], check)  # refined = 3: room for all three
     assert len(taken) == 2 and taken[0][1] is chosen and taken[1][1] is slid
     assert not estimator._same_instance(o, chosen, slid)  # what the models' overlap alone would say
+
+
+def test_the_search_starts_are_random_moves_about_the_points_each_pose_explains(estimator):
+    """``search_starts`` moves of each refined pose, turned about the centroid of the check points it
+    explains (RMS ``search_angle``) and shifted (RMS ``search_shift`` x D); none with ``search_starts`` 0."""
+    import dataclasses
+
+    from patchvote.geometry.rotations import rotation_angle
+    from patchvote.geometry.se3 import invert, make_T, transform_points
+
+    o, cfg = estimator.objects[1], estimator.config
+    d = o.info.diameter
+    pose = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
+    elsewhere = transform_points(make_T(np.eye(3), np.array([3 * d, 0.0, 8 * d])), o.cloud.points[::10])
+    mine = transform_points(pose, o.cloud.points[::10])
+    starts = estimator._search_starts(o, [(0.6, pose, 7), (0.5, pose, 7)], np.concatenate([mine, elsewhere]))
+    assert len(starts) == 2 * cfg.search_starts and {s for _, s in starts} == {7}
+    moves = np.array([T @ invert(pose) for T, _ in starts])
+    pivot = mine.mean(axis=0)
+    rms_angle = np.degrees(np.sqrt(np.mean(rotation_angle(moves[:, :3, :3]) ** 2)))
+    rms_shift = np.sqrt(np.mean(np.sum((transform_points(moves, pivot[None])[:, 0] - pivot) ** 2, axis=-1))) / d
+    assert 0.75 * cfg.search_angle < rms_angle < 1.25 * cfg.search_angle, rms_angle
+    assert 0.6 * cfg.search_shift < rms_shift < 1.4 * cfg.search_shift, rms_shift
+    off = PatchVoteEstimator(estimator.objects, dataclasses.replace(cfg, search_starts=0))
+    assert off._search_starts(o, [(0.6, pose, 7)], mine) == []
+
+
+def test_the_search_recovers_a_pose_icp_alone_does_not(estimator):
+    """From the truth turned 45-60° about the segment's centroid, the full ICP stops 0.1 d or more off
+    and scores below ``search_below``; the search around where it stopped finds the truth and scores it
+    higher."""
+    from patchvote.estimate import FrameContext
+    from patchvote.geometry.rotations import axis_angle_to_matrix
+    from patchvote.geometry.se3 import make_T, transform_points
+    from patchvote.refine import scene_cloud
+
+    o = estimator.objects[1]
+    d = o.info.diameter
+    truth = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
+    rng = np.random.default_rng(0)
+    facing = o.normals[:, 2] < 0
+    segment = transform_points(truth, o.cloud.points[facing] + rng.normal(0, 0.002 * d, (int(facing.sum()), 3)))
+    frame = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # an occluder
+    scene, check, centre = scene_cloud(segment, d), segment[rng.choice(len(segment), 200, replace=False)], segment.mean(axis=0)
+
+    def error(T):
+        return add_or_adi(T[:3, :3], T[:3, 3], truth[:3, :3], truth[:3, 3], o.points, False) / d
+
+    for angle, axis in ((45, 0), (45, 1), (60, 0), (60, 1)):
+        R = axis_angle_to_matrix(np.radians(angle) * np.eye(3)[axis])
+        [icp] = estimator._refined(o, scene, frame, [(make_T(R, centre - R @ centre) @ truth, 1)])
+        best = max(estimator._refined(o, scene, frame, estimator._search_starts(o, [icp], check)), key=lambda h: h[0])
+        assert error(icp[1]) > 0.1 and icp[0] < estimator.config.search_below, (angle, axis, error(icp[1]), icp[0])
+        assert error(best[1]) < 0.05 and best[0] > icp[0], (angle, axis, error(best[1]), best[0])
