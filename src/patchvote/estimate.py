@@ -178,13 +178,14 @@ class EstimatorConfig:
     used for that; model_points: dense model samples for ICP; score_tolerance: depth agreement / D for
     the depth-consistency score; fit_tolerance, coarse_fit_tolerance: / D, of the soft fit that scores
     the fully refined poses and the coarse hypotheses (0: ICP's share of segment points within its last
-    correspondence distance); search_below, search_starts, search_angle, search_shift: a local search
-    for the basins ICP alone does not reach: a segment of one expected instance whose best fully
-    refined pose scores below search_below gets search_starts more full ICPs from each of its refined
-    poses, each moved by a random rotation of RMS angle search_angle (degrees) about the segment points
-    it explains and a random shift of RMS search_shift x D (search_starts 0: none; a segment of several
-    instances has none, as each pose there fits only its instance's share of the points); duplicate:
-    refined poses closer than this (ADD-S / D) are one instance;
+    correspondence distance); search_below, search_rounds, search_starts, search_angle, search_shift: a
+    local search for the basins ICP alone does not reach: while the best fully refined pose of a
+    segment of one expected instance scores below search_below, for at most search_rounds rounds, its
+    ``refined`` best poses so far get search_starts more full ICPs each, from the pose moved by a random
+    rotation of RMS angle search_angle (degrees) about the segment points it explains and a random
+    shift of RMS search_shift x D (search_rounds 0: none; a segment of several instances has none, as
+    each pose there fits only its instance's share of the points); duplicate: refined poses closer
+    than this (ADD-S / D) are one instance;
     seed: of the patch sampling and, with the object id, of each model's samples (estimates are
     deterministic, and an object's do not depend on the objects loaded beside it)."""
 
@@ -204,6 +205,7 @@ class EstimatorConfig:
     fit_tolerance: float = 0.025
     coarse_fit_tolerance: float = 0.1
     search_below: float = 0.85
+    search_rounds: int = 2
     search_starts: int = 16
     search_angle: float = 30.0
     search_shift: float = 0.1
@@ -410,8 +412,11 @@ class PatchVoteEstimator(PoseEstimator):
         coarse += self._refined(o, scene, frame, [(T @ S, support) for _, T, support in chosen
                                                   for S in o.near_symmetries[: self.config.near_symmetries]], coarse=True)
         hyps = self._refined(o, scene, frame, [(T, support) for _, T, support in self._alternatives(o, coarse, chosen, check)])
-        if max_instances == 1 and max(h[0] for h in hyps) < self.config.search_below:
-            hyps += self._refined(o, scene, frame, self._search_starts(o, hyps, check))
+        for _ in range(self.config.search_rounds if max_instances == 1 else 0):
+            best = sorted(hyps, key=lambda h: -h[0])[: self.config.refined]
+            if best[0][0] >= self.config.search_below:
+                break
+            hyps += self._refined(o, scene, frame, self._search_starts(o, best, check, rng))
         t3 = time.perf_counter()
         timings.update(clustering=t2 - t1, icp=t3 - t2)
         return [PoseEstimate(obj_id, T, score, support, dict(timings))
@@ -459,13 +464,12 @@ class PatchVoteEstimator(PoseEstimator):
             out += taken
         return out
 
-    def _search_starts(self, o: TrainedObject, hyps: list[tuple[float, np.ndarray, int]],
-                       check: np.ndarray) -> list[tuple[np.ndarray, int]]:
-        """(T_m2c, support) starts of the local search: ``search_starts`` random moves of each fully
-        refined (score, T_m2c, support) of ``hyps`` (``EstimatorConfig``), turned about the centroid of the
-        points of ``check`` (S, 3) mm that its pose explains."""
+    def _search_starts(self, o: TrainedObject, hyps: list[tuple[float, np.ndarray, int]], check: np.ndarray,
+                       rng: np.random.Generator) -> list[tuple[np.ndarray, int]]:
+        """(T_m2c, support) starts of a round of the local search: ``search_starts`` random moves of each
+        fully refined (score, T_m2c, support) of ``hyps`` (``EstimatorConfig``), turned about the centroid
+        of the points of ``check`` (S, 3) mm that its pose explains."""
         cfg = self.config
-        rng = np.random.default_rng(cfg.seed)
         starts: list[tuple[np.ndarray, int]] = []
         for _, T, support in hyps:
             explained = check[self.inliers(o, check, T[None])[0]]

@@ -233,7 +233,8 @@ def test_the_search_starts_are_random_moves_about_the_points_each_pose_explains(
     pose = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
     elsewhere = transform_points(make_T(np.eye(3), np.array([3 * d, 0.0, 8 * d])), o.cloud.points[::10])
     mine = transform_points(pose, o.cloud.points[::10])
-    starts = estimator._search_starts(o, [(0.6, pose, 7), (0.5, pose, 7)], np.concatenate([mine, elsewhere]))
+    starts = estimator._search_starts(o, [(0.6, pose, 7), (0.5, pose, 7)], np.concatenate([mine, elsewhere]),
+                                      np.random.default_rng(0))
     assert len(starts) == 2 * cfg.search_starts and {s for _, s in starts} == {7}
     moves = np.array([T @ invert(pose) for T, _ in starts])
     pivot = mine.mean(axis=0)
@@ -242,7 +243,7 @@ def test_the_search_starts_are_random_moves_about_the_points_each_pose_explains(
     assert 0.75 * cfg.search_angle < rms_angle < 1.25 * cfg.search_angle, rms_angle
     assert 0.6 * cfg.search_shift < rms_shift < 1.4 * cfg.search_shift, rms_shift
     off = PatchVoteEstimator(estimator.objects, dataclasses.replace(cfg, search_starts=0))
-    assert off._search_starts(o, [(0.6, pose, 7)], mine) == []
+    assert off._search_starts(o, [(0.6, pose, 7)], mine, np.random.default_rng(0)) == []
 
 
 def test_the_search_recovers_a_pose_icp_alone_does_not(estimator):
@@ -269,6 +270,7 @@ def test_the_search_recovers_a_pose_icp_alone_does_not(estimator):
     for angle, axis in ((45, 0), (45, 1), (60, 0), (60, 1)):
         R = axis_angle_to_matrix(np.radians(angle) * np.eye(3)[axis])
         [icp] = estimator._refined(o, scene, frame, [(make_T(R, centre - R @ centre) @ truth, 1)])
-        best = max(estimator._refined(o, scene, frame, estimator._search_starts(o, [icp], check)), key=lambda h: h[0])
+        starts = estimator._search_starts(o, [icp], check, np.random.default_rng(0))
+        best = max(estimator._refined(o, scene, frame, starts), key=lambda h: h[0])
         assert error(icp[1]) > 0.1 and icp[0] < estimator.config.search_below, (angle, axis, error(icp[1]), icp[0])
         assert error(best[1]) < 0.05 and best[0] > icp[0], (angle, axis, error(best[1]), best[0])
