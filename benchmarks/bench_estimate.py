@@ -9,7 +9,6 @@ Uses the ground-truth visible masks of instances with visib_fract > 0.3.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
@@ -17,7 +16,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from patchvote.bop.dataset import BopDataset
-from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, Target
+from patchvote.estimate import PatchVoteEstimator, Target
+from patchvote.pipeline import STAGES
+from patchvote.runner import method_config
 from patchvote.segment.masks import object_cloud
 
 
@@ -56,12 +57,13 @@ def main() -> None:
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--objects", default=None, help="comma-separated ids (default: all checkpoints)")
     ap.add_argument("--max-targets", type=int, default=60, help="per object")
-    ap.add_argument("--estimator", default="{}", help="EstimatorConfig fields as JSON (default: the defaults)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a setting of the estimator, as patchvote estimate --set (repeatable)")
     a = ap.parse_args()
     ids = [int(x) for x in a.objects.split(",")] if a.objects else None
-    est = PatchVoteEstimator.load(a.checkpoints, ids, EstimatorConfig(**json.loads(a.estimator)))
+    est = PatchVoteEstimator.load(a.checkpoints, ids, method_config("3dpvnet", tuple(a.set)))
     ds = BopDataset(a.dataset)
-    stages = ("cloud", "patches", "network", "clustering", "icp")
+    stages = ("cloud", "patches", "network", "clustering", *STAGES)
     per: dict[int, list[dict]] = {o: [] for o in est.obj_ids}
     sample_cloud = {}
     for frame in ds.frames():
@@ -79,12 +81,12 @@ def main() -> None:
     everything = []
     for obj_id, rows in sorted(per.items()):
         everything += rows
-        cells = [f"{1000 * np.median([r[s] for r in rows]):9.1f} / {1000 * np.percentile([r[s] for r in rows], 95):7.1f}"
+        cells = [f"{1000 * np.median([r.get(s, 0.0) for r in rows]):9.1f} / {1000 * np.percentile([r.get(s, 0.0) for r in rows], 95):7.1f}"
                  for s in (*stages, "total")] if rows else ["-"] * 6
         print(f"{obj_id:6d} {len(rows):4d} " + " ".join(f"{c:>22s}" for c in cells))
     if everything:
         print(f"{'all':>6s} {len(everything):4d} " + " ".join(
-            f"{1000 * np.median([r[s] for r in everything]):9.1f} / {1000 * np.percentile([r[s] for r in everything], 95):7.1f}".rjust(22)
+            f"{1000 * np.median([r.get(s, 0.0) for r in everything]):9.1f} / {1000 * np.percentile([r.get(s, 0.0) for r in everything], 95):7.1f}".rjust(22)
             for s in (*stages, "total")))
     for obj_id, cloud in sorted(sample_cloud.items()):
         gf, rate, sec = network_gflops(est, obj_id, cloud)

@@ -63,7 +63,7 @@ def main() -> None:
                 share = []
                 for cloud, G in clouds:
                     _, P, w = est.vote(obj_id, cloud)
-                    error = lambda T: add_or_adi(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], o.points, len(o.symmetries) > 1)
+                    error = lambda T: add_or_adi(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], o.model.points, len(o.model.symmetries) > 1)
                     share.append(votes_near(P, w, error, o.info.diameter))
                 share = np.array(share)
                 cells.append(f"{100 * share.mean():5.1f} % ({100 * np.mean(share < 0.01):3.0f} % < 1 %)")

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from patchvote.bop.dataset import BopDataset
-from patchvote.estimate import EstimatorConfig, PatchVoteEstimator
+from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, VoteConfig
 from patchvote.geometry.mesh import sample_surface
 from patchvote.geometry.se3 import make_T
 from patchvote.patches import cut_patches
@@ -39,7 +39,7 @@ def main() -> None:
     ap.add_argument("--objects", default=None)
     a = ap.parse_args()
     est = PatchVoteEstimator.load(a.checkpoints, [int(x) for x in a.objects.split(",")] if a.objects else None,
-                         EstimatorConfig(votes_per_patch=1))  # each patch's most confident hypothesis
+                         EstimatorConfig(votes=VoteConfig(per_patch=1)))  # each patch's most confident hypothesis
     ds = BopDataset(a.dataset)
     for obj_id, o in sorted(est.objects.items()):
         log_path = Path(a.checkpoints) / f"obj_{obj_id:06d}" / "metrics.jsonl"
@@ -58,13 +58,13 @@ def main() -> None:
         top = logits.argmax(dim=1)  # each patch's most confident hypothesis: its vote
         R, t = R[torch.arange(len(p)), top], t[torch.arange(len(p)), top]
         P = votes(p.T_g2l, make_T(R.double().numpy(), t.double().numpy() * o.cfg.patch.radius * d))
-        print("  model patches   : " + _stats(*vote_errors(P, np.eye(4), o.symmetries), d))
+        print("  model patches   : " + _stats(*vote_errors(P, np.eye(4), o.model.symmetries), d))
         rot, trans = [], []
         for frame in ds.frames():
             for inst in frame.instances:
                 if inst.obj_id == obj_id and inst.info.visib_fract > 0.3:
                     _, P, _ = est.vote(obj_id, object_cloud(frame.depth, frame.K, inst.mask_visib))
-                    r, tr = vote_errors(P, inst.T_m2c, o.symmetries)
+                    r, tr = vote_errors(P, inst.T_m2c, o.model.symmetries)
                     rot.append(r)
                     trans.append(tr)
         if rot:

@@ -147,7 +147,7 @@ def test_estimate_frame_masks_01_0255_16bit_agree(data, tiny_checkpoints, tmp_pa
         poses[name] = json.loads((tmp_path / f"{name}.json").read_text())["poses"]
         assert json.loads(out)["poses"] == poses[name]
         for p in poses[name]:
-            assert p.pop("timings_s").keys() >= {"cloud", "network", "icp"}
+            assert p.pop("timings_s").keys() >= {"cloud", "network", "refine"}
     assert poses["0255"]
     for name in ("01", "u16"):  # the same cloud: the same poses, to the last bit
         assert poses[name] == poses["0255"]

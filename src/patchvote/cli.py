@@ -19,6 +19,12 @@ def _int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{text}'") from None
 
 
+def _set_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="change one of the method's settings, e.g. search.enabled=false or cluster.K=32 "
+                        "(repeatable; the sections: docs/ARCHITECTURE.md)")
+
+
 def _plane_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("plane masks (--masks plane)",
                              "Class-agnostic masks: the dominant support plane (Open3D RANSAC) and the connected "
@@ -170,7 +176,7 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objects", type=_int_list, default=None, help="obj ids to place, e.g. 1,5,6 (default: all)")
     p.add_argument("--instances", type=int, default=1, help="copies of each object per scene (default 1)")
     p.add_argument("--distractors", type=int, default=3, help="random boxes/cylinders per scene (default 3)")
-    p.add_argument("--noise", default="structured-light", choices=["none", "structured-light"], help="depth noise model")
+    p.add_argument("--noise", default="structured-light", choices=["none", "structured-light", "structured-light-noisy"], help="depth noise model")
     p.add_argument("--randomise-appearance", action="store_true",
                    help="a colour cast per instance, a coloured light, a wider ambient range (for training a segmenter)")
     p.add_argument("--layout", nargs="+", default=["random"], metavar=("random|lmo-gt", "FILE"),
@@ -360,8 +366,10 @@ def _add_estimate(sub) -> None:
                                    "RESULTS.csv (METHOD_DATASET-SPLIT.csv); a re-run skips the images already done.")
     p.add_argument("--dataset", required=True, help="BOP dataset folder")
     p.add_argument("--checkpoints", help="3DPVNet checkpoints folder (obj_XXXXXX/ subfolders); for --method 3dpvnet")
-    p.add_argument("--method", choices=["3dpvnet", "ppf", "fpfh"], default="3dpvnet")
+    p.add_argument("--method", choices=["3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend"], default="3dpvnet",
+                   help="ppf-backend, fpfh-backend: the baseline's hypotheses through 3DPVNet's back-end")
     p.add_argument("--out", required=True, help="results CSV, named METHOD_DATASET-SPLIT.csv")
+    _set_arg(p)
     p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, maskrcnn:CKPT, or "
                                                  "'plane' (what stands on the support plane; options below)")
     p.add_argument("--targets", help="BOP test targets JSON (default: the dataset's test_targets_bop19.json)")
@@ -390,7 +398,7 @@ def _run_estimate(args) -> int:
         source = str(Path(args.dataset) / "models")
     if args.workers < 1:
         raise ConfigError(f"--workers: expected at least 1, got {args.workers}")
-    spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None)
+    spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None, tuple(args.set))
     masks = _plane_spec(args) if args.masks == "plane" else args.masks
     s = estimate_dataset(args.dataset, spec, masks, args.out, args.split, args.targets, args.workers,
                          args.ray_address, progress=not args.quiet, instances=args.instances)
@@ -428,6 +436,7 @@ def _add_estimate_frame(sub) -> None:
     p.add_argument("--instances", type=int, default=1, help="instances to look for per mask, at least 1 "
                                                             "(--masks plane: per object)")
     p.add_argument("--out", help="also write the poses to this JSON file")
+    _set_arg(p)
     _plane_args(p)
     p.set_defaults(run=_run_estimate_frame)
 
@@ -441,7 +450,8 @@ def _run_estimate_frame(args) -> int:
     from patchvote.errors import ConfigError, EstimationError
     from patchvote.estimate import PatchVoteEstimator, Target
     from patchvote.geometry.camera import check_K
-    from patchvote.runner import target_cloud
+    from patchvote.runner import method_config
+    from patchvote.segment.masks import target_cloud
 
     if args.instances < 1:
         raise ConfigError(f"--instances: expected at least 1, got {args.instances}")
@@ -451,6 +461,7 @@ def _run_estimate_frame(args) -> int:
         if not obj.isdigit() or int(obj) < 1 or not path:
             raise ConfigError(f"--mask: expected OBJ_ID:MASK.png with OBJ_ID >= 1, got '{item}'")
         masks.append((int(obj), path))
+    config = method_config("3dpvnet", tuple(args.set))
     cam = io.load_camera(args.camera)
     depth = io.load_depth(args.depth, cam.depth_scale, (cam.height, cam.width))
     K = check_K(cam.K, depth.shape, where=f"{args.camera}: cx/cy")
@@ -466,20 +477,18 @@ def _run_estimate_frame(args) -> int:
             raise ConfigError("--mask and --masks plane exclude each other: give mask files or let the plane find them")
         if not args.obj:
             raise ConfigError("--masks plane needs --obj, the object ids to look for (e.g. --obj 1)")
-        estimator = PatchVoteEstimator.load(args.checkpoints, sorted(set(args.obj)))
-        diameters = {o: m.info.diameter for o, m in estimator.objects.items()}
-        source = open_mask_source(_plane_spec(args), diameters=diameters)
-        estimates, skips = estimate_depth(estimator, depth, K, {o: args.instances for o in sorted(set(args.obj))}, source,
-                                          diameters)
+        estimator = PatchVoteEstimator.load(args.checkpoints, sorted(set(args.obj)), config)
+        source = open_mask_source(_plane_spec(args), diameters=estimator.diameters)
+        estimates, skips = estimate_depth(estimator, depth, K, {o: args.instances for o in sorted(set(args.obj))}, source)
     else:
         if not masks:
             raise ConfigError("give each object's mask (--mask OBJ_ID:MASK.png) or --masks plane --obj IDS")
-        estimator = PatchVoteEstimator.load(args.checkpoints, sorted({o for o, _ in masks}))
+        estimator = PatchVoteEstimator.load(args.checkpoints, sorted({o for o, _ in masks}), config)
         targets = []
-        for obj_id, path in masks:
+        for obj_id, path in masks:  # a mask that cannot be used is an error here, not a skip
             start = time.perf_counter()
             try:
-                cloud = target_cloud(depth, K, io.load_mask(path, depth.shape), estimator.objects[obj_id].info.diameter,
+                cloud = target_cloud(depth, K, io.load_mask(path, depth.shape), estimator.diameters[obj_id],
                                      estimator.min_points, args.instances)
             except (EstimationError, ConfigError) as e:
                 raise ConfigError(f"--mask {obj_id}:{path}: {e}") from None
@@ -554,7 +563,8 @@ def _run_show_votes(args) -> int:
     from patchvote.bop.dataset import BopDataset
     from patchvote.errors import BopFormatError
     from patchvote.estimate import FrameContext, PatchVoteEstimator
-    from patchvote.runner import load_frame, target_cloud
+    from patchvote.runner import load_frame
+    from patchvote.segment.masks import target_cloud
     from patchvote.show import vote_picture
 
     dataset = BopDataset(args.dataset, args.split)
@@ -614,7 +624,9 @@ def _add_bench(sub) -> None:
     p.add_argument("--objects", type=_int_list, help="object ids (default: 1,6,10 when present)")
     p.add_argument("--frames", type=int, default=50, help="images per dataset (default 50)")
     p.add_argument("--epochs", type=int, help="3DPVNet training epochs (default: the fast preset's)")
-    p.add_argument("--methods", default="3dpvnet,ppf,fpfh", help="comma-separated (default 3dpvnet,ppf,fpfh)")
+    p.add_argument("--methods", default="3dpvnet,ppf,fpfh,ppf-backend,fpfh-backend",
+                   help="comma-separated (default 3dpvnet,ppf,fpfh,ppf-backend,fpfh-backend)")
+    _set_arg(p)
     p.add_argument("--ablations", action="store_true", help="also Table 4 (k=0, concat, WNFF) and the k sweep")
     p.add_argument("--k-sweep", type=_int_list, help="k values of the sweep (default 0,4,8,16,24)")
     p.add_argument("--ablation-object", type=int, help="object of the ablations (default: the first of --objects)")
@@ -639,6 +651,6 @@ def _run_bench(args) -> int:
     cfg = BenchConfig(args.models, args.out, tuple(args.objects) if args.objects else None, args.frames, args.epochs,
                       tuple(m.strip() for m in args.methods.split(",") if m.strip()), args.ablations,
                       tuple(args.k_sweep) if args.k_sweep else None, args.ablation_object, args.tiny,
-                      args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes)
+                      args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes, tuple(args.set))
     run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
     return 0

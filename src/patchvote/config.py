@@ -16,7 +16,7 @@ from typing import Any
 
 from patchvote.errors import ConfigError
 
-__all__ = ["PatchConfig", "NetConfig", "DataConfig", "TrainConfig", "Config"]
+__all__ = ["PatchConfig", "NetConfig", "DataConfig", "TrainConfig", "Config", "validate", "apply_settings"]
 
 
 def _check_value(where: str, value: Any, hint: Any) -> None:
@@ -53,7 +53,7 @@ def _check_value(where: str, value: Any, hint: Any) -> None:
         raise ConfigError(f"{where}: expected a finite number >= 0, got {value!r}")
 
 
-def _validate(section: Any) -> None:
+def validate(section: Any) -> None:
     """Check every field of a configuration section against its declared type (see _check_value)."""
     hints = typing.get_type_hints(type(section))
     name = type(section).__name__.removesuffix("Config").lower()
@@ -82,7 +82,7 @@ class PatchConfig:
     min_points: int = 12
 
     def __post_init__(self):
-        _validate(self)
+        validate(self)
         if self.radius <= 0 or self.points < 1 or self.patches < 1:
             raise ConfigError(f"patch: expected radius > 0, points >= 1 and patches >= 1, got {self}")
 
@@ -103,7 +103,7 @@ class NetConfig:
     hypotheses: int = 4
 
     def __post_init__(self):
-        _validate(self)
+        validate(self)
         if not self.backbone or min(self.backbone + self.head, default=1) < 1:
             raise ConfigError(f"net: expected layer widths >= 1 and at least one backbone layer, got "
                               f"backbone {self.backbone}, head {self.head}")
@@ -132,7 +132,7 @@ class DataConfig:
     val_fraction: float = 0.2
 
     def __post_init__(self):
-        _validate(self)
+        validate(self)
         if self.source not in ("views", "model", "both"):
             raise ConfigError(f"data.source: expected 'views', 'model' or 'both', got '{self.source}'")
 
@@ -156,7 +156,7 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self):
-        _validate(self)
+        validate(self)
         if self.epochs < 1 or self.lr <= 0 or self.batch < 1:
             raise ConfigError(f"train: expected epochs >= 1, lr > 0 and batch >= 1, got {self}")
 
@@ -232,3 +232,55 @@ class Config:
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
+
+
+def _parse(where: str, text: str, hint: Any) -> Any:
+    """The value ``text`` of a ``--set`` names for a field of type ``hint`` (see _check_value)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        items = [t for t in text.split(",") if t.strip()]
+        return tuple(_parse(where, t.strip(), args[0] if args[-1:] == (Ellipsis,) else h)
+                     for t, h in zip(items, args if args[-1:] != (Ellipsis,) else [args[0]] * len(items)))
+    if hint is bool:
+        if text.lower() in ("true", "on", "yes", "1"):
+            return True
+        if text.lower() in ("false", "off", "no", "0"):
+            return False
+        raise ConfigError(f"{where}: expected true or false, got '{text}'")
+    if hint in (int, float):
+        try:
+            return hint(text)
+        except ValueError:
+            raise ConfigError(f"{where}: expected {hint.__name__}, got '{text}'") from None
+    return text
+
+
+def apply_settings(config: Any, settings: list[str] | tuple[str, ...]) -> Any:
+    """A copy of the frozen dataclass tree ``config`` with each ``section.key=value`` of ``settings``
+    set (``key=value`` for a top-level field; nested sections joined by dots), parsed by the field's
+    type and validated by its section. Raises ConfigError naming the setting and the known keys."""
+    for setting in settings:
+        path, sep, text = setting.partition("=")
+        if not sep or not path.strip():
+            raise ConfigError(f"--set {setting!r}: expected section.key=value, e.g. search.enabled=false")
+        names = path.strip().split(".")
+
+        def put(node: Any, names: list[str], done: str) -> Any:
+            known = {f.name for f in dataclasses.fields(node)}
+            if names[0] not in known:
+                raise ConfigError(f"--set {setting!r}: {type(node).__name__} has no {done + names[0]!r}; it has "
+                                  f"{', '.join(sorted(known))}")
+            value = getattr(node, names[0])
+            if len(names) > 1:
+                if not dataclasses.is_dataclass(value):
+                    raise ConfigError(f"--set {setting!r}: {done + names[0]!r} is a value, not a section")
+                new = put(value, names[1:], f"{done}{names[0]}.")
+            elif dataclasses.is_dataclass(value):
+                raise ConfigError(f"--set {setting!r}: {done + names[0]!r} is a section; name one of its keys: "
+                                  f"{', '.join(f.name for f in dataclasses.fields(value))}")
+            else:
+                new = _parse(f"--set {path.strip()}", text.strip(), typing.get_type_hints(type(node))[names[0]])
+            return dataclasses.replace(node, **{names[0]: new})
+
+        config = put(config, names, "")
+    return config

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from patchvote.geometry.se3 import make_T, transform_points
 from patchvote.synth.render import Renderer
 
-__all__ = ["add", "adi", "add_or_adi", "mssd", "mspd", "vsd", "vsd_from_distances", "depth_to_distance",
+__all__ = ["add", "adi", "add_or_adi", "same_pose", "same_surface", "mssd", "mspd", "vsd", "vsd_from_distances", "depth_to_distance",
            "visibility_masks", "sphere_projections_overlap", "BOP19_THRESHOLDS"]
 
 BOP19_THRESHOLDS = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))  # 0.05, 0.10, ..., 0.50
@@ -49,6 +49,21 @@ def add_or_adi(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarra
                symmetric: bool) -> float:
     """ADD(-S): ADD-S for a symmetric object, ADD otherwise. Returns mm."""
     return (adi if symmetric else add)(R_e, t_e, R_g, t_g, pts)
+
+
+def same_pose(T_a: np.ndarray, T_b: np.ndarray, pts: np.ndarray, tolerance: float,
+              syms: np.ndarray | None = None) -> bool:
+    """Whether poses T_a and T_b (4, 4) are one: their ADD, the least over the symmetries ``syms``
+    (S, 4, 4; None: none), below ``tolerance`` mm."""
+    syms = np.eye(4)[None] if syms is None else np.asarray(syms, dtype=np.float64)
+    d = np.linalg.norm(transform_points(T_a @ syms, pts) - transform_points(T_b, pts), axis=-1)
+    return float(d.mean(axis=-1).min()) < tolerance
+
+
+def same_surface(T_a: np.ndarray, T_b: np.ndarray, pts: np.ndarray, tolerance: float) -> bool:
+    """Whether the surfaces of poses T_a and T_b (4, 4) coincide: ADD-S below ``tolerance`` mm (one
+    instance, whatever its symmetries and near-symmetries)."""
+    return adi(T_b[:3, :3], T_b[:3, 3], T_a[:3, :3], T_a[:3, 3], pts) < tolerance
 
 
 def _symmetric_gt_points(R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray, syms: np.ndarray) -> np.ndarray:

@@ -8,6 +8,7 @@ wall time of each target (cloud cut and estimation, seconds) and its first estim
 A line may repeat for an image that was re-run after a kill; :func:`read_timings` keeps the last."""
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -24,45 +25,68 @@ from tqdm import tqdm
 
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.results import ResultRow, ResultsAppender, parse_result_name
+from patchvote.config import apply_settings
 from patchvote.errors import BopFormatError, ConfigError, EstimationError, PatchvoteError
 from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
-from patchvote.segment.masks import check_scale, object_cloud
 from patchvote.workers import die_with_parent, use_threads
 
-__all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "target_cloud", "estimate_frame",
+__all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "estimate_frame",
            "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
            "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
-METHODS = ("3dpvnet", "ppf", "fpfh")
+METHODS = ("3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
 
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """How to build an estimator in any process. method: '3dpvnet' | 'ppf' | 'fpfh'; source: the
-    checkpoints folder (3dpvnet) or the BOP models folder (baselines); obj_ids: None for all."""
+    """How to build an estimator in any process. method: one of METHODS ('ppf-backend': PPF's
+    hypotheses through 3DPVNet's back-end, ``patchvote.pipeline``); source: the checkpoints folder
+    (3dpvnet) or the BOP models folder (baselines); obj_ids: None for all; settings: ``section.key=value``
+    changes of the method's configuration (``config.apply_settings``)."""
 
     method: str
     source: str
     obj_ids: tuple[int, ...] | None = None
+    settings: tuple[str, ...] = ()
+
+
+def method_config(method: str, settings: tuple[str, ...] = ()):
+    """The configuration tree of ``method`` with ``settings`` applied (EstimatorConfig, PPFConfig or
+    FPFHConfig). Raises ConfigError for an unknown method or setting."""
+    if method == "3dpvnet":
+        from patchvote.estimate import EstimatorConfig as cls
+    elif method in ("ppf", "ppf-backend"):
+        from patchvote.baselines.ppf import PPFConfig as cls
+    elif method in ("fpfh", "fpfh-backend"):
+        from patchvote.baselines.fpfh import FPFHConfig as cls
+    else:
+        raise ConfigError(f"--method: expected one of {', '.join(METHODS)}, got '{method}'")
+    config = apply_settings(cls(), settings)
+    if method in ("ppf", "fpfh"):
+        from patchvote.pipeline import BackendConfig
+
+        backend = {f.name for f in dataclasses.fields(BackendConfig)}
+        if any(s.partition("=")[0].strip().split(".")[0] in backend for s in settings):
+            raise ConfigError(f"--set: the classic {method} has no back-end stages; use --method {method}-backend")
+    return config
 
 
 def build_estimator(spec: MethodSpec) -> PoseEstimator:
     ids = list(spec.obj_ids) if spec.obj_ids is not None else None
+    config = method_config(spec.method, spec.settings)
     if spec.method == "3dpvnet":
         from patchvote.estimate import PatchVoteEstimator
 
-        return PatchVoteEstimator.load(spec.source, ids)
-    if spec.method == "ppf":
+        return PatchVoteEstimator.load(spec.source, ids, config)
+    if spec.method.startswith("ppf"):
         from patchvote.baselines.ppf import PPFEstimator
 
-        return PPFEstimator.from_models(spec.source, ids)
-    if spec.method == "fpfh":
-        from patchvote.baselines.fpfh import FPFHEstimator
+        return PPFEstimator.from_models(spec.source, ids, config, backend=spec.method.endswith("-backend"))
+    from patchvote.baselines.fpfh import FPFHEstimator
 
-        return FPFHEstimator.from_models(spec.source, ids)
-    raise ConfigError(f"--method: expected one of {', '.join(METHODS)}, got '{spec.method}'")
+    return FPFHEstimator.from_models(spec.source, ids, config, backend=spec.method.endswith("-backend"))
 
 
 def image_targets(dataset: BopDataset, targets_file: str | Path | None = None, instances: int | None = None,
@@ -94,16 +118,6 @@ def load_frame(dataset: BopDataset, scene_id: int, im_id: int, load_rgb: bool = 
     return frame
 
 
-def target_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, diameter: float, min_points: int,
-                 instances: int = 1) -> np.ndarray:
-    """The cloud under one object's mask, as the estimators cut it, checked against the object's size.
-    Returns: (N, 3) mm. Raises EstimationError (too few points: the target gets no pose) or
-    ConfigError (a size no depth scale in mm can give)."""
-    cloud = object_cloud(depth, K, mask, min_points)
-    check_scale(cloud, diameter, instances)
-    return cloud
-
-
 def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_id: int, im_id: int,
                    wanted: dict[int, int]) -> tuple[list[ResultRow], list[Skip], list[dict]]:
     """Find the wanted objects in one image. Returns: its result rows (one shared time, seconds, for
@@ -113,17 +127,16 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
     scale): the image is then not done, and a re-run after fixing the input estimates it."""
     start = time.perf_counter()
     frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
-    found, skips, times = estimate_in_frame(frame, masks, estimator, wanted,
-                                            {o: i.diameter for o, i in dataset.models_info.items()})
+    found, skips, times = estimate_in_frame(frame, masks, estimator, wanted)
     seconds = time.perf_counter() - start
     rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for e in found]
     return rows, skips, times
 
 
-def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dict[int, int],
-                      diameters: dict[int, float] | None = None) -> tuple[list[PoseEstimate], list[Skip], list[dict]]:
-    """The core of :func:`estimate_frame`, on a loaded frame (also for frames outside a dataset);
-    ``diameters``: obj_id -> D mm, to check each cloud's scale (None: not checked).
+def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator,
+                      wanted: dict[int, int]) -> tuple[list[PoseEstimate], list[Skip], list[dict]]:
+    """The core of :func:`estimate_frame`, on a loaded frame (also for frames outside a dataset). Each
+    target's cloud is cut, and its scale checked, by the estimator (``Target.mask``).
 
     Targets: a class-specific source's detections, up to twice the instance count per object (a single
     detection holding them all); a class-agnostic source's segments (``Detection.segment``), the best
@@ -147,26 +160,17 @@ def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dic
         else:  # one detection for several instances: a segment that may hold all of them
             each = count if len(dets) == 1 else 1
             chosen = [(d, each, None) for d in dets[: max(count * 2, 1)]]
-        for d, each, segment in chosen:
-            t0 = time.perf_counter()
-            try:
-                cloud = (target_cloud(frame.depth, frame.K, d.mask, diameters[obj_id], estimator.min_points, each)
-                         if diameters else object_cloud(frame.depth, frame.K, d.mask, estimator.min_points))
-            except EstimationError as e:
-                skips.append(Skip(obj_id, str(e)))
-                continue
-            targets.append((Target(obj_id, cloud=cloud, max_instances=each), segment, time.perf_counter() - t0))
+        targets += [(Target(obj_id, mask=d.mask, max_instances=each), segment) for d, each, segment in chosen]
     estimates, times = [], []
-    for target, segment, cut in targets:
+    for target, segment in targets:
         t0 = time.perf_counter()
         found = estimator.estimate(frame.depth, frame.K, [target])
-        stages = dict(found[0].timings, cloud=cut) if found else {}
-        times.append({"obj_id": target.obj_id, "seconds": cut + time.perf_counter() - t0, "estimates": len(found),
-                      "stages": stages})
+        times.append({"obj_id": target.obj_id, "seconds": time.perf_counter() - t0, "estimates": len(found),
+                      "stages": dict(found[0].timings) if found else {}})
         estimates += [(e, segment) for e in found]
         skips += estimator.skips
         if not found and not estimator.skips:
-            skips.append(Skip(target.obj_id, f"no pose found in a segment of {len(target.cloud)} points"))
+            skips.append(Skip(target.obj_id, f"no pose found in a segment of {int(target.mask.sum())} pixels"))
     # A segment offered to several objects: the object whose best pose there scores highest keeps it.
     owner: dict[int, tuple[float, int]] = {}
     for e, segment in estimates:
@@ -181,14 +185,14 @@ def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dic
     return [e for o in best for e in best[o]], skips, times
 
 
-def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int], masks,
-                   diameters: dict[int, float] | None = None) -> tuple[list[PoseEstimate], list[Skip]]:
+def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int],
+                   masks) -> tuple[list[PoseEstimate], list[Skip]]:
     """One frame of your own camera with a mask source (e.g. plane masks), as :func:`estimate_in_frame`.
     Args: depth (H, W) mm; K (3, 3); wanted: obj_id -> instances; masks: a MaskSource that needs only the
-    depth ('plane', or 'json' for scene 0 image 0); diameters: obj_id -> D mm (scale check). Returns: the
-    estimates, best first per object, and the skips with their reasons."""
+    depth ('plane', or 'json' for scene 0 image 0). Returns: the estimates, best first per object, and
+    the skips with their reasons."""
     frame = Frame(0, 0, np.asarray(K, dtype=np.float64), None, np.asarray(depth, dtype=np.float32), ())
-    found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted, diameters)
+    found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted)
     return found, skips
 
 
@@ -277,7 +281,7 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     unknown = sorted({o for v in targets.values() for o in v} - set(dataset.models_info))
     if unknown:
         raise BopFormatError(dataset.models_dir / "models_info.json", f"no entry for target object(s) {unknown}")
-    run = run_record(spec, masks_spec, split, targets_file, instances)
+    run = run_record(spec, masks_spec, split, targets_file, instances, _state["estimator"].config)
     appender = ResultsAppender(out_csv, run)
     jobs = [(s, i, targets[(s, i)]) for (s, i) in sorted(targets) if (s, i) not in appender.done]
     before = appender.begun_with or run
@@ -322,14 +326,15 @@ def code_fingerprint() -> str:
 
 
 def run_record(spec: MethodSpec, masks_spec: str, split: str, targets_file: str | Path | None,
-               instances: int | None) -> dict:
+               instances: int | None, config) -> dict:
     """What produces a results CSV's rows, kept beside it (see ResultsAppender): the method, its
-    source and objects, the masks, the split, the targets and the code."""
+    source and objects, its settings (``config``, the estimator's whole configuration tree), the masks,
+    the split, the targets and the code."""
     resolved = lambda p: str(Path(p).resolve()) if p is not None and Path(p).exists() else p  # noqa: E731
     return {"method": spec.method, "source": resolved(spec.source),
             "objects": list(spec.obj_ids) if spec.obj_ids is not None else None,
             "masks": resolved(masks_spec), "split": split, "targets": resolved(targets_file),
-            "instances": instances, "code": code_fingerprint()}
+            "instances": instances, "settings": dataclasses.asdict(config), "code": code_fingerprint()}
 
 
 def timings_path(out_csv: str | Path) -> Path:

@@ -347,7 +347,7 @@ def vote_picture(estimator, obj_id: int, cloud: np.ndarray, out_png: str | Path,
     axes[0].legend(loc="lower left", fontsize=7, framealpha=0.8)
     in_basin = None
     if with_errors:
-        rot, trans = vote_errors(P, np.asarray(T_true, dtype=np.float64), o.symmetries)
+        rot, trans = vote_errors(P, np.asarray(T_true, dtype=np.float64), o.model.symmetries)
         rel = trans / d
         basin = (rot < BASIN_DEG) & (rel < BASIN_D)
         in_basin = float(np.average(basin, weights=weights))

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from patchvote.config import validate
 from patchvote.errors import ConfigError
 from patchvote.geometry.se3 import invert
 
@@ -46,6 +47,7 @@ class ClusterConfig:
     shift_steps: int = 3
 
     def __post_init__(self):
+        validate(self)
         if self.K < 1 or self.shift_steps < 1 or self.iterations < 0:
             raise ConfigError(f"cluster: expected K >= 1, shift_steps >= 1, iterations >= 0, got {self}")
 

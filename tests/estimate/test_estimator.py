@@ -6,7 +6,8 @@ import pytest
 
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
-from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, Target
+from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator, Target, VoteConfig
+from patchvote.pipeline import STAGES, Hypothesis, Segment, SymmetryConfig
 from patchvote.pose_error import add_or_adi
 from patchvote.voting import ClusterConfig
 
@@ -26,7 +27,7 @@ def _visible(ds):
 def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
     ds = BopDataset(part_scenes)
     d = estimator.objects[1].info.diameter
-    pts = estimator.objects[1].points
+    pts = estimator.objects[1].model.points
     right, total = 0, 0
     for fr, inst in _visible(ds):
         total += 1
@@ -34,7 +35,7 @@ def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
         if est:
             e = add_or_adi(est[0].R, est[0].t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False)
             right += e < 0.1 * d
-            assert set(est[0].timings) >= {"patches", "network", "clustering", "icp", "cloud"}
+            assert set(est[0].timings) == {"patches", "network", "clustering", *STAGES, "cloud"}
             assert 0 <= est[0].score <= 1
     assert total >= 6
     # this small, mostly flat part trained for a few minutes: well above chance (which is ~0), not the
@@ -46,7 +47,7 @@ def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
 def test_one_mask_holding_two_instances_gives_two_poses(estimator, part_scenes):
     ds = BopDataset(part_scenes)
     d = estimator.objects[1].info.diameter
-    pts = estimator.objects[1].points
+    pts = estimator.objects[1].model.points
     counts, found = [], []
     for fr in ds.frames():
         both = [i for i in fr.instances if i.info.visib_fract > 0.7]
@@ -100,12 +101,12 @@ def test_patch_count_follows_the_segment_surface(estimator, part_scenes):
     shown = occupied_voxels(object_cloud(fr.depth, fr.K, inst.mask_visib, 50), size) / o.view_voxels
     assert 0.5 <= shown <= 1.5, shown
     # the whole model is two views; three copies of it, six: the patch count follows the surface
-    whole = o.cloud.points
+    whole = o.model.cloud.points
     copies = np.concatenate([whole + [dx, 0.0, 0.0] for dx in (0.0, 3 * o.info.diameter, 6 * o.info.diameter)])
     one, three = estimator.patch_count(o, whole, 2), estimator.patch_count(o, copies, 6)
     assert 1.7 * m <= one <= 2.3 * m, (one, m)
     assert 2.8 <= three / one <= 3.2, (one, three)
-    assert estimator.patch_count(o, copies, 1) == round(estimator.config.max_patch_factor * m)  # capped per instance
+    assert estimator.patch_count(o, copies, 1) == round(estimator.config.votes.max_patch_factor * m)  # capped per instance
     assert estimator.patch_count(o, whole[:50], 1) == m  # at least m
 
 
@@ -118,7 +119,7 @@ def test_votes_carry_each_patch_hypotheses_and_weights(estimator, part_scenes):
     patches, P, w = estimator.vote(1, cloud)
     assert P.shape == (len(patches) * M, 4, 4) and w.shape == (len(P),)
     np.testing.assert_allclose(w.reshape(-1, M).sum(1), 1.0, atol=1e-9)
-    top = PatchVoteEstimator(estimator.objects, EstimatorConfig(votes_per_patch=1))
+    top = PatchVoteEstimator(estimator.objects, EstimatorConfig(votes=VoteConfig(per_patch=1)))
     _, P1, w1 = top.vote(1, cloud)
     assert len(P1) == len(patches) and np.all(w1 == 1.0)
     # the single vote kept is the most confident of the patch's M
@@ -144,11 +145,12 @@ def test_a_pose_upside_down_is_turned_back_by_the_near_symmetries(estimator, par
     near-symmetry): ICP alone keeps that pose; with the near-symmetries tried, the truth wins."""
     fr, inst = max(_visible(BopDataset(part_scenes)), key=lambda f_i: f_i[1].info.visib_fract)
     o = estimator.objects[1]
-    assert len(o.near_symmetries) > 0
-    wrong = inst.T_m2c @ o.near_symmetries[0]
+    near = o.model.near_symmetries
+    assert len(near) > 0
+    wrong = inst.T_m2c @ near[0]
     errors = {}
-    for n in (0, len(o.near_symmetries)):
-        est = PatchVoteEstimator(estimator.objects, EstimatorConfig(near_symmetries=n))
+    for n in (0, len(near)):
+        est = PatchVoteEstimator(estimator.objects, EstimatorConfig(symmetries=SymmetryConfig(enabled=n > 0)))
 
         def vote(obj_id, cloud, max_instances=1, timings=None, est=est):
             patches, P, w = PatchVoteEstimator.vote(est, obj_id, cloud, max_instances, timings)
@@ -156,8 +158,8 @@ def test_a_pose_upside_down_is_turned_back_by_the_near_symmetries(estimator, par
 
         monkeypatch.setattr(est, "vote", vote)
         e = est.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])[0]
-        errors[n] = add_or_adi(e.R, e.t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], o.points, False) / o.info.diameter
-    assert errors[0] > 0.1 and errors[len(o.near_symmetries)] < 0.1, errors
+        errors[n] = add_or_adi(e.R, e.t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], o.model.points, False) / o.info.diameter
+    assert errors[0] > 0.1 and errors[len(near)] < 0.1, errors
 
 
 def test_an_object_is_estimated_alike_whatever_is_loaded_beside_it(part_models, tmp_path):
@@ -172,27 +174,34 @@ def test_an_object_is_estimated_alike_whatever_is_loaded_beside_it(part_models, 
         train(part_models / "obj_000001.ply", obj_id, info, tmp_path, tiny(train={"epochs": 1}), progress=False)
     alone = PatchVoteEstimator.load(tmp_path, [1]).objects[1]
     beside = PatchVoteEstimator.load(tmp_path, [2, 1]).objects[1]
-    np.testing.assert_array_equal(alone.cloud.points, beside.cloud.points)
-    np.testing.assert_array_equal(alone.near_symmetries, beside.near_symmetries)
+    np.testing.assert_array_equal(alone.model.cloud.points, beside.model.cloud.points)
+    np.testing.assert_array_equal(alone.model.near_symmetries, beside.model.near_symmetries)
+
+
+def _view(o, truth, rng):
+    """The half of the model the camera sees at ``truth``, with a little noise: (S, 3) mm."""
+    from patchvote.geometry.se3 import transform_points
+
+    facing = o.model.normals[:, 2] < 0
+    noise = rng.normal(0, 0.002 * o.info.diameter, (int(facing.sum()), 3))
+    return transform_points(truth, o.model.cloud.points[facing] + noise)
+
+
+FAR_OCCLUDER = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # in front of all
 
 
 def test_the_soft_fit_prefers_the_pose_closest_to_the_segment(estimator):
     """Two poses 0.015 d apart both hold every segment point within ICP's last distance (0.025 d), so the
-    share of inliers cannot tell them apart; the soft fit (``fit_tolerance``) ranks the truth first."""
-    from patchvote.estimate import FrameContext
-    from patchvote.geometry.se3 import make_T, transform_points
-    from patchvote.refine import IcpResult
+    share of inliers cannot tell them apart; the soft fit (``refine.fit_tolerance``) ranks the truth first."""
+    from patchvote.geometry.se3 import make_T
 
     o = estimator.objects[1]
     d = o.info.diameter
     truth = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
-    rng = np.random.default_rng(0)
-    facing = o.normals[:, 2] < 0  # the half the camera sees, with a little noise
-    segment = transform_points(truth, o.cloud.points[facing] + rng.normal(0, 0.002 * d, (int(facing.sum()), 3)))
+    segment = Segment(_view(o, truth, np.random.default_rng(0)), 1, FAR_OCCLUDER, d)
     shifted = truth @ make_T(np.eye(3), np.array([0.0, 0.0, 0.015 * d]))
-    frame = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # an occluder
     for tolerance, prefers_truth in ((0.0, False), (0.025, True)):
-        s_truth, s_shifted = estimator.score(o, IcpResult(np.array([truth, shifted]), np.ones(2)), frame, segment, tolerance)
+        s_truth, s_shifted = estimator.backend.score(o.model, np.array([truth, shifted]), np.ones(2), segment, tolerance)
         assert (s_truth > s_shifted + 0.05) if prefers_truth else (s_truth == s_shifted == 1.0), (tolerance, s_truth, s_shifted)
 
 
@@ -203,74 +212,88 @@ def test_alternatives_are_the_hypotheses_that_explain_the_same_points(estimator)
     from patchvote.geometry.se3 import make_T, transform_points
 
     o = estimator.objects[1]
-    d = o.info.diameter
+    m, d = o.model, o.info.diameter
     chosen = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
-    long_side = np.linalg.svd(o.points - o.points.mean(axis=0), full_matrices=False)[2][0]
+    long_side = np.linalg.svd(m.points - m.points.mean(axis=0), full_matrices=False)[2][0]
 
     def moved(dist):
         return chosen @ make_T(np.eye(3), dist * d * long_side)
 
     slid, far, same = moved(0.3), moved(3.0), moved(0.01)
-    on_both = estimator.inliers(o, transform_points(chosen, o.cloud.points), np.stack([chosen, slid])).all(axis=0)
-    check = transform_points(chosen, o.cloud.points[on_both])
+    on_both = m.inliers(transform_points(chosen, m.cloud.points), np.stack([chosen, slid])).all(axis=0)
+    check = transform_points(chosen, m.cloud.points[on_both])
     assert len(check) > 100
-    hyps = [(0.9, far, 10), (0.8, same, 10), (0.7, slid, 10)]
-    taken = estimator._alternatives(o, hyps, [(1.0, chosen, 10)], check)  # refined = 3: room for all three
-    assert len(taken) == 2 and taken[0][1] is chosen and taken[1][1] is slid
-    assert not estimator._same_instance(o, chosen, slid)  # what the models' overlap alone would say
+    hyps = [Hypothesis(far, 0.9, 10), Hypothesis(same, 0.8, 10), Hypothesis(slid, 0.7, 10)]
+    taken = estimator.backend.alternatives(m, hyps, [Hypothesis(chosen, 1.0, 10)], check)  # refine.poses = 3: room for all
+    assert len(taken) == 2 and taken[0].T_m2c is chosen and taken[1].T_m2c is slid
+    assert not m.same_instance(chosen, slid)  # what the models' overlap alone would say
 
 
 def test_the_search_starts_are_random_moves_about_the_points_each_pose_explains(estimator):
-    """``search_starts`` moves of each refined pose, turned about the centroid of the check points it
-    explains (RMS ``search_angle``) and shifted (RMS ``search_shift`` x D); none with ``search_starts`` 0."""
+    """``search.starts`` moves of each refined pose, turned about the centroid of the check points it
+    explains (RMS ``search.angle``) and shifted (RMS ``search.shift`` x D); none with ``search.starts`` 0."""
     import dataclasses
 
     from patchvote.geometry.rotations import rotation_angle
     from patchvote.geometry.se3 import invert, make_T, transform_points
+    from patchvote.pipeline import Backend
 
-    o, cfg = estimator.objects[1], estimator.config
-    d = o.info.diameter
+    o, cfg = estimator.objects[1], estimator.config.search
+    m, d = o.model, o.info.diameter
     pose = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
-    elsewhere = transform_points(make_T(np.eye(3), np.array([3 * d, 0.0, 8 * d])), o.cloud.points[::10])
-    mine = transform_points(pose, o.cloud.points[::10])
-    starts = estimator._search_starts(o, [(0.6, pose, 7), (0.5, pose, 7)], np.concatenate([mine, elsewhere]),
-                                      np.random.default_rng(0))
-    assert len(starts) == 2 * cfg.search_starts and {s for _, s in starts} == {7}
-    moves = np.array([T @ invert(pose) for T, _ in starts])
+    elsewhere = transform_points(make_T(np.eye(3), np.array([3 * d, 0.0, 8 * d])), m.cloud.points[::10])
+    mine = transform_points(pose, m.cloud.points[::10])
+    starts = estimator.backend.search_starts(m, [Hypothesis(pose, 0.6, 7), Hypothesis(pose, 0.5, 7)],
+                                             np.concatenate([mine, elsewhere]), np.random.default_rng(0))
+    assert len(starts) == 2 * cfg.starts and {s.support for s in starts} == {7}
+    moves = np.array([s.T_m2c @ invert(pose) for s in starts])
     pivot = mine.mean(axis=0)
     rms_angle = np.degrees(np.sqrt(np.mean(rotation_angle(moves[:, :3, :3]) ** 2)))
     rms_shift = np.sqrt(np.mean(np.sum((transform_points(moves, pivot[None])[:, 0] - pivot) ** 2, axis=-1))) / d
-    assert 0.75 * cfg.search_angle < rms_angle < 1.25 * cfg.search_angle, rms_angle
-    assert 0.6 * cfg.search_shift < rms_shift < 1.4 * cfg.search_shift, rms_shift
-    off = PatchVoteEstimator(estimator.objects, dataclasses.replace(cfg, search_starts=0))
-    assert off._search_starts(o, [(0.6, pose, 7)], mine, np.random.default_rng(0)) == []
+    assert 0.75 * cfg.angle < rms_angle < 1.25 * cfg.angle, rms_angle
+    assert 0.6 * cfg.shift < rms_shift < 1.4 * cfg.shift, rms_shift
+    off = Backend(dataclasses.replace(estimator.config, search=dataclasses.replace(cfg, starts=0)).backend)
+    assert off.search_starts(m, [Hypothesis(pose, 0.6, 7)], mine, np.random.default_rng(0)) == []
 
 
 def test_the_search_recovers_a_pose_icp_alone_does_not(estimator):
     """From the truth turned 45-60° about the segment's centroid, the full ICP stops 0.1 d or more off
-    and scores below ``search_below``; the search around where it stopped finds the truth and scores it
+    and scores below ``search.below``; the search around where it stopped finds the truth and scores it
     higher."""
-    from patchvote.estimate import FrameContext
     from patchvote.geometry.rotations import axis_angle_to_matrix
-    from patchvote.geometry.se3 import make_T, transform_points
-    from patchvote.refine import scene_cloud
+    from patchvote.geometry.se3 import make_T
 
     o = estimator.objects[1]
     d = o.info.diameter
     truth = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
-    rng = np.random.default_rng(0)
-    facing = o.normals[:, 2] < 0
-    segment = transform_points(truth, o.cloud.points[facing] + rng.normal(0, 0.002 * d, (int(facing.sum()), 3)))
-    frame = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # an occluder
-    scene, check, centre = scene_cloud(segment, d), segment[rng.choice(len(segment), 200, replace=False)], segment.mean(axis=0)
+    segment = Segment(_view(o, truth, np.random.default_rng(0)), 1, FAR_OCCLUDER, d)
+    centre = segment.cloud.mean(axis=0)
+    backend = estimator.backend
 
     def error(T):
-        return add_or_adi(T[:3, :3], T[:3, 3], truth[:3, :3], truth[:3, 3], o.points, False) / d
+        return add_or_adi(T[:3, :3], T[:3, 3], truth[:3, :3], truth[:3, 3], o.model.points, False) / d
 
     for angle, axis in ((45, 0), (45, 1), (60, 0), (60, 1)):
         R = axis_angle_to_matrix(np.radians(angle) * np.eye(3)[axis])
-        [icp] = estimator._refined(o, scene, frame, [(make_T(R, centre - R @ centre) @ truth, 1)])
-        starts = estimator._search_starts(o, [icp], check, np.random.default_rng(0))
-        best = max(estimator._refined(o, scene, frame, starts), key=lambda h: h[0])
-        assert error(icp[1]) > 0.1 and icp[0] < estimator.config.search_below, (angle, axis, error(icp[1]), icp[0])
-        assert error(best[1]) < 0.05 and best[0] > icp[0], (angle, axis, error(best[1]), best[0])
+        [icp] = backend.refined(o.model, [Hypothesis(make_T(R, centre - R @ centre) @ truth, 0.0, 1)], segment)
+        starts = backend.search_starts(o.model, [icp], segment.check, np.random.default_rng(0))
+        best = max(backend.refined(o.model, starts, segment), key=lambda h: h.score)
+        assert error(icp.T_m2c) > 0.1 and icp.score < estimator.config.search.below, (angle, axis, error(icp.T_m2c), icp.score)
+        assert error(best.T_m2c) < 0.05 and best.score > icp.score, (angle, axis, error(best.T_m2c), best.score)
+
+
+def test_every_stage_can_be_switched_off_and_is_traced(estimator, part_scenes):
+    """Each back-end stage switched off is neither run nor timed; the trace hook sees the stages that ran,
+    in order; the last one's output is what the estimator returns."""
+    import dataclasses
+
+    fr, inst = next(_visible(BopDataset(part_scenes)))
+    for off in ("rank", "coarse", "symmetries", "refine", "search"):
+        cfg = estimator.config
+        cfg = dataclasses.replace(cfg, **{off: dataclasses.replace(getattr(cfg, off), enabled=False)})
+        seen = []
+        est = PatchVoteEstimator(estimator.objects, cfg, trace=lambda stage, hyps, seg: seen.append((stage, hyps)))
+        [e] = est.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])
+        assert [s for s, _ in seen] == [s for s in STAGES if s != off], off
+        assert off not in e.timings and set(STAGES) - {off} <= set(e.timings)
+        assert np.array_equal(seen[-1][1][0].T_m2c, e.T_m2c)

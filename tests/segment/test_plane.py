@@ -144,8 +144,10 @@ class _Stub(PoseEstimator):
     right), one pose per segment whose translation is the segment's centroid."""
 
     method = "stub"
-    obj_ids = frozenset({1, 2})
     min_points = 10
+
+    def __init__(self):
+        super().__init__({1: 138.6, 2: 138.6}, None)
 
     def estimate_object(self, obj_id, cloud, max_instances, frame):
         left = float(np.mean(cloud[:, 0] < 0))

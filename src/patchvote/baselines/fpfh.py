@@ -1,7 +1,10 @@
 """The FPFH baseline, the usual point-cloud pipeline: FPFH features (Rusu et al. 2009) of the
 voxel-sampled model and scene, RANSAC global registration on feature matches (Open3D; the scene
-registered to the model, so the RANSAC fitness counts scene points explained), then the project's ICP. Several instances: after each one, its inlier scene points are removed and the search
-repeats on the rest.
+registered to the model, so the RANSAC fitness counts scene points explained). Several instances:
+after each one, its inlier scene points are removed and the search repeats on the rest.
+Classic form ('fpfh'): each instance's RANSAC poses refined by the project's ICP, the best by ICP
+fitness kept. With the back-end ('fpfh-backend'): every RANSAC pose goes through the stages 3DPVNet's
+hypotheses go through (``patchvote.pipeline``), the search's next instance after the best RANSAC pose.
 """
 from __future__ import annotations
 
@@ -15,10 +18,12 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from patchvote.baselines.instances import SampledModel, fit_models
+from patchvote.config import validate
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals
 from patchvote.geometry.se3 import invert, transform_points
+from patchvote.pipeline import Backend, BackendConfig, Hypothesis, Segment
 from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["FPFHConfig", "FPFHEstimator"]
@@ -27,8 +32,9 @@ reg = o3d.pipelines.registration
 
 
 @dataclass(frozen=True)
-class FPFHConfig:
-    """Parameters of the FPFH baseline. Lengths relative to the object diameter d.
+class FPFHConfig(BackendConfig):
+    """Parameters of the FPFH baseline, and the back-end's sections (used by 'fpfh-backend'). Lengths
+    relative to the object diameter d.
 
     voxel: down-sampling size / d of model and scene; normal_radius, feature_radius: scene normal and
     FPFH radii, in voxels; feature_max_nn: neighbours per FPFH histogram; distance_threshold: RANSAC
@@ -58,6 +64,7 @@ class FPFHConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        validate(self)
         for name in ("voxel", "normal_radius", "feature_radius", "distance_threshold", "inlier_distance"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"FPFHConfig.{name}: expected > 0, got {getattr(self, name)}")
@@ -106,28 +113,28 @@ def _feature(data: np.ndarray) -> reg.Feature:
 
 
 class FPFHEstimator(PoseEstimator):
-    """FPFH + RANSAC + ICP. ``models``: obj_id -> (SampledModel, (sampled model cloud, its FPFH
-    (M, 33))); build with ``from_models``."""
+    """FPFH + RANSAC + ICP, or + the back-end (``backend``). ``models``: obj_id -> (SampledModel,
+    (sampled model cloud, its FPFH (M, 33))); build with ``from_models``."""
 
-    method = "fpfh"
-
-    def __init__(self, models: dict[int, tuple[SampledModel, tuple[o3d.geometry.PointCloud, np.ndarray]]], config: FPFHConfig):
-        super().__init__()
+    def __init__(self, models: dict[int, tuple[SampledModel, tuple[o3d.geometry.PointCloud, np.ndarray]]],
+                 config: FPFHConfig, backend: bool = False):
+        super().__init__({i: m.diameter for i, (m, _) in models.items()}, config)
         self.models = models
-        self.config = config
-        self.obj_ids = frozenset(models)
+        self.method = "fpfh-backend" if backend else "fpfh"
+        self.backend = Backend(config) if backend else None
 
     @classmethod
-    def from_models(cls, models_dir: str | Path, obj_ids: list[int] | None = None, config: FPFHConfig = FPFHConfig()) -> FPFHEstimator:
+    def from_models(cls, models_dir: str | Path, obj_ids: list[int] | None = None, config: FPFHConfig = FPFHConfig(),
+                    backend: bool = False) -> FPFHEstimator:
         """Compute the model features of each object of a BOP models folder (models_info.json + PLYs)."""
         models = fit_models(models_dir, obj_ids, config.dense_points, config.seed,
                             lambda m: model_features(m, config), "FPFH model features")
-        return cls(models, config)
+        return cls(models, config, backend)
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
-        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; score: share
-        of the cloud's points within the final ICP distance of the instance (its ICP fitness on the
-        points left by earlier instances, times their share of the cloud)."""
+        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; classic score:
+        share of the cloud's points within the final ICP distance of the instance (its ICP fitness on
+        the points left by earlier instances, times their share of the cloud)."""
         (model, (model_pcd, model_fpfh)), cfg = self.models[obj_id], self.config
         voxel = cfg.voxel * model.diameter
         start = time.perf_counter()
@@ -145,11 +152,14 @@ class FPFHEstimator(PoseEstimator):
         keep = np.ones(len(points), dtype=bool)      # sampled scene points not yet explained
         rest = np.asarray(cloud, dtype=np.float64)   # full-resolution points not yet explained
         out: list[PoseEstimate] = []
-        while len(out) < max_instances and keep.sum() >= cfg.min_points and len(rest) >= cfg.min_points:
+        hyps: list[Hypothesis] = []
+        taken = cfg.inlier_distance * model.diameter
+        rounds, ransac_seconds = 0, 0.0
+        while rounds < max_instances and keep.sum() >= cfg.min_points and len(rest) >= cfg.min_points:
             start = time.perf_counter()
             scene = scene_pcd.select_by_index(np.flatnonzero(keep))
             scene_feature = _feature(scene_fpfh[keep])
-            coarse = []
+            coarse, fitness = [], []
             with _threads(1 if cfg.deterministic else 0):
                 for restart in range(cfg.restarts):
                     o3d.utility.random.seed(cfg.seed + restart)
@@ -157,16 +167,26 @@ class FPFHEstimator(PoseEstimator):
                         scene, model_pcd, scene_feature, model_feature, cfg.mutual_filter, cfg.distance_threshold * voxel,
                         reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria)
                     coarse.append(invert(np.asarray(ransac.transformation, dtype=np.float64)))
+                    fitness.append(ransac.fitness)
             mid = time.perf_counter()
-            rest_cloud = scene_cloud(rest, model.icp.diameter)
-            icp = refine_icp(model.icp, rest_cloud, np.array(coarse))
-            best = int(np.argmax(icp.fitness))
-            end = time.perf_counter()
-            timings = {"features": features if not out else 0.0, "ransac": mid - start, "icp": end - mid}
-            share = icp.fitness[best] * len(rest) / len(cloud)  # ICP fitness as a share of the whole object cloud
-            out.append(PoseEstimate(obj_id, icp.T_m2c[best], float(np.clip(share, 0.0, 1.0)), 0, timings))
-            tree = cKDTree(transform_points(icp.T_m2c[best], model.points))
-            taken = cfg.inlier_distance * model.diameter
+            rounds += 1
+            ransac_seconds += mid - start
+            if self.backend is not None:  # the generator: every RANSAC pose; the next instance after the best
+                hyps += [Hypothesis(T, float(f)) for T, f in zip(coarse, fitness)]
+                best_T = coarse[int(np.argmax(fitness))]
+            else:
+                rest_cloud = scene_cloud(rest, model.icp.diameter)
+                icp = refine_icp(model.icp, rest_cloud, np.array(coarse))
+                best = int(np.argmax(icp.fitness))
+                best_T = icp.T_m2c[best]
+                timings = {"features": features if not out else 0.0, "ransac": mid - start, "icp": time.perf_counter() - mid}
+                share = icp.fitness[best] * len(rest) / len(cloud)  # ICP fitness as a share of the whole object cloud
+                out.append(PoseEstimate(obj_id, best_T, float(np.clip(share, 0.0, 1.0)), 0, timings))
+            tree = cKDTree(transform_points(best_T, model.points))
             keep &= tree.query(points, distance_upper_bound=taken)[0] > taken
             rest = rest[tree.query(rest, distance_upper_bound=taken)[0] > taken]
-        return sorted(out, key=lambda e: -e.score)
+        if self.backend is None:
+            return sorted(out, key=lambda e: -e.score)
+        timings = {"features": features, "ransac": ransac_seconds}
+        found = self.backend.run(model.pose, hyps, Segment(cloud, max_instances, frame, model.diameter, seed=cfg.seed), timings)
+        return [PoseEstimate(obj_id, h.T_m2c, h.score, 0, dict(timings)) for h in found]

@@ -1,5 +1,6 @@
-"""What both baselines share: the per-object model built once from a BOP models folder, and the
-selection of distinct instances among refined hypotheses."""
+"""What both baselines share: the per-object model built once from a BOP models folder, and, in their
+classic form, the selection of distinct instances among refined hypotheses (by ICP fitness); with the
+back-end (``patchvote.pipeline``) they select as 3DPVNet does."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,7 +13,7 @@ from tqdm import tqdm
 from patchvote.bop.io import ModelInfo, load_model, load_models_info
 from patchvote.errors import BopFormatError
 from patchvote.geometry.mesh import Mesh, sample_surface
-from patchvote.geometry.se3 import transform_points
+from patchvote.pipeline import PoseModel
 from patchvote.refine import IcpResult, ModelCloud
 
 __all__ = ["SampledModel", "sampled_model", "fit_models", "distinct_instances"]
@@ -23,15 +24,15 @@ F = TypeVar("F")
 @dataclass(frozen=True)
 class SampledModel:
     """One object as the baselines use it: obj_id; info (models_info.json entry); points (N, 3) mm and
-    normals (N, 3) unit, a dense surface sampling in the model frame; icp: the same as a ModelCloud;
-    centre (3,) mm: centroid of the sampling, model frame."""
+    normals (N, 3) unit, a dense surface sampling in the model frame; icp: the same as a ModelCloud
+    (the classic form's ICP); pose: the back-end's view of the object, as 3DPVNet's."""
 
     obj_id: int
     info: ModelInfo
     points: np.ndarray
     normals: np.ndarray
     icp: ModelCloud
-    centre: np.ndarray
+    pose: PoseModel
 
     @property
     def diameter(self) -> float:
@@ -39,9 +40,10 @@ class SampledModel:
 
 
 def sampled_model(obj_id: int, mesh: Mesh, info: ModelInfo, dense_points: int, seed: int) -> SampledModel:
-    """Sample ``dense_points`` points of the mesh surface (seeded) into an SampledModel."""
+    """Sample ``dense_points`` points of the mesh surface (seeded) into a SampledModel."""
     points, normals = sample_surface(mesh, dense_points, np.random.default_rng(seed))
-    return SampledModel(obj_id, info, points, normals, ModelCloud(points, normals, info.diameter), points.mean(axis=0))
+    pose = PoseModel(obj_id, mesh, info.diameter, info.symmetry_transforms(), seed)
+    return SampledModel(obj_id, info, points, normals, ModelCloud(points, normals, info.diameter), pose)
 
 
 def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: int, seed: int,
@@ -67,21 +69,13 @@ def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: 
     return out
 
 
-def distinct_instances(model: SampledModel, refined: IcpResult, max_instances: int, min_separation: float) -> list[int]:
-    """The best refined hypotheses of distinct instances, best (highest ICP fitness) first.
-
-    Two hypotheses are one instance when their object centres lie closer than ``min_separation``
-    times the diameter (rigid instances cannot interpenetrate; this also merges the symmetric
-    equivalents of one instance). Args: model; refined: the refined hypotheses; max_instances.
-    Returns: indices into them, at most ``max_instances``.
-    """
+def distinct_instances(model: SampledModel, refined: IcpResult, max_instances: int) -> list[int]:
+    """The classic forms' selection: the refined hypotheses of distinct instances (``PoseModel.same_instance``),
+    best (highest ICP fitness) first, at most ``max_instances``. Returns: indices into ``refined``."""
     kept: list[int] = []
-    centres: list[np.ndarray] = []
     for i in np.argsort(-refined.fitness, kind="stable"):
-        c = transform_points(refined.T_m2c[i], model.centre[None])[0]
-        if all(np.linalg.norm(c - k) >= min_separation * model.diameter for k in centres):
+        if not any(model.pose.same_instance(refined.T_m2c[i], refined.T_m2c[k]) for k in kept):
             kept.append(int(i))
-            centres.append(c)
             if len(kept) == max_instances:
                 break
     return kept

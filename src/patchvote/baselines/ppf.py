@@ -1,6 +1,7 @@
-"""The PPF baseline: OpenCV's point-pair-feature detector (Drost et al. 2010, ``cv2.ppf_match_3d``),
-its best hypotheses refined with the project's ICP (``patchvote.refine``; OpenCV's own ICP diverges on
-partial views) and scored by the ICP fitness.
+"""The PPF baseline: OpenCV's point-pair-feature detector (Drost et al. 2010, ``cv2.ppf_match_3d``).
+Classic form ('ppf'): its best hypotheses refined with the project's ICP (``patchvote.refine``; OpenCV's
+own ICP diverges on partial views) and scored by the ICP fitness. With the back-end ('ppf-backend'): its
+hypotheses go through the stages 3DPVNet's go through (``patchvote.pipeline``).
 
 The detector is trained on the model subsampled (farthest points) to a few hundred points with their
 normals: its training time grows steeply with the model size (about 3 s at 700 points).
@@ -16,26 +17,29 @@ import numpy as np
 import open3d as o3d
 
 from patchvote.baselines.instances import SampledModel, distinct_instances, fit_models
+from patchvote.config import validate
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
+from patchvote.pipeline import Backend, BackendConfig, Hypothesis, Segment
 from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["PPFConfig", "PPFEstimator"]
 
 
 @dataclass(frozen=True)
-class PPFConfig:
-    """Parameters of the PPF baseline. Lengths relative to the object diameter d.
+class PPFConfig(BackendConfig):
+    """Parameters of the PPF baseline, and the back-end's sections (used by 'ppf-backend'). Lengths
+    relative to the object diameter d.
 
     model_points: farthest-point subsample of the dense model used for training; sampling_step:
     OpenCV ``relativeSamplingStep`` (model sampling distance / d); distance_step:
     ``relativeDistanceStep`` (PPF distance quantisation / d); num_angles: PPF angle bins;
     scene_voxel: scene sampling distance / d (``relativeSceneDistance``); keypoint_fraction: share of
     the sampled scene points used as reference points (``relativeSceneSampleStep``); normal_radius:
-    scene normal estimation radius / d; hypotheses: detector hypotheses refined per sought instance;
-    min_separation: object centres closer than this / d are one instance; dense_points, seed: the
-    model's surface sampling (for ICP and the training subsample).
+    scene normal estimation radius / d; hypotheses: detector hypotheses refined per sought instance
+    (classic form); dense_points, seed: the model's surface sampling (for ICP and the training
+    subsample; seed also of the back-end's draws).
     """
 
     model_points: int = 500
@@ -46,12 +50,12 @@ class PPFConfig:
     keypoint_fraction: float = 0.2
     normal_radius: float = 0.05
     hypotheses: int = 5
-    min_separation: float = 0.3
     dense_points: int = 20000
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("sampling_step", "distance_step", "scene_voxel", "normal_radius", "min_separation"):
+        validate(self)
+        for name in ("sampling_step", "distance_step", "scene_voxel", "normal_radius"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"PPFConfig.{name}: expected > 0, got {getattr(self, name)}")
         if not 0 < self.keypoint_fraction <= 1:
@@ -70,26 +74,27 @@ def train_detector(model: SampledModel, config: PPFConfig) -> cv2.ppf_match_3d.P
 
 
 class PPFEstimator(PoseEstimator):
-    """PPF + ICP. ``models``: obj_id -> (SampledModel, trained detector); build with ``from_models``."""
+    """PPF + ICP, or PPF + the back-end (``backend``). ``models``: obj_id -> (SampledModel, trained
+    detector); build with ``from_models``."""
 
-    method = "ppf"
-
-    def __init__(self, models: dict[int, tuple[SampledModel, cv2.ppf_match_3d.PPF3DDetector]], config: PPFConfig):
-        super().__init__()
+    def __init__(self, models: dict[int, tuple[SampledModel, cv2.ppf_match_3d.PPF3DDetector]], config: PPFConfig,
+                 backend: bool = False):
+        super().__init__({i: m.diameter for i, (m, _) in models.items()}, config)
         self.models = models
-        self.config = config
-        self.obj_ids = frozenset(models)
+        self.method = "ppf-backend" if backend else "ppf"
+        self.backend = Backend(config) if backend else None
 
     @classmethod
-    def from_models(cls, models_dir: str | Path, obj_ids: list[int] | None = None, config: PPFConfig = PPFConfig()) -> PPFEstimator:
+    def from_models(cls, models_dir: str | Path, obj_ids: list[int] | None = None, config: PPFConfig = PPFConfig(),
+                    backend: bool = False) -> PPFEstimator:
         """Train one detector per object of a BOP models folder (models_info.json + PLYs)."""
         models = fit_models(models_dir, obj_ids, config.dense_points, config.seed,
                             lambda m: train_detector(m, config), "PPF training")
-        return cls(models, config)
+        return cls(models, config, backend)
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
-        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; score: ICP
-        fitness (share of the cloud within the final ICP distance); votes: the detector's votes for
+        """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; classic score:
+        ICP fitness (share of the cloud within the final ICP distance); votes: the detector's votes for
         the hypothesis."""
         model, detector = self.models[obj_id]
         cfg, d = self.config, model.diameter
@@ -101,14 +106,19 @@ class PPFEstimator(PoseEstimator):
         normals = estimate_normals(points, cfg.normal_radius * d)
         # The scene is already sampled; OpenCV samples it again at the same distance (a no-op in effect).
         poses = detector.match(np.hstack([points, normals]).astype(np.float32), cfg.keypoint_fraction, cfg.scene_voxel)
-        detect = time.perf_counter() - start
+        timings = {"detect": time.perf_counter() - start}
         if not poses:
             raise EstimationError("the PPF detector returned no hypothesis")
+        if self.backend is not None:
+            most = max(p.numVotes for p in poses)
+            hyps = [Hypothesis(np.asarray(p.pose, dtype=np.float64), p.numVotes / most, p.numVotes) for p in poses]
+            found = self.backend.run(model.pose, hyps, Segment(cloud, max_instances, frame, d, seed=cfg.seed), timings)
+            return [PoseEstimate(obj_id, h.T_m2c, h.score, int(h.support), dict(timings)) for h in found]
         start = time.perf_counter()
         poses = poses[: cfg.hypotheses * max_instances]
         scene = scene_cloud(cloud, model.icp.diameter)
         refined = refine_icp(model.icp, scene, np.array([p.pose for p in poses], dtype=np.float64))
-        best = distinct_instances(model, refined, max_instances, cfg.min_separation)
-        icp = time.perf_counter() - start
+        best = distinct_instances(model, refined, max_instances)
+        timings["icp"] = time.perf_counter() - start
         return [PoseEstimate(obj_id, refined.T_m2c[i], float(np.clip(refined.fitness[i], 0.0, 1.0)), int(poses[i].numVotes),
-                             {"detect": detect, "icp": icp}) for i in best]
+                             dict(timings)) for i in best]

@@ -54,6 +54,18 @@ __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "PAPER_
            "restrict_targets", "train_seconds", "compare", "machine_info"]
 
 
+def _settings(method: str, settings: tuple[str, ...]) -> tuple[str, ...]:
+    """Those of ``settings`` that apply to ``method``: whose first name its configuration has (the
+    classic baselines have no back-end stages)."""
+    from patchvote.pipeline import BackendConfig
+    from patchvote.runner import method_config
+
+    names = {f.name for f in dataclasses.fields(method_config(method))}
+    if method in ("ppf", "fpfh"):
+        names -= {f.name for f in dataclasses.fields(BackendConfig)}
+    return tuple(s for s in settings if s.partition("=")[0].strip().split(".")[0] in names)
+
+
 def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     """Run the whole benchmark (see the module docstring). Returns: the results dict also written to
     OUT/results.json; prints the table."""
@@ -97,9 +109,10 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
         results["results"][name] = {}
         for method in (m for m in METHODS if m in cfg.methods):
             source = str(main_root) if method == "3dpvnet" else str(root / "models")
-            folder = out / "results" / name / f"{method}-{method_hash(method, tcfg)}"
+            settings = _settings(method, cfg.settings)
+            folder = out / "results" / name / f"{method}-{method_hash(method, tcfg, settings)}"
             ev = estimate_and_evaluate(name, root, method, source, ids, folder / f"{method}_{data}-test.csv",
-                                       ("add", "f1", "bop"), cfg.workers, masks_spec)
+                                       ("add", "f1", "bop"), cfg.workers, masks_spec, settings)
             evals[(name, method)] = ev
             results["results"][name][method] = {**summary(ev), "csv": str(folder / f"{method}_{data}-test.csv"),
                                                 "torch_threads": ev["torch_threads"], "code": ev["code"]}
@@ -138,9 +151,10 @@ def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos
     def measure(tcfg: Config) -> dict:
         root = out / "checkpoints" / config_hash(training_record(tcfg))
         if root not in done:
-            folder = out / "ablations" / f"3dpvnet-{method_hash('3dpvnet', tcfg)}"
+            settings = _settings("3dpvnet", cfg.settings)
+            folder = out / "ablations" / f"3dpvnet-{method_hash('3dpvnet', tcfg, settings)}"
             ev = estimate_and_evaluate("lmo", lmo, "3dpvnet", str(root), (obj_id,), folder / "3dpvnet_lmo-test.csv",
-                                       ("add",), cfg.workers)
+                                       ("add",), cfg.workers, settings=settings)
             add = ev["objects"].get(str(obj_id), {}).get("add") or {}
             t = trained[root][str(obj_id)]
             done[root] = {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "train_seconds": t["seconds"],

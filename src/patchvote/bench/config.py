@@ -25,10 +25,12 @@ DATASET_TITLES = {"lm": "LM-style (unoccluded)", "lmo": "LM-O-style (occluded)",
                   "lmo-predicted": "LM-O-style, predicted masks"}
 
 
-METHODS = ("3dpvnet", "ppf", "fpfh")
+# The baselines in their classic form and with 3DPVNet's back-end (patchvote.pipeline): the latter say
+# what the network adds over PPF and FPFH under equal verification.
+METHODS = ("3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
 
 
-BASELINES = ("ppf", "fpfh")
+BASELINES = ("ppf", "fpfh", "ppf-backend", "fpfh-backend")
 
 
 LM_MIN_VISIB = 0.9
@@ -70,7 +72,8 @@ class BenchConfig:
 
     models: BOP models folder (obj_XXXXXX.ply + models_info.json); out: the work folder; objects: the
     object ids to benchmark (None: 1, 6, 10 when present, else the first three); frames: images per
-    dataset; epochs: 3DPVNet training epochs (None: the preset's); methods: of 3dpvnet, ppf, fpfh;
+    dataset; epochs: 3DPVNet training epochs (None: the preset's); methods: of METHODS; settings:
+    ``section.key=value`` changes of every method's settings (``patchvote estimate --set``);
     ablations: also run Table 4 and the k sweep (on ``lmo``, object ``ablation_object``, default the
     first of ``objects``); k_sweep: the k values (None: K_SWEEP, or 0 and the
     configured k with ``tiny``); tiny: the tiny training configuration
@@ -97,6 +100,7 @@ class BenchConfig:
     seed: int = 0
     segmenter: str | None = None
     segmenter_minutes: float = 60.0
+    settings: tuple[str, ...] = ()
 
     def check(self) -> None:
         if self.frames < 1:

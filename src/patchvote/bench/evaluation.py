@@ -19,18 +19,13 @@ __all__ = ["method_hash", "estimate_and_evaluate", "summary", "compare"]
 EVAL_FORMAT = 2  # what an evaluation file holds; one of another format is evaluated again (2: the hits)
 
 
-def method_hash(method: str, tcfg: Config | None) -> str:
-    if method == "3dpvnet":
-        from patchvote.estimate import EstimatorConfig
+def method_hash(method: str, tcfg: Config | None, settings: tuple[str, ...] = ()) -> str:
+    """What names a method's results in the bench's caches: its whole configuration (``settings``
+    applied) and, for 3DPVNet, its training."""
+    from patchvote.runner import method_config
 
-        return config_hash({"train": training_record(tcfg), "estimator": dataclasses.asdict(EstimatorConfig())})
-    if method == "ppf":
-        from patchvote.baselines.ppf import PPFConfig
-
-        return config_hash(PPFConfig())
-    from patchvote.baselines.fpfh import FPFHConfig
-
-    return config_hash(FPFHConfig())
+    config = dataclasses.asdict(method_config(method, settings))
+    return config_hash({"train": training_record(tcfg), "estimator": config} if method == "3dpvnet" else config)
 
 
 def _percentile(x: list[float], q: float) -> float | None:
@@ -38,7 +33,7 @@ def _percentile(x: list[float], q: float) -> float | None:
 
 
 def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_ids: tuple[int, ...], csv: Path,
-                          metrics: tuple[str, ...], workers: int, masks: str = "gt") -> dict:
+                          metrics: tuple[str, ...], workers: int, masks: str = "gt", settings: tuple[str, ...] = ()) -> dict:
     """Estimate (resuming ``csv``; ``masks`` as ``patchvote estimate --masks``) and evaluate (reusing
     ``csv.eval.json`` while the CSV and EVAL_FORMAT are unchanged). Returns: the evaluation dict with ``times``
     (per-target seconds) and ``code`` (the fingerprint of the code that estimated the CSV) added."""
@@ -50,7 +45,7 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     import torch
 
     say(f"estimate {method} on {name} ({', '.join(map(str, obj_ids))}) -> {csv}")
-    s = estimate_dataset(root, MethodSpec(method, source, obj_ids), masks, csv, workers=workers, progress=True)
+    s = estimate_dataset(root, MethodSpec(method, source, obj_ids, settings), masks, csv, workers=workers, progress=True)
     if s.skips:
         say(f"  {len(s.skips)} targets without a pose (e.g. {s.skips[0][2].reason})")
     eval_path = csv.with_name(csv.name + f".eval-{'-'.join(metrics)}.json")

@@ -16,7 +16,7 @@ import numpy as np
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.geometry.camera import depth_to_cloud
 
-__all__ = ["ERODE_PX", "DEPTH_JUMP_MM", "SCALE_LIMITS", "depth_discontinuities", "erode_mask", "object_cloud", "check_scale"]
+__all__ = ["ERODE_PX", "DEPTH_JUMP_MM", "SCALE_LIMITS", "depth_discontinuities", "erode_mask", "object_cloud", "check_scale", "target_cloud"]
 
 ERODE_PX = 2
 DEPTH_JUMP_MM = 20.0
@@ -89,3 +89,14 @@ def check_scale(cloud: np.ndarray, diameter: float, instances: int = 1) -> None:
     raise ConfigError(f"the object's depth points span {extent:.3g} mm but its CAD model's diameter is {diameter:.3g} mm: "
                       f"the object would be about {ratio:.0f}x too {where} for its model. Is depth_scale right "
                       f"(depth PNG value x depth_scale = mm) and is the CAD model in mm?")
+
+
+def target_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, diameter: float | None, min_points: int = 1,
+                 instances: int = 1) -> np.ndarray:
+    """The cloud under one target's mask, as every estimator cuts it (``object_cloud``), checked against
+    the object's size (``check_scale``; ``diameter`` None: not checked). Returns: (N, 3) mm. Raises
+    EstimationError (too few points: the target gets no pose) or ConfigError (a size no depth in mm gives)."""
+    cloud = object_cloud(depth, K, mask, min_points)
+    if diameter is not None:
+        check_scale(cloud, diameter, instances)
+    return cloud

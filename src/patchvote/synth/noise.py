@@ -64,7 +64,8 @@ class DepthNoise:
 
     @classmethod
     def preset(cls, name: str) -> "DepthNoise":
-        """``"none"`` (exact depth) or ``"structured-light"`` (the defaults). Raises ConfigError."""
+        """``"none"`` (exact depth), ``"structured-light"`` (the defaults) or ``"structured-light-noisy"``.
+        Raises ConfigError."""
         if name not in PRESETS:
             raise ConfigError(f"noise: unknown preset '{name}'; expected one of {sorted(PRESETS)}")
         return PRESETS[name]
@@ -78,6 +79,10 @@ class DepthNoise:
 
 PRESETS = {
     "structured-light": DepthNoise(),
+    # A worse sensor of the same kind, for frames the estimator's settings were not chosen on: twice the
+    # axial noise, coarser disparity, more lateral jitter, ragged edges and 5 % pixel dropout.
+    "structured-light-noisy": DepthNoise(sigma0_mm=0.8, sigma2_per_mm=2.0e-6, lateral_px=0.5, disparity_step_px=0.25,
+                                         edge_drop=0.5, dropout=0.05),
     "none": DepthNoise(**{f.name: (np.inf if f.name == "max_range_mm" else type(f.default)(0))
                           for f in fields(DepthNoise)}),
 }
