@@ -1,0 +1,247 @@
+"""Pose verification against the whole depth image: does the model, placed at a pose, look like what the
+camera sees there? Batched over hypotheses, numpy only, any pose estimation method's output.
+
+The image is cut into square cells of ``VerifyConfig.cell_px`` pixels. A cell's *observed* depth is the
+range [lo, hi] of its valid pixels (finite, > 0), mm, so that a cell on a depth edge or a slanted
+surface holds every surface it shows. At each pose the model's camera-facing samples are projected
+into the cells and a z-buffer keeps, per cell, the model's nearest sample, depth m (the model's own
+hidden surface does not count). Each model cell inside the image is then one of:
+
+- *unseen*: the cell has no valid pixel (missing depth);
+- *agree*: lo - tol <= m <= hi + tol, tol = ``tolerance`` x D;
+- *violation*: lo > m + tol, everything the camera sees there lies behind the model: the model
+  would hide it (free space violated);
+- *occluded*: hi < m - tol, everything the camera sees lies in front: an occluder, neither for nor
+  against the pose.
+
+With V model cells in the image, U unseen, A agreeing, X violated, O occluded and S = V - U:
+``agree = A / S``, ``violation = X / S``, ``occluded = O / S`` (they sum to 1), ``explained =
+A / (V - O)``: the share of the model surface the camera should see (not occluded) that it sees where
+the model says, missing depth counting as not seen. The score (the settings in ``VerifyConfig``)::
+
+    score = explained * (1 - violation) ** violation_power * min(1, agree / min_agree) [* colour]
+
+A right pose explains its surface and violates nothing; an occluded right pose keeps its score as long
+as at least ``min_agree`` of what is seen agrees; a pose in front of the surface violates it; a pose
+behind the surface, or in free space, agrees nowhere. The optional colour factor (``colour_tolerance``
+> 0, an RGB image and model colours given) is the share of agreeing cells whose observed colour points
+within that angle of the model's colour (RGB vectors: the angle ignores brightness, hence shading).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from patchvote.errors import ConfigError, PatchvoteError
+from patchvote.geometry.camera import check_K
+from patchvote.geometry.mesh import Mesh, sample_surface
+
+__all__ = ["VerifyConfig", "VerifyModel", "Verification", "ObservedCells", "observed_cells", "verify"]
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """cell_px: cell side, pixels; tolerance: depth agreement / D; violation_power: exponent k of
+    (1 - violation); min_agree: the share of agreeing seen cells below which the score falls linearly
+    (an occluded right pose keeps its score above it); colour_tolerance: degrees between the model's and
+    the observed RGB vectors of an agreeing cell (0: no colour factor)."""
+
+    cell_px: int = 4
+    tolerance: float = 0.05
+    violation_power: float = 2.0
+    min_agree: float = 0.3
+    colour_tolerance: float = 0.0
+
+    def __post_init__(self):
+        if not (isinstance(self.cell_px, (int, np.integer)) and self.cell_px >= 1):
+            raise ConfigError(f"verify: cell_px must be an integer >= 1, got {self.cell_px!r}")
+        if not self.tolerance > 0:
+            raise ConfigError(f"verify: tolerance must be > 0 (a fraction of the diameter), got {self.tolerance}")
+        if self.violation_power < 0 or not 0 < self.min_agree <= 1:
+            raise ConfigError(f"verify: expected violation_power >= 0 and 0 < min_agree <= 1, got "
+                              f"{self.violation_power}, {self.min_agree}")
+        if not 0 <= self.colour_tolerance < 180:
+            raise ConfigError(f"verify: colour_tolerance must lie in [0, 180) degrees, got {self.colour_tolerance}")
+
+
+class VerifyModel:
+    """An object's surface samples prepared for verification, built once per object.
+
+    Args: points (N, 3) mm and normals (N, 3) unit outward, model frame; diameter mm; colors (N, 3) RGB
+    in [0, 1] or None. The samples should be dense enough that the visible surface leaves no cell
+    empty (a few thousand for objects that fill ~100 px at 4 px cells).
+    """
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, diameter: float, colors: np.ndarray | None = None):
+        points = np.asarray(points, dtype=np.float32)
+        normals = np.asarray(normals, dtype=np.float32)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0 or normals.shape != points.shape:
+            raise PatchvoteError(f"VerifyModel: expected points and normals of one shape (N, 3), N > 0, got "
+                                 f"{points.shape} and {normals.shape}")
+        if not (np.all(np.isfinite(points)) and np.all(np.isfinite(normals))):
+            raise PatchvoteError("VerifyModel: points or normals have non-finite entries")
+        if not (np.isfinite(diameter) and diameter > 0):
+            raise PatchvoteError(f"VerifyModel: diameter must be > 0 mm, got {diameter}")
+        if colors is not None:
+            colors = np.asarray(colors, dtype=np.float32)
+            if colors.shape != points.shape:
+                raise PatchvoteError(f"VerifyModel: colors must have the points' shape {points.shape}, got {colors.shape}")
+        self.points, self.normals, self.diameter, self.colors = points, normals, float(diameter), colors
+        self.n_dot_p = np.einsum("ij,ij->i", normals, points)
+
+    @classmethod
+    def from_mesh(cls, mesh: Mesh, diameter: float, samples: int, rng: np.random.Generator) -> "VerifyModel":
+        """``samples`` area-uniform surface samples of ``mesh`` (``geometry.mesh.sample_surface``), each
+        with the colour of its nearest vertex when the mesh has vertex colours."""
+        points, normals = sample_surface(mesh, samples, rng)
+        colors = None
+        if mesh.vertex_colors is not None:
+            colors = mesh.vertex_colors[cKDTree(mesh.vertices).query(points)[1]]
+        return cls(points, normals, diameter, colors)
+
+
+@dataclass(frozen=True)
+class Verification:
+    """The terms of each of H hypotheses (see the module docstring), each (H,) float64 in [0, 1]:
+    score, agree, violation, occluded, explained; colour: the colour agreement, None when not measured;
+    cells: (H,) int64, the model's visible cells inside the image (V)."""
+
+    score: np.ndarray
+    agree: np.ndarray
+    violation: np.ndarray
+    occluded: np.ndarray
+    explained: np.ndarray
+    colour: np.ndarray | None
+    cells: np.ndarray
+
+
+@dataclass(frozen=True)
+class ObservedCells:
+    """The observed depths of each cell of a frame: its pixels and a one-pixel border around it, so that a
+    surface seen a fraction of a pixel away (at a silhouette) still counts. Cells row by row over a grid of
+    (rows, cols) = ceil of the image size / cell_px. depths (rows * cols, (cell_px + 2)^2) float32 mm, NaN
+    where missing; lo, hi (rows * cols,) float32 mm: their least and greatest, +inf and -inf where none."""
+
+    cell_px: int
+    rows: int
+    cols: int
+    depths: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def observed_cells(depth: np.ndarray, cell_px: int) -> ObservedCells:
+    """Cut a depth image (H, W) mm, 0 or non-finite = missing, into cells of ``cell_px`` pixels."""
+    h, w = depth.shape
+    c = cell_px
+    z = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
+    z = np.pad(z, ((1, 1 + -h % c), (1, 1 + -w % c)), constant_values=np.nan)
+    depths = np.lib.stride_tricks.sliding_window_view(z, (c + 2, c + 2))[::c, ::c].reshape(-1, (c + 2) ** 2)
+    missing = np.isnan(depths)
+    lo = np.where(missing, np.inf, depths).min(axis=1)
+    hi = np.where(missing, -np.inf, depths).max(axis=1)
+    return ObservedCells(c, -(-h // c), -(-w // c), depths, lo, hi)
+
+
+def _check_frame(T_m2c, depth, K, rgb):
+    T = np.asarray(T_m2c, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise PatchvoteError(f"verify: T_m2c must be (H, 4, 4) poses, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise PatchvoteError("verify: T_m2c has non-finite entries")
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise PatchvoteError(f"verify: depth must be an (H, W) image in mm, got shape {depth.shape}")
+    K = check_K(K, depth.shape, where="verify: K")
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != depth.shape + (3,):
+            raise PatchvoteError(f"verify: rgb must be (H, W, 3) like the depth image {depth.shape}, got {rgb.shape}")
+        rgb = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
+    return T, depth, K, rgb
+
+
+def _zbuffer(h: np.ndarray, row: np.ndarray, col: np.ndarray, z: np.ndarray, H: int) -> np.ndarray:
+    """The nearest of the projected samples in each (hypothesis, cell). Args: h, row, col (M,) int64, the
+    samples' hypothesis and cell; z (M,) float32 > 0 mm; H. Returns: the survivors' indices into the M,
+    one per occupied (hypothesis, cell)."""
+    # Each hypothesis gets its own window of cells, the bounding box of its samples, in one buffer.
+    big = np.iinfo(np.int64).max
+    r0, c0 = np.full(H, big), np.full(H, big)
+    r1, c1 = np.full(H, -1), np.full(H, -1)
+    np.minimum.at(r0, h, row), np.minimum.at(c0, h, col), np.maximum.at(r1, h, row), np.maximum.at(c1, h, col)
+    width = np.maximum(c1 - c0 + 1, 0)
+    offset = np.r_[0, np.cumsum(np.maximum(r1 - r0 + 1, 0) * width)]
+    slot = offset[h] + (row - r0[h]) * width[h] + (col - c0[h])
+    # The key orders by z (positive float32 bits order as the numbers do), then by position: a unique minimum.
+    key = (z.view(np.int32).astype(np.int64) << 32) | np.arange(len(z), dtype=np.int64)
+    best = np.full(offset[-1], big)
+    np.minimum.at(best, slot, key)
+    return best[best != big] & 0xFFFFFFFF
+
+
+def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarray, rgb: np.ndarray | None = None,
+           config: VerifyConfig = VerifyConfig()) -> Verification:
+    """Verify H pose hypotheses of one object against the whole frame (the module docstring says how).
+
+    Args: model; T_m2c (H, 4, 4) mm; depth (H_img, W_img) mm, 0 or non-finite = missing; K (3, 3);
+    rgb (H_img, W_img, 3) uint8 or float in [0, 1], used only for the colour factor; config.
+    Returns: Verification, each term (H,). Raises PatchvoteError for inputs of the wrong shape.
+    """
+    T, depth, K, rgb = _check_frame(T_m2c, depth, K, rgb)
+    H = len(T)
+    cells = observed_cells(depth, config.cell_px)
+    R, t = T[:, :3, :3].astype(np.float32), T[:, :3, 3].astype(np.float32)
+
+    # Camera-facing samples, n_c . p_c = n . p + n . (R^T t) < 0, and their camera coordinates, all
+    # hypotheses in one matrix product each: (H, N).
+    facing = model.n_dot_p + np.einsum("hji,hj->hi", R, t) @ model.normals.T < 0
+    x, y, z = (R.transpose(1, 0, 2).reshape(3 * H, 3) @ model.points.T).reshape(3, H, -1) + t.T[..., None]
+    fx, fy, cx, cy = (np.float32(k) for k in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = fx * x / z + cx
+        v = fy * y / z + cy
+    img_h, img_w = depth.shape
+    keep = np.flatnonzero(facing & (z > 1e-3) & (u > -0.5) & (u < img_w - 0.5) & (v > -0.5) & (v < img_h - 0.5))
+    h, n = np.divmod(keep, len(model.points))
+    z, u, v = z.ravel()[keep], u.ravel()[keep], v.ravel()[keep]
+    scale = np.float32(1 / cells.cell_px)
+    row, col = ((v + 0.5) * scale).astype(np.int64), ((u + 0.5) * scale).astype(np.int64)  # > 0: truncation floors
+    seen = _zbuffer(h, row, col, z, H)
+    h, n, z, u, v = h[seen], n[seen], z[seen], u[seen], v[seen]
+    cell = row[seen] * cells.cols + col[seen]
+
+    # Each survivor against the observed depth nearest to its own among its cell's: the cell's range
+    # decides most; only cells whose range straddles the survivor's tolerance band are looked into.
+    tol = np.float32(config.tolerance * model.diameter)
+    lo, hi = cells.lo[cell], cells.hi[cell]
+    gap = np.where(lo > z, lo - z, np.where(hi < z, hi - z, np.float32(0)))  # to the range; 0 inside it
+    inner = np.flatnonzero((lo < z - tol) & (hi > z + tol))
+    d = cells.depths[cell[inner]] - z[inner, None]
+    nearest = np.take_along_axis(d, np.argmin(np.where(np.isnan(d), np.inf, np.abs(d)), axis=1)[:, None], 1)[:, 0]
+    gap[inner] = nearest
+    has = np.isfinite(lo)
+    agree = has & (np.abs(gap) <= tol)
+    violated = has & (gap > tol)
+    occluded = has & (gap < -tol)
+
+    count = lambda m: np.bincount(h[m], minlength=H).astype(np.float64)  # noqa: E731
+    share = lambda a, b: np.divide(a, b, out=np.zeros(H), where=b > 0)  # noqa: E731
+    V, S, A, X, O = count(slice(None)), count(has), count(agree), count(violated), count(occluded)
+    terms = dict(agree=share(A, S), violation=share(X, S), occluded=share(O, S), explained=share(A, V - O))
+    score = (terms["explained"] * (1 - terms["violation"]) ** config.violation_power
+             * np.minimum(1.0, terms["agree"] / config.min_agree))
+    colour = None
+    if config.colour_tolerance > 0 and rgb is not None and model.colors is not None:
+        observed = rgb[np.round(v[agree]).astype(np.int64), np.round(u[agree]).astype(np.int64)]
+        expected = model.colors[n[agree]]
+        cos = np.einsum("ij,ij->i", observed, expected) / np.maximum(
+            np.linalg.norm(observed, axis=1) * np.linalg.norm(expected, axis=1), 1e-6)
+        close = np.zeros(len(agree), bool)
+        close[agree] = cos >= np.cos(np.radians(config.colour_tolerance))
+        colour = share(count(close), A)
+        score = score * colour
+    return Verification(score, terms["agree"], terms["violation"], terms["occluded"], terms["explained"], colour,
+                        V.astype(np.int64))
