@@ -38,7 +38,7 @@ from patchvote.errors import ConfigError, PatchvoteError
 from patchvote.geometry.camera import check_K
 from patchvote.geometry.mesh import Mesh, sample_surface
 
-__all__ = ["VerifyConfig", "VerifyModel", "Verification", "ObservedCells", "observed_cells", "verify"]
+__all__ = ["VerifyConfig", "VerifyModel", "Verification", "verify"]
 
 
 @dataclass(frozen=True)
@@ -117,32 +117,15 @@ class Verification:
     cells: np.ndarray
 
 
-@dataclass(frozen=True)
-class ObservedCells:
-    """The observed depths of each cell of a frame: its pixels and a one-pixel border around it, so that a
-    surface seen a fraction of a pixel away (at a silhouette) still counts. Cells row by row over a grid of
-    (rows, cols) = ceil of the image size / cell_px. depths (rows * cols, (cell_px + 2)^2) float32 mm, NaN
-    where missing; lo, hi (rows * cols,) float32 mm: their least and greatest, +inf and -inf where none."""
-
-    cell_px: int
-    rows: int
-    cols: int
-    depths: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
-
-
-def observed_cells(depth: np.ndarray, cell_px: int) -> ObservedCells:
-    """Cut a depth image (H, W) mm, 0 or non-finite = missing, into cells of ``cell_px`` pixels."""
-    h, w = depth.shape
-    c = cell_px
+def _observed(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The depth image (H, W) mm, 0 or non-finite = missing, padded by a missing pixel all round (H + 2,
+    W + 2) float32 with NaN where missing; and the least valid depth of each pixel's 3 x 3 neighbourhood
+    (H, W) float32 mm, +inf where none."""
     z = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
-    z = np.pad(z, ((1, 1 + -h % c), (1, 1 + -w % c)), constant_values=np.nan)
-    depths = np.lib.stride_tricks.sliding_window_view(z, (c + 2, c + 2))[::c, ::c].reshape(-1, (c + 2) ** 2)
-    missing = np.isnan(depths)
-    lo = np.where(missing, np.inf, depths).min(axis=1)
-    hi = np.where(missing, -np.inf, depths).max(axis=1)
-    return ObservedCells(c, -(-h // c), -(-w // c), depths, lo, hi)
+    padded = np.pad(z, 1, constant_values=np.nan)
+    lo = np.where(np.isnan(padded), np.float32(np.inf), padded)
+    lo = np.minimum(np.minimum(lo[:, :-2], lo[:, 1:-1]), lo[:, 2:])  # separable: rows, then columns
+    return padded, np.minimum(np.minimum(lo[:-2], lo[1:-1]), lo[2:])
 
 
 def _check_frame(T_m2c, depth, K, rgb):
@@ -192,13 +175,13 @@ def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarr
     """
     T, depth, K, rgb = _check_frame(T_m2c, depth, K, rgb)
     H = len(T)
-    cells = observed_cells(depth, config.cell_px)
+    padded, lo_px = _observed(depth)
     R, t = T[:, :3, :3].astype(np.float32), T[:, :3, 3].astype(np.float32)
 
     # Camera-facing samples, n_c . p_c = n . p + n . (R^T t) < 0, and their camera coordinates, all
     # hypotheses in one matrix product each: (H, N).
     facing = model.n_dot_p + np.einsum("hji,hj->hi", R, t) @ model.normals.T < 0
-    x, y, z = (R.transpose(1, 0, 2).reshape(3 * H, 3) @ model.points.T).reshape(3, H, -1) + t.T[..., None]
+    x, y, z = (R.transpose(1, 0, 2).reshape(3 * H, 3) @ model.points.T).reshape(3, H, len(model.points)) + t.T[..., None]
     fx, fy, cx, cy = (np.float32(k) for k in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     with np.errstate(divide="ignore", invalid="ignore"):
         u = fx * x / z + cx
@@ -207,21 +190,21 @@ def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarr
     keep = np.flatnonzero(facing & (z > 1e-3) & (u > -0.5) & (u < img_w - 0.5) & (v > -0.5) & (v < img_h - 0.5))
     h, n = np.divmod(keep, len(model.points))
     z, u, v = z.ravel()[keep], u.ravel()[keep], v.ravel()[keep]
-    scale = np.float32(1 / cells.cell_px)
+    scale = np.float32(1 / config.cell_px)
     row, col = ((v + 0.5) * scale).astype(np.int64), ((u + 0.5) * scale).astype(np.int64)  # > 0: truncation floors
     seen = _zbuffer(h, row, col, z, H)
-    h, n, z, u, v = h[seen], n[seen], z[seen], u[seen], v[seen]
-    cell = row[seen] * cells.cols + col[seen]
+    h, n, z = h[seen], n[seen], z[seen]
+    pu, pv = np.round(u[seen]).astype(np.int64), np.round(v[seen]).astype(np.int64)
 
-    # Each survivor against the observed depth nearest to its own among its cell's: the cell's range
-    # decides most; only cells whose range straddles the survivor's tolerance band are looked into.
+    # Each survivor against the observed depth at its pixel; where that lies behind it or is missing, against
+    # the nearest to its own within one pixel (a silhouette a fraction of a pixel off must not violate).
     tol = np.float32(config.tolerance * model.diameter)
-    lo, hi = cells.lo[cell], cells.hi[cell]
-    gap = np.where(lo > z, lo - z, np.where(hi < z, hi - z, np.float32(0)))  # to the range; 0 inside it
-    inner = np.flatnonzero((lo < z - tol) & (hi > z + tol))
-    d = cells.depths[cell[inner]] - z[inner, None]
-    nearest = np.take_along_axis(d, np.argmin(np.where(np.isnan(d), np.inf, np.abs(d)), axis=1)[:, None], 1)[:, 0]
-    gap[inner] = nearest
+    gap = padded[pv + 1, pu + 1] - z
+    lo = lo_px[pv, pu]
+    look = np.flatnonzero(~(gap <= tol) & (lo <= z + tol))  # otherwise all 9 are behind, or none is valid
+    d = np.stack([padded[pv[look] + 1 + dv, pu[look] + 1 + du] for dv in (-1, 0, 1) for du in (-1, 0, 1)], 1) - z[look, None]
+    gap[look] = np.take_along_axis(d, np.argmin(np.where(np.isnan(d), np.inf, np.abs(d)), axis=1)[:, None], 1)[:, 0]
+    gap = np.where(np.isnan(gap), lo - z, gap)  # a missing pixel whose neighbours all lie behind
     has = np.isfinite(lo)
     agree = has & (np.abs(gap) <= tol)
     violated = has & (gap > tol)
@@ -235,7 +218,7 @@ def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarr
              * np.minimum(1.0, terms["agree"] / config.min_agree))
     colour = None
     if config.colour_tolerance > 0 and rgb is not None and model.colors is not None:
-        observed = rgb[np.round(v[agree]).astype(np.int64), np.round(u[agree]).astype(np.int64)]
+        observed = rgb[pv[agree], pu[agree]]
         expected = model.colors[n[agree]]
         cos = np.einsum("ij,ij->i", observed, expected) / np.maximum(
             np.linalg.norm(observed, axis=1) * np.linalg.norm(expected, axis=1), 1e-6)
