@@ -1,18 +1,18 @@
 """Pose verification against the whole depth image: does the model, placed at a pose, look like what the
 camera sees there? Batched over hypotheses, numpy only, any pose estimation method's output.
 
-The image is cut into square cells of ``VerifyConfig.cell_px`` pixels. A cell's *observed* depth is the
-range [lo, hi] of its valid pixels (finite, > 0), mm, so that a cell on a depth edge or a slanted
-surface holds every surface it shows. At each pose the model's camera-facing samples are projected
-into the cells and a z-buffer keeps, per cell, the model's nearest sample, depth m (the model's own
-hidden surface does not count). Each model cell inside the image is then one of:
+At each pose the model's camera-facing samples are projected into the image, cut into square cells of
+``VerifyConfig.cell_px`` pixels, and a z-buffer keeps the model's nearest sample of each cell, depth z
+(the model's own hidden side does not count). That sample is compared with the observed depth at its
+pixel, or, where that lies behind it or is missing, with the observed depth nearest to z within one
+pixel (a silhouette a fraction of a pixel off must not count against a right pose). With the
+difference g = observed - z and tol = ``tolerance`` x D, each model cell inside the image is one of:
 
-- *unseen*: the cell has no valid pixel (missing depth);
-- *agree*: lo - tol <= m <= hi + tol, tol = ``tolerance`` x D;
-- *violation*: lo > m + tol, everything the camera sees there lies behind the model: the model
-  would hide it (free space violated);
-- *occluded*: hi < m - tol, everything the camera sees lies in front: an occluder, neither for nor
-  against the pose.
+- *unseen*: no valid depth (finite, > 0) within a pixel;
+- *agree*: |g| <= tol, the camera sees the model's surface where the pose puts it;
+- *violation*: g > tol, the camera sees a surface behind the model's: the model would hide it (free
+  space violated);
+- *occluded*: g < -tol, something in front: an occluder, neither for nor against the pose.
 
 With V model cells in the image, U unseen, A agreeing, X violated, O occluded and S = V - U:
 ``agree = A / S``, ``violation = X / S``, ``occluded = O / S`` (they sum to 1), ``explained =
@@ -70,8 +70,9 @@ class VerifyModel:
     """An object's surface samples prepared for verification, built once per object.
 
     Args: points (N, 3) mm and normals (N, 3) unit outward, model frame; diameter mm; colors (N, 3) RGB
-    in [0, 1] or None. The samples should be dense enough that the visible surface leaves no cell
-    empty (a few thousand for objects that fill ~100 px at 4 px cells).
+    in [0, 1] or None. A cell the samples miss is not counted: the terms are shares over the cells that
+    hold one, and a hidden camera-facing surface seen through such a hole counts as occluded. 3000
+    samples (the estimator's ``model_points``) fill 80 % of the LM-O driller's cells at 0.8 m, all at 1.2 m.
     """
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, diameter: float, colors: np.ndarray | None = None):
