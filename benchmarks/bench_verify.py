@@ -31,7 +31,6 @@ from scipy.stats import rankdata
 from patchvote.bop import io
 from patchvote.errors import EstimationError
 from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator
-from patchvote.geometry.camera import LM_K
 from patchvote.geometry.mesh import sample_surface
 from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import transform_points
@@ -134,6 +133,19 @@ def timing(objects: dict[int, Object], view, depth: np.ndarray, est: PatchVoteEs
         print(f"{H:>5} {row[0]:>8.1f} {row[1]:>8.1f}")
 
 
+def ablation(rows: list, right: np.ndarray) -> None:
+    """The pooled AUROC of verify's score with each of its factors alone and left out (default settings).
+    rows: the rows whose last three columns are explained, violation and agree; right: (len(rows),) bool."""
+    cfg = VerifyConfig()
+    explained, violation, agree = np.array([r[-3:] for r in rows], dtype=float).T
+    factors = {"explained": explained, "(1 - violation)^k": (1 - violation) ** cfg.violation_power,
+               "min(1, agree / min_agree)": np.minimum(1, agree / cfg.min_agree)}
+    print(f"  verify's factors, pooled AUROC: all three {auroc(np.prod(list(factors.values()), axis=0), right):.3f}")
+    for k, v in factors.items():
+        rest = np.prod([w for j, w in factors.items() if j != k], axis=0)
+        print(f"    {k:>26}: alone {auroc(v, right):.3f}, left out {auroc(rest, right):.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", type=Path, default=MODELS)
@@ -155,7 +167,8 @@ def main() -> None:
                       distractors=3, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     colour = VerifyConfig(colour_tolerance=15)
-    # (kind, right by ADD(-S), right by ADD up to the symmetries, verify, verify+colour, current, verify x fit)
+    # (kind, right by ADD(-S), right by ADD up to the symmetries, verify, verify+colour, current, verify x fit,
+    # verify's explained, violation, agree)
     rows: dict[int, list] = {o: [] for o in gt_ids}
     t_start = time.perf_counter()
     for k, view in enumerate(render_views(args.models, cfg)):
@@ -195,31 +208,36 @@ def main() -> None:
                 kinds.append(("elsewhere", refine_icp(o.cloud, scene_cloud(segments[j], D), S[None]).T_m2c, scene_cloud(segments[j], D)))
             for kind, Ts, seg in kinds:
                 add_s, add_sym = o.errors(Ts, T)
-                v = verify(o.verify, Ts, depth, view.K).score
+                res = verify(o.verify, Ts, depth, view.K)
+                v = res.score
                 vc = verify(o.verify, Ts, depth, view.K, view.rgb, colour).score
                 c, fit = current_score(est, o, Ts, seg, frame)
-                rows[p.key] += list(zip([kind] * len(Ts), add_s < 0.1, add_sym < 0.1, v, vc, c, v * fit))
+                rows[p.key] += list(zip([kind] * len(Ts), add_s < 0.1, add_sym < 0.1, v, vc, c, v * fit,
+                                        res.explained, res.violation, res.agree))
         print(f"frame {k + 1}/{args.frames} done ({time.perf_counter() - t_start:.0f} s)", flush=True)
 
     names = ("verify", "verify+colour", "current", "verify x fit")
+    header = f"{'obj':>10} {'right':>6} {'wrong':>6} " + " ".join(f"{n:>14}" for n in names)
     for label, col in (("ADD(-S)", 1), ("ADD up to the symmetries", 2)):
-        print(f"\nAUROC, right = {label} < 0.1 D; {args.frames} synthetic LM-O frames (structured-light noise)")
-        print(f"{'obj':>4} {'right':>6} {'wrong':>6} " + " ".join(f"{n:>14}" for n in names))
-        pooled = []
+        print(f"\nAUROC, right = {label} < 0.1 D; {args.frames} synthetic LM-O frames (structured-light noise)\n{header}")
+
+        def line(name, lst):
+            right = np.array([r[col] for r in lst], dtype=bool)
+            scores = np.array([r[3:7] for r in lst], dtype=float).T
+            print(f"{name:>10} {right.sum():>6} {(~right).sum():>6} " + " ".join(f"{auroc(s, right):>14.3f}" for s in scores))
+            return right, scores
+
         for o in gt_ids:
             if rows[o]:
-                kind, right, scores = np.array([r[0] for r in rows[o]]), np.array([r[col] for r in rows[o]]), np.array([r[3:] for r in rows[o]]).T
-                pooled.append((kind, right, scores))
-                print(f"{o:>4} {right.sum():>6} {(~right).sum():>6} " + " ".join(f"{auroc(s, right):>14.3f}" for s in scores))
-        kind, right, scores = np.concatenate([k for k, _, _ in pooled]), np.concatenate([r for _, r, _ in pooled]), np.concatenate([s for _, _, s in pooled], axis=1)
-        print(f"{'all':>4} {right.sum():>6} {(~right).sum():>6} " + " ".join(f"{auroc(s, right):>14.3f}" for s in scores))
-        for k in ("random", "icp", "elsewhere"):
-            m = kind == k
-            keep = right | (m & ~right)  # every right pose against this kind's wrong ones
-            print(f"{k:>10} ({(m & ~right).sum()} wrong) " + " ".join(f"{auroc(s[keep], right[keep]):>14.3f}" for s in scores))
+                line(str(o), rows[o])
+        pooled = [r for o in gt_ids for r in rows[o]]
+        right, scores = line("all", pooled)
+        for k in ("random", "icp", "elsewhere"):  # every right pose against this kind's wrong ones
+            line(k, [r for r in pooled if r[col] or r[0] == k])
         for n, s in zip(names, scores):
             th, rec = precision_threshold(s, right)
             print(f"  {n}: precision >= 0.95 from score {th:.3f}, recall there {rec:.3f}")
+        ablation(pooled, right)
 
 
 if __name__ == "__main__":
