@@ -31,7 +31,6 @@ from scipy.stats import rankdata
 from patchvote.bop import io
 from patchvote.errors import EstimationError
 from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator
-from patchvote.geometry.mesh import sample_surface
 from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import transform_points
 from patchvote.pose_error import add_or_adi
@@ -83,12 +82,12 @@ class Object:
     """One model prepared for both scores: verify's model and the estimator's (points, normals, tree)."""
 
     def __init__(self, mesh, info, seed: int):
-        pts, nrm = sample_surface(mesh, SAMPLES, np.random.default_rng([seed, 1]))
-        colors = mesh.vertex_colors[cKDTree(mesh.vertices).query(pts)[1]] if mesh.vertex_colors is not None else None
-        self.verify = VerifyModel(pts, nrm, info.diameter, colors)
+        self.verify = VerifyModel.from_mesh(mesh, info.diameter, SAMPLES, np.random.default_rng([seed, 1]))
+        pts, nrm = self.verify.points.astype(np.float64), self.verify.normals.astype(np.float64)
         self.cloud = ModelCloud(pts, nrm, info.diameter)
         self.estimator = SimpleNamespace(cloud=self.cloud, normals=nrm, info=info, tree=cKDTree(pts))
-        self.points = mesh.vertices[np.random.default_rng(seed).choice(len(mesh.vertices), min(1000, len(mesh.vertices)), replace=False)]
+        pick = np.random.default_rng(seed).choice(len(mesh.vertices), min(1000, len(mesh.vertices)), replace=False)
+        self.points = mesh.vertices[pick]  # for the pose errors
         self.info = info
         self.symmetries = info.symmetry_transforms()
 
