@@ -1,8 +1,9 @@
-"""Time per object of 3DPVNet estimation, split into cloud / patches / network / clustering / ICP
-(p50, p95), and the network's achieved GFLOP/s against a plain torch matmul measured in the same run.
+"""Time per object of 3DPVNet estimation, split into its stages (cloud, patches, network, clustering and
+the back-end's, ``pipeline.STAGES``; p50, p95), and the network's achieved GFLOP/s against a plain torch
+matmul measured in the same run.
 
     python benchmarks/bench_estimate.py --checkpoints CKPTS --dataset BOP_DIR [--objects 1,6,10] \
-        [--estimator '{"near_symmetries": 0, "refined": 1}']
+        [--set symmetries.enabled=false --set refine.poses=1]
 
 Uses the ground-truth visible masks of instances with visib_fract > 0.3.
 """

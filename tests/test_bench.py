@@ -46,10 +46,10 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     lmo = Path(res["datasets"]["lmo"]["path"])
     assert len(list(lmo.glob("predicted_masks-*.json"))) == 1
     predicted = res["results"]["lmo-predicted"]
-    assert set(predicted) == {"3dpvnet", "ppf", "fpfh"} and predicted["3dpvnet"]["n_gt"] == res["results"]["lmo"]["3dpvnet"]["n_gt"]
+    assert set(predicted) == set(bench.METHODS) and predicted["3dpvnet"]["n_gt"] == res["results"]["lmo"]["3dpvnet"]["n_gt"]
     assert all(0 <= s["add"] <= 1 and s["timed_targets"] <= res["datasets"]["lmo"]["instances"] for s in predicted.values())
     for name, methods in ((n, m) for n, m in res["results"].items() if n != "lmo-predicted"):
-        assert set(methods) == {"3dpvnet", "ppf", "fpfh"}
+        assert set(methods) == set(bench.METHODS) == {"3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend"}
         for m, s in methods.items():
             assert 0 <= s["add"] <= 1 and 0 <= s["ar"] <= 1, (name, m)
             assert s["ar"] == pytest.approx(np.mean([s["ar_vsd"], s["ar_mssd"], s["ar_mspd"]]))
@@ -62,7 +62,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
             expected = res["datasets"][data]["targets" if name == "bin-merged" else "instances"]
             assert s["timed_targets"] == expected
             assert (s["f1"] is not None) == name.startswith("bin")
-        for b in ("ppf", "fpfh"):
+        for b in bench.BASELINES:
             c = res["comparison"][name][b]
             assert c["speedup"] == pytest.approx(methods[b]["time_median_s"] / methods["3dpvnet"]["time_median_s"])
             assert c["add_diff"] == pytest.approx(methods["3dpvnet"]["add"] - methods[b]["add"])

@@ -27,6 +27,7 @@ from patchvote.pipeline import (Backend, BackendConfig, CoarseConfig, FrameConte
                                 RefineConfig, SearchConfig, Segment, SymmetryConfig, Trace)
 from patchvote.segment.masks import target_cloud
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
+from patchvote.verify import VerifyConfig
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
 __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "VoteConfig", "EstimatorConfig",
@@ -174,7 +175,7 @@ class VoteConfig:
 @dataclass(frozen=True)
 class EstimatorConfig:
     """3DPVNet's settings, a section a stage: the generator's (votes, cluster) and the back-end's
-    (``patchvote.pipeline``: rank, coarse, symmetries, refine, search); seed: of the patch sampling
+    (``patchvote.pipeline``: rank, coarse, symmetries, refine, search, and the score's verify); seed: of the patch sampling
     and of each segment's draws (estimates are deterministic)."""
 
     votes: VoteConfig = field(default_factory=VoteConfig)
@@ -184,6 +185,7 @@ class EstimatorConfig:
     symmetries: SymmetryConfig = field(default_factory=SymmetryConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
     seed: int = 0
 
     def __post_init__(self):
@@ -191,7 +193,7 @@ class EstimatorConfig:
 
     @property
     def backend(self) -> BackendConfig:
-        return BackendConfig(self.rank, self.coarse, self.symmetries, self.refine, self.search)
+        return BackendConfig(self.rank, self.coarse, self.symmetries, self.refine, self.search, self.verify)
 
 
 @dataclass

@@ -10,8 +10,9 @@ by these named stages, run in this order, each switched and set by its section o
     search      a local search around the refined poses of a segment whose best pose scores low
     select      the best poses of distinct instances, at most the segment's expected count
 
-A pose's score is its soft fit to the segment times its depth consistency in the whole frame (both in
-[0, 1]). Every stage's seconds are recorded and a trace hook sees each stage's output.
+A pose's score is its soft fit to the segment times its consistency with the whole depth image (both
+in [0, 1]): the share of its visible samples the observed depth does not lie behind, or with
+``verify.enabled`` the verification of ``patchvote.verify`` (surface explained, free space violated). Every stage's seconds are recorded and a trace hook sees each stage's output.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from patchvote.geometry.se3 import invert, make_T, transform_points
 from patchvote.geometry.symmetry import near_symmetries
 from patchvote.pose_error import same_pose, same_surface
 from patchvote.refine import ModelCloud, refine_icp, scene_cloud
+from patchvote.verify import VerifyConfig, VerifyModel, verify
 
 __all__ = ["Hypothesis", "PoseModel", "Segment", "FrameContext", "RankConfig", "CoarseConfig", "SymmetryConfig",
            "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES"]
@@ -69,7 +71,7 @@ class FrameContext:
 class PoseModel:
     """One object as the back-end uses it, seeded by the object alone (its estimates do not depend on
     the objects loaded beside it): the dense surface samples with normals and their ICP table
-    (``cloud``) and KD-tree, a subset for comparing poses (``points``), the declared symmetries
+    (``cloud``), verification view (``verify``) and KD-tree, a subset for comparing poses (``points``), the declared symmetries
     (S, 4, 4, identity first) and the near-symmetries (K, 4, 4, ``geometry.symmetry``).
 
     Args: obj_id; mesh (mm); diameter mm; symmetries (S, 4, 4) or None; seed.
@@ -80,6 +82,7 @@ class PoseModel:
         self.obj_id, self.diameter = int(obj_id), float(diameter)
         pts, nrm = sample_surface(mesh, model_points, np.random.default_rng([seed, obj_id]))
         self.cloud = ModelCloud(pts, nrm, diameter)
+        self.verify = VerifyModel(pts, nrm, diameter)
         self.tree = cKDTree(pts)
         self.points = pts[:COMPARE_POINTS]
         self.symmetries = np.eye(4)[None] if symmetries is None or not len(symmetries) else \
@@ -233,13 +236,15 @@ class SearchConfig:
 
 @dataclass(frozen=True)
 class BackendConfig:
-    """The back-end's stages' settings, one section a stage (see the module's docstring)."""
+    """The back-end's stages' settings, one section a stage (see the module's docstring), and the score's
+    (``verify``)."""
 
     rank: RankConfig = field(default_factory=RankConfig)
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     symmetries: SymmetryConfig = field(default_factory=SymmetryConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
 STAGES = ("rank", "coarse", "symmetries", "refine", "search", "select")
@@ -309,9 +314,13 @@ class Backend:
     def score(self, model: PoseModel, T_m2c: np.ndarray, fitness: np.ndarray, seg: Segment,
               tolerance: float) -> np.ndarray:
         """Scores of poses T_m2c (H, 4, 4) after ICP: their soft fit to the segment (its ICP form) at
-        ``tolerance`` (/ D; 0: ICP's ``fitness`` (H,)) times their depth consistency. Returns: (H,) in [0, 1]."""
+        ``tolerance`` (/ D; 0: ICP's ``fitness`` (H,)) times their consistency with the whole depth image
+        (the depth consistency, or the verification with ``verify.enabled``). Returns: (H,) in [0, 1]."""
         fit = model.soft_fit(seg.scene, T_m2c, tolerance) if tolerance > 0 else fitness
-        return fit * model.depth_consistency(T_m2c, seg.frame)
+        cfg, frame = self.config.verify, seg.frame
+        whole = verify(model.verify, T_m2c, frame.depth, frame.K, config=cfg).score if cfg.enabled else \
+            model.depth_consistency(T_m2c, frame)
+        return fit * whole
 
     def refined(self, model: PoseModel, hyps: list[Hypothesis], seg: Segment, coarse: bool = False) -> list[Hypothesis]:
         """``hyps`` after the full ICP, or with ``coarse`` the coarse one, scored on the segment."""

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from patchvote.config import validate
 from patchvote.errors import ConfigError, PatchvoteError
 from patchvote.geometry.camera import check_K
 from patchvote.geometry.mesh import Mesh, sample_surface
@@ -43,11 +44,13 @@ __all__ = ["VerifyConfig", "VerifyModel", "Verification", "verify"]
 
 @dataclass(frozen=True)
 class VerifyConfig:
-    """cell_px: cell side, pixels; tolerance: depth agreement / D; violation_power: exponent k of
+    """enabled: the back-end scores its poses with this verification instead of the depth consistency
+    (``pipeline.PoseModel.depth_consistency``); cell_px: cell side, pixels; tolerance: depth agreement / D; violation_power: exponent k of
     (1 - violation); min_agree: the share of agreeing seen cells below which the score falls linearly
     (an occluded right pose keeps its score above it); colour_tolerance: degrees between the model's and
     the observed RGB vectors of an agreeing cell (0: no colour factor)."""
 
+    enabled: bool = False
     cell_px: int = 4
     tolerance: float = 0.05
     violation_power: float = 2.0
@@ -55,6 +58,7 @@ class VerifyConfig:
     colour_tolerance: float = 0.0
 
     def __post_init__(self):
+        validate(self)
         if not (isinstance(self.cell_px, (int, np.integer)) and self.cell_px >= 1):
             raise ConfigError(f"verify: cell_px must be an integer >= 1, got {self.cell_px!r}")
         if not self.tolerance > 0:
