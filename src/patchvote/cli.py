@@ -91,6 +91,15 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _lock(args, output: str):
+    """The exclusive lock of a command's output (``patchvote.lock``), recording its command line."""
+    import shlex
+
+    from patchvote.lock import output_lock
+
+    return output_lock(output, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
+
+
 # ------------------------------------------------------------------------------------------------ train
 @command
 def _train(sub) -> None:
@@ -147,8 +156,9 @@ def _run_train(args) -> int:
         net=pick(fusion=args.fusion, rotation=args.rotation, hypotheses=args.hypotheses), patch=pick(neighbours=args.neighbours))
     if args.epochs is not None:
         cfg = cfg.with_epochs(args.epochs)
-    runs = train_objects(models, infos, obj_ids, args.out, cfg, workers=args.workers, ray_address=args.ray_address,
-                         resume=args.resume, minutes=args.minutes, progress=not args.quiet)
+    with _lock(args, args.out):
+        runs = train_objects(models, infos, obj_ids, args.out, cfg, workers=args.workers, ray_address=args.ray_address,
+                             resume=args.resume, minutes=args.minutes, progress=not args.quiet)
     for r in runs:
         v = r.metrics.get("val_views") or r.metrics.get("val_model")
         if r.error:
@@ -334,8 +344,9 @@ def _segment_train(args) -> int:
         raise ConfigError(f"--minutes: expected a positive number, got {args.minutes}")
     opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed,
                         time_limit_s=None if args.minutes is None else 60 * args.minutes)
-    state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,
-                            scene_ids=args.scenes)
+    with _lock(args, args.out):
+        state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,
+                                scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")
     return 0
 
@@ -392,8 +403,9 @@ def _run_estimate(args) -> int:
         raise ConfigError(f"--workers: expected at least 1, got {args.workers}")
     spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None)
     masks = _plane_spec(args) if args.masks == "plane" else args.masks
-    s = estimate_dataset(args.dataset, spec, masks, args.out, args.split, args.targets, args.workers,
-                         args.ray_address, progress=not args.quiet, instances=args.instances)
+    with _lock(args, args.out):
+        s = estimate_dataset(args.dataset, spec, masks, args.out, args.split, args.targets, args.workers,
+                             args.ray_address, progress=not args.quiet, instances=args.instances)
     print(f"{args.out}: {s.images - len(s.failed)} images estimated ({s.skipped_images} already done), {s.estimates} "
           f"poses, {len(s.skips)} targets without a pose, {s.seconds:.1f} s")
     reasons: dict[str, int] = {}
@@ -640,5 +652,6 @@ def _run_bench(args) -> int:
                       tuple(m.strip() for m in args.methods.split(",") if m.strip()), args.ablations,
                       tuple(args.k_sweep) if args.k_sweep else None, args.ablation_object, args.tiny,
                       args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes)
-    run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
+    with _lock(args, args.out):
+        run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
     return 0

@@ -27,68 +27,8 @@ from patchvote.config import Config
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.estimate import PatchVoteEstimator, Target
 from patchvote.runner import MethodSpec, estimate_dataset, image_targets
+from tests.faults.cli import CSV, ENV, REPO, estimate_args, fails, rows, run
 from tests.procs import alive, children
-
-REPO = Path(__file__).resolve().parents[1]
-CSV = "3dpvnet_part-test.csv"
-
-
-# ------------------------------------------------------------------------------------------ fixtures
-@pytest.fixture(scope="module")
-def data(part_models, tmp_path_factory) -> Path:
-    """8 noisy frames of the test part (one instance each), the dataset every test copies."""
-    from patchvote.synth.scenes import SynthConfig, generate_dataset
-
-    out = tmp_path_factory.mktemp("bad") / "part"
-    return generate_dataset(part_models, out, SynthConfig(scenes=1, images=8, instances=1, distractors=1,
-                                                          distance_mm=(500.0, 700.0), seed=5))
-
-
-@pytest.fixture(scope="module")
-def reference(data, tiny_checkpoints, tmp_path_factory) -> list:
-    """The rows of an uninterrupted run on the intact dataset."""
-    out = tmp_path_factory.mktemp("ref") / CSV
-    s = estimate_dataset(data, MethodSpec("3dpvnet", str(tiny_checkpoints)), "gt", out, progress=False)
-    assert s.images == 8 and not s.failed
-    return _rows(out)
-
-
-@pytest.fixture
-def copy_of(data, tmp_path):
-    def make(name: str = "part") -> Path:
-        return Path(shutil.copytree(data, tmp_path / name))
-    return make
-
-
-def _rows(path: Path) -> list:
-    return sorted((r.scene_id, r.im_id, r.obj_id, round(r.score, 5), tuple(np.round(r.R, 5).ravel()),
-                   tuple(np.round(r.t, 2))) for r in read_results(path))
-
-
-def _run(capsys, *argv: str) -> tuple[int, str, str]:
-    """The CLI in this process (any exception escaping main() fails the test: that is a traceback)."""
-    code = main(list(argv))
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
-def _fails(capsys, *argv: str, says: tuple[str, ...]) -> str:
-    code, out, err = _run(capsys, *argv)
-    assert code != 0, out
-    for s in says:
-        assert s in err, err
-    return err
-
-
-def _subprocess(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / "src"), str(REPO), *sys.path]), OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "patchvote", *argv], capture_output=True, text=True, env=env,
-                          cwd=REPO, timeout=timeout)
-
-
-def _estimate_args(dataset: Path, ckpts: Path, out: Path, *more: str) -> list[str]:
-    return ["estimate", "--dataset", str(dataset), "--checkpoints", str(ckpts), "--out", str(out), "--quiet", *more]
-
 
 # --------------------------------------------------------------------------------------- exceptions
 @pytest.mark.parametrize("cls", [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, Exception)])
@@ -141,7 +81,7 @@ def test_estimate_frame_masks_01_0255_16bit_agree(data, tiny_checkpoints, tmp_pa
         cv2.imwrite(str(variants[name]), img)
     poses = {}
     for name, path in variants.items():
-        code, out, err = _run(capsys, *_frame_args(f, tiny_checkpoints, "--out", str(tmp_path / f"{name}.json"),
+        code, out, err = run(capsys, *_frame_args(f, tiny_checkpoints, "--out", str(tmp_path / f"{name}.json"),
                                                    mask=f"1:{path}"))
         assert code == 0, err
         poses[name] = json.loads((tmp_path / f"{name}.json").read_text())["poses"]
@@ -183,7 +123,7 @@ def test_estimate_frame_bad_inputs(data, tiny_checkpoints, tmp_path, capsys):
         "instances -1": (ok + ["--instances", "-1"], ("--instances", "at least 1")),
     }
     for name, (argv, says) in cases.items():
-        _fails(capsys, *argv, "--out", str(out), says=says)
+        fails(capsys, *argv, "--out", str(out), says=says)
         assert not out.exists(), name
 
 
@@ -201,7 +141,7 @@ def test_estimate_frame_bad_inputs(data, tiny_checkpoints, tmp_path, capsys):
 ])
 def test_estimate_frame_bad_camera(data, tiny_checkpoints, tmp_path, capsys, camera, says):
     f = _frame_inputs(data, tmp_path, **camera)
-    _fails(capsys, *_frame_args(f, tiny_checkpoints), says=says)
+    fails(capsys, *_frame_args(f, tiny_checkpoints), says=says)
 
 
 def test_depth_nan_inf_zero_and_degenerate_clouds(data, tiny_checkpoints):
@@ -260,10 +200,10 @@ def test_tampered_checkpoint_config(tiny_checkpoints, tmp_path, edit, says):
 def test_tampered_checkpoint_through_the_cli(data, tiny_checkpoints, tmp_path, capsys):
     root = _tampered(tiny_checkpoints, tmp_path, lambda m: m["config"]["patch"].update(radius="0.25"))
     out = tmp_path / CSV
-    _fails(capsys, *_estimate_args(data, root, out), says=("config.json", "patch.radius"))
+    fails(capsys, *estimate_args(data, root, out), says=("config.json", "patch.radius"))
     assert not out.exists()
     f = _frame_inputs(data, tmp_path)
-    _fails(capsys, *_frame_args(f, root), says=("config.json", "patch.radius"))
+    fails(capsys, *_frame_args(f, root), says=("config.json", "patch.radius"))
 
 
 def test_checkpoint_folders_must_match_their_object(tiny_checkpoints, tmp_path):
@@ -323,16 +263,16 @@ def test_bad_frame_is_reported_and_retried_after_fixing(copy_of, tiny_checkpoint
     good_mask = mask.read_bytes()
     mask.write_text("not a png")
     out = tmp_path / CSV
-    err = _fails(capsys, *_estimate_args(ds, tiny_checkpoints, out),
+    err = fails(capsys, *estimate_args(ds, tiny_checkpoints, out),
                  says=("2 images not estimated", "000003.png: not a readable image", "000005_000000.png"))
     assert "scene 0 image 3" in err and "scene 0 image 5" in err
-    assert {(r[0], r[1]) for r in _rows(out)} == {(r[0], r[1]) for r in reference} - {(0, 3), (0, 5)}
+    assert {(r[0], r[1]) for r in rows(out)} == {(r[0], r[1]) for r in reference} - {(0, 3), (0, 5)}
     depth.write_bytes(good)
     mask.write_bytes(good_mask)
-    code, stdout, err = _run(capsys, *_estimate_args(ds, tiny_checkpoints, out))
+    code, stdout, err = run(capsys, *estimate_args(ds, tiny_checkpoints, out))
     assert code == 0, err
     assert "2 images estimated (6 already done)" in stdout
-    assert _rows(out) == reference
+    assert rows(out) == reference
 
 
 def test_depth_scale_off_by_1000_fails_the_images(copy_of, tiny_checkpoints, reference, tmp_path, capsys):
@@ -341,13 +281,13 @@ def test_depth_scale_off_by_1000_fails_the_images(copy_of, tiny_checkpoints, ref
     good = cams.read_text()
     cams.write_text(good.replace('"depth_scale": 0.1', '"depth_scale": 0.0001'))
     out = tmp_path / CSV
-    _fails(capsys, *_estimate_args(ds, tiny_checkpoints, out), says=("8 images not estimated", "x too near for its model", "depth_scale"))
+    fails(capsys, *estimate_args(ds, tiny_checkpoints, out), says=("8 images not estimated", "x too near for its model", "depth_scale"))
     assert read_results(out) == []
     cams.write_text(good.replace('"depth_scale": 0.1', '"depth_scale": 0'))
-    _fails(capsys, *_estimate_args(ds, tiny_checkpoints, out), says=("scene_camera.json", "0.depth_scale", "positive"))
+    fails(capsys, *estimate_args(ds, tiny_checkpoints, out), says=("scene_camera.json", "0.depth_scale", "positive"))
     cams.write_text(good)
-    assert _run(capsys, *_estimate_args(ds, tiny_checkpoints, out))[0] == 0
-    assert _rows(out) == reference
+    assert run(capsys, *estimate_args(ds, tiny_checkpoints, out))[0] == 0
+    assert rows(out) == reference
 
 
 @pytest.mark.parametrize("file, text, says", [
@@ -363,7 +303,7 @@ def test_malformed_dataset_json_writes_nothing(copy_of, tiny_checkpoints, tmp_pa
     ds = copy_of()
     (ds / file).write_text(text)
     out = tmp_path / CSV
-    _fails(capsys, *_estimate_args(ds, tiny_checkpoints, out), says=says)
+    fails(capsys, *estimate_args(ds, tiny_checkpoints, out), says=says)
     assert not out.exists()
 
 
@@ -377,70 +317,70 @@ def test_segmentation_json_with_bad_rle(data, tiny_checkpoints, tmp_path, capsys
     path = tmp_path / "segm.json"
     path.write_text(json.dumps([seg]))
     out = tmp_path / CSV
-    _fails(capsys, *_estimate_args(data, tiny_checkpoints, out, "--masks", str(path)),
+    fails(capsys, *estimate_args(data, tiny_checkpoints, out, "--masks", str(path)),
            says=("segm.json", "[0].segmentation", "summing to H*W = 307680"))
     assert not out.exists()
     write_segmentations(path, [Segmentation.from_mask(0, 0, 1, 0.9, m)])
-    assert _run(capsys, *_estimate_args(data, tiny_checkpoints, out, "--masks", str(path)))[0] == 0
+    assert run(capsys, *estimate_args(data, tiny_checkpoints, out, "--masks", str(path)))[0] == 0
 
 
 def test_results_csv_resumption(data, tiny_checkpoints, reference, tmp_path, capsys):
     out = tmp_path / CSV
     done = out.with_name(CSV + ".done")
-    argv = _estimate_args(data, tiny_checkpoints, out)
-    assert _run(capsys, *argv)[0] == 0
+    argv = estimate_args(data, tiny_checkpoints, out)
+    assert run(capsys, *argv)[0] == 0
     # the CSV deleted, its record kept: everything is estimated again
     out.unlink()
-    code, stdout, _ = _run(capsys, *argv)
-    assert code == 0 and "8 images estimated (0 already done)" in stdout and _rows(out) == reference
+    code, stdout, _ = run(capsys, *argv)
+    assert code == 0 and "8 images estimated (0 already done)" in stdout and rows(out) == reference
     # the CSV replaced by an older, shorter copy: the images it lacks are estimated again
     lines = out.read_text().splitlines(keepends=True)
     out.write_text("".join(lines[:4]))
-    code, stdout, _ = _run(capsys, *argv)
-    assert code == 0 and "5 images estimated (3 already done)" in stdout and _rows(out) == reference
+    code, stdout, _ = run(capsys, *argv)
+    assert code == 0 and "5 images estimated (3 already done)" in stdout and rows(out) == reference
     # a CSV with a bad row: refused, untouched
     bad = "".join(lines[:3]) + "0,4,1,0.5,1 0 0,0 0 500,0.1\n" + "".join(lines[3:])
     out.write_text(bad)
-    _fails(capsys, *argv, says=(CSV, "line 4 column R", "expected 9 values"))
+    fails(capsys, *argv, says=(CSV, "line 4 column R", "expected 9 values"))
     assert out.read_text() == bad
-    _fails(capsys, "evaluate", "--dataset", str(data), "--results", str(out), "--metrics", "add",
+    fails(capsys, "evaluate", "--dataset", str(data), "--results", str(out), "--metrics", "add",
            says=(CSV, "line 4 column R"))
     # another tool's CSV (no record beside it): refused, untouched
     out.write_text("".join(lines))
     done.unlink()
-    _fails(capsys, *argv, says=(CSV, "no 3dpvnet_part-test.csv.done record"))
+    fails(capsys, *argv, says=(CSV, "no 3dpvnet_part-test.csv.done record"))
     assert out.read_text() == "".join(lines)
     # a corrupt record
     done.write_text("0 0 1\nzero one\n0 2 1\n")
-    _fails(capsys, *argv, says=(".done", "line 2", "SCENE IMAGE ROWS"))
+    fails(capsys, *argv, says=(".done", "line 2", "SCENE IMAGE ROWS"))
     assert out.read_text() == "".join(lines)
 
 
 def test_results_csv_of_another_run_is_not_resumed(data, tiny_checkpoints, reference, tmp_path, capsys):
     out = tmp_path / CSV
-    argv = _estimate_args(data, tiny_checkpoints, out)
-    assert _run(capsys, *argv)[0] == 0
+    argv = estimate_args(data, tiny_checkpoints, out)
+    assert run(capsys, *argv)[0] == 0
     run_file = out.with_name(CSV + ".run.json")
     run = json.loads(run_file.read_text())
     assert run["method"] == "3dpvnet" and run["source"] == str(tiny_checkpoints.resolve()) and len(run["code"]) == 12
     # complete, though estimated by another code: reused as it is
     run_file.write_text(json.dumps({**run, "code": "0" * 12}))
-    code, stdout, _ = _run(capsys, *argv)
-    assert code == 0 and "0 images estimated (8 already done)" in stdout and _rows(out) == reference
+    code, stdout, _ = run(capsys, *argv)
+    assert code == 0 and "0 images estimated (8 already done)" in stdout and rows(out) == reference
     # images left to do: refused, naming what differs
     lines = out.read_text().splitlines(keepends=True)
     out.write_text("".join(lines[:4]))
-    _fails(capsys, *argv, says=(CSV, f"code {'0' * 12} -> {run['code']}", "move it away"))
-    assert _rows(out) and set(_rows(out)) < set(reference)  # its whole images kept, nothing added
+    fails(capsys, *argv, says=(CSV, f"code {'0' * 12} -> {run['code']}", "move it away"))
+    assert rows(out) and set(rows(out)) < set(reference)  # its whole images kept, nothing added
     # another masks source likewise
     run_file.write_text(json.dumps(run))
-    _fails(capsys, *argv[:-1], "--masks", "plane", "--quiet", says=(CSV, "masks gt -> plane"))
-    assert _run(capsys, *argv)[0] == 0 and _rows(out) == reference  # the same run resumes
+    fails(capsys, *argv[:-1], "--masks", "plane", "--quiet", says=(CSV, "masks gt -> plane"))
+    assert run(capsys, *argv)[0] == 0 and rows(out) == reference  # the same run resumes
 
 
 def test_out_where_a_file_is(data, tiny_checkpoints, tmp_path, capsys):
     (tmp_path / "file").write_text("x")
-    _fails(capsys, *_estimate_args(data, tiny_checkpoints, tmp_path / "file" / CSV), says=("file",))
+    fails(capsys, *estimate_args(data, tiny_checkpoints, tmp_path / "file" / CSV), says=("file",))
 
 
 def test_targets_rule_is_the_evaluations(copy_of, tiny_checkpoints, tmp_path, capsys):
@@ -454,9 +394,9 @@ def test_targets_rule_is_the_evaluations(copy_of, tiny_checkpoints, tmp_path, ca
     targets = image_targets(dataset)
     assert (0, 2) not in targets and len(targets) == 7
     out = tmp_path / CSV
-    assert _run(capsys, *_estimate_args(ds, tiny_checkpoints, out))[0] == 0
+    assert run(capsys, *estimate_args(ds, tiny_checkpoints, out))[0] == 0
     assert {(r.scene_id, r.im_id) for r in read_results(out)} == set(targets)
-    assert _run(capsys, "evaluate", "--dataset", str(ds), "--results", str(out), "--metrics", "f1")[0] == 0
+    assert run(capsys, "evaluate", "--dataset", str(ds), "--results", str(out), "--metrics", "f1")[0] == 0
     result = json.loads(out.with_name(out.stem + "_eval.json").read_text())
     assert result["counts"]["targets"] == 7 and "visib_fract >= 0.1" in result["targets"]
     (ds / "test" / "000000" / "scene_gt_info.json").unlink()
@@ -478,16 +418,15 @@ def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_pat
 
     ds = generate_dataset(part_models, tmp_path / "part", SynthConfig(scenes=2, images=12, instances=1, distractors=1,
                                                                        distance_mm=(500.0, 700.0), seed=8))
-    argv = ["-m", "patchvote", *_estimate_args(ds, tiny_checkpoints, tmp_path / "full" / CSV, "--workers", "2")]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / "src"), str(REPO), *sys.path]), OMP_NUM_THREADS="1")
-    assert subprocess.run([sys.executable, *argv], env=env, cwd=REPO, capture_output=True, timeout=600).returncode == 0
-    full = _rows(tmp_path / "full" / CSV)
+    argv = ["-m", "patchvote", *estimate_args(ds, tiny_checkpoints, tmp_path / "full" / CSV, "--workers", "2")]
+    assert subprocess.run([sys.executable, *argv], env=ENV, cwd=REPO, capture_output=True, timeout=600).returncode == 0
+    full = rows(tmp_path / "full" / CSV)
     assert len({r[:2] for r in full}) == 24
     out = argv.index(str(tmp_path / "full" / CSV))
     for stop in ("SIGKILL to the group", "SIGTERM to the parent", "SIGKILL to the parent"):
         cut = tmp_path / stop.replace(" ", "-") / CSV
         argv[out] = str(cut)
-        proc = subprocess.Popen([sys.executable, *argv], env=env, cwd=REPO, start_new_session=True,
+        proc = subprocess.Popen([sys.executable, *argv], env=ENV, cwd=REPO, start_new_session=True,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         done = cut.with_name(CSV + ".done")
         deadline = time.time() + 300
@@ -509,5 +448,5 @@ def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_pat
             assert not any(map(alive, workers)), "workers outlived their parent"
         n = len(done.read_text().splitlines())
         assert 3 <= n < 24, f"{stop}: the run was not interrupted mid-way"
-        assert subprocess.run([sys.executable, *argv], env=env, cwd=REPO, capture_output=True, timeout=600).returncode == 0
-        assert _rows(cut) == full, stop  # no duplicate, none missing
+        assert subprocess.run([sys.executable, *argv], env=ENV, cwd=REPO, capture_output=True, timeout=600).returncode == 0
+        assert rows(cut) == full, stop  # no duplicate, none missing
