@@ -124,6 +124,9 @@ def _train(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="objects trained at once, one process and one thread each")
     p.add_argument("--ray-address", help="train the objects as tasks of a Ray cluster ('local' starts one here)")
     p.add_argument("--resume", action="store_true", help="continue interrupted objects; complete ones are kept")
+    p.add_argument("--model-scale", type=float, default=1.0,
+                   help="factor from the models' units to mm, applied to the meshes and models_info.json and recorded "
+                        "in the checkpoint (e.g. 1000 for models in metres; default 1: models in mm)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_train)
 
@@ -137,7 +140,9 @@ def _run_train(args) -> int:
     from patchvote.train.catalog import train_objects
 
     models = Path(args.models)
-    infos = load_models_info(models / "models_info.json")
+    if not args.model_scale > 0:
+        raise ConfigError(f"--model-scale: expected a positive factor to mm, got {args.model_scale:g}")
+    infos = load_models_info(models / "models_info.json", args.model_scale)
     if args.obj_id.strip() == "all":
         obj_ids = sorted(o for o in infos if (models / f"obj_{o:06d}.ply").is_file())
     else:
@@ -158,7 +163,8 @@ def _run_train(args) -> int:
         cfg = cfg.with_epochs(args.epochs)
     with _lock(args, args.out):
         runs = train_objects(models, infos, obj_ids, args.out, cfg, workers=args.workers, ray_address=args.ray_address,
-                             resume=args.resume, minutes=args.minutes, progress=not args.quiet)
+                             resume=args.resume, minutes=args.minutes, progress=not args.quiet,
+                             model_scale=args.model_scale)
     for r in runs:
         v = r.metrics.get("val_views") or r.metrics.get("val_model")
         if r.error:

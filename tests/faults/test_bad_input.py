@@ -27,7 +27,8 @@ from patchvote.config import Config
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.estimate import PatchVoteEstimator, Target
 from patchvote.runner import MethodSpec, estimate_dataset, image_targets
-from tests.faults.cli import CSV, ENV, REPO, estimate_args, fails, rows, run
+from tests.faults.cli import CSV, ENV, REPO, estimate_args, fails, rows
+from tests.faults.cli import run as run_cli
 from tests.procs import alive, children
 
 # --------------------------------------------------------------------------------------- exceptions
@@ -81,7 +82,7 @@ def test_estimate_frame_masks_01_0255_16bit_agree(data, tiny_checkpoints, tmp_pa
         cv2.imwrite(str(variants[name]), img)
     poses = {}
     for name, path in variants.items():
-        code, out, err = run(capsys, *_frame_args(f, tiny_checkpoints, "--out", str(tmp_path / f"{name}.json"),
+        code, out, err = run_cli(capsys, *_frame_args(f, tiny_checkpoints, "--out", str(tmp_path / f"{name}.json"),
                                                    mask=f"1:{path}"))
         assert code == 0, err
         poses[name] = json.loads((tmp_path / f"{name}.json").read_text())["poses"]
@@ -130,8 +131,8 @@ def test_estimate_frame_bad_inputs(data, tiny_checkpoints, tmp_path, capsys):
 @pytest.mark.parametrize("camera, says", [
     ({"depth_scale": 0}, ("camera.json", "depth_scale", "positive")),
     ({"depth_scale": -0.1}, ("camera.json", "depth_scale", "positive")),
-    ({"depth_scale": 1e-4}, ("mask.png", "x too near for its model", "depth_scale")),
-    ({"depth_scale": 100.0}, ("mask.png", "x too far for its model", "depth_scale")),
+    ({"depth_scale": 1e-4}, ("depth.png", "median 0.", "likely in metres", "depth_scale 0.1 would give mm")),
+    ({"depth_scale": 100.0}, ("depth.png", "likely in micrometres", "depth_scale 0.1 would give mm")),
     ({"fx": 0}, ("camera.json", "fx/fy", "positive focal lengths")),
     ({"fy": float("nan")}, ("camera.json", "fy", "finite number")),
     ({"cx": float("inf")}, ("camera.json", "cx", "finite number")),
@@ -269,7 +270,7 @@ def test_bad_frame_is_reported_and_retried_after_fixing(copy_of, tiny_checkpoint
     assert {(r[0], r[1]) for r in rows(out)} == {(r[0], r[1]) for r in reference} - {(0, 3), (0, 5)}
     depth.write_bytes(good)
     mask.write_bytes(good_mask)
-    code, stdout, err = run(capsys, *estimate_args(ds, tiny_checkpoints, out))
+    code, stdout, err = run_cli(capsys, *estimate_args(ds, tiny_checkpoints, out))
     assert code == 0, err
     assert "2 images estimated (6 already done)" in stdout
     assert rows(out) == reference
@@ -281,12 +282,13 @@ def test_depth_scale_off_by_1000_fails_the_images(copy_of, tiny_checkpoints, ref
     good = cams.read_text()
     cams.write_text(good.replace('"depth_scale": 0.1', '"depth_scale": 0.0001'))
     out = tmp_path / CSV
-    fails(capsys, *estimate_args(ds, tiny_checkpoints, out), says=("8 images not estimated", "x too near for its model", "depth_scale"))
+    fails(capsys, *estimate_args(ds, tiny_checkpoints, out), says=("8 images not estimated", "depth/000000.png", "likely in metres",
+                                                                       "depth_scale 0.1 would give mm"))
     assert read_results(out) == []
     cams.write_text(good.replace('"depth_scale": 0.1', '"depth_scale": 0'))
     fails(capsys, *estimate_args(ds, tiny_checkpoints, out), says=("scene_camera.json", "0.depth_scale", "positive"))
     cams.write_text(good)
-    assert run(capsys, *estimate_args(ds, tiny_checkpoints, out))[0] == 0
+    assert run_cli(capsys, *estimate_args(ds, tiny_checkpoints, out))[0] == 0
     assert rows(out) == reference
 
 
@@ -321,22 +323,22 @@ def test_segmentation_json_with_bad_rle(data, tiny_checkpoints, tmp_path, capsys
            says=("segm.json", "[0].segmentation", "summing to H*W = 307680"))
     assert not out.exists()
     write_segmentations(path, [Segmentation.from_mask(0, 0, 1, 0.9, m)])
-    assert run(capsys, *estimate_args(data, tiny_checkpoints, out, "--masks", str(path)))[0] == 0
+    assert run_cli(capsys, *estimate_args(data, tiny_checkpoints, out, "--masks", str(path)))[0] == 0
 
 
 def test_results_csv_resumption(data, tiny_checkpoints, reference, tmp_path, capsys):
     out = tmp_path / CSV
     done = out.with_name(CSV + ".done")
     argv = estimate_args(data, tiny_checkpoints, out)
-    assert run(capsys, *argv)[0] == 0
+    assert run_cli(capsys, *argv)[0] == 0
     # the CSV deleted, its record kept: everything is estimated again
     out.unlink()
-    code, stdout, _ = run(capsys, *argv)
+    code, stdout, _ = run_cli(capsys, *argv)
     assert code == 0 and "8 images estimated (0 already done)" in stdout and rows(out) == reference
     # the CSV replaced by an older, shorter copy: the images it lacks are estimated again
     lines = out.read_text().splitlines(keepends=True)
     out.write_text("".join(lines[:4]))
-    code, stdout, _ = run(capsys, *argv)
+    code, stdout, _ = run_cli(capsys, *argv)
     assert code == 0 and "5 images estimated (3 already done)" in stdout and rows(out) == reference
     # a CSV with a bad row: refused, untouched
     bad = "".join(lines[:3]) + "0,4,1,0.5,1 0 0,0 0 500,0.1\n" + "".join(lines[3:])
@@ -359,13 +361,13 @@ def test_results_csv_resumption(data, tiny_checkpoints, reference, tmp_path, cap
 def test_results_csv_of_another_run_is_not_resumed(data, tiny_checkpoints, reference, tmp_path, capsys):
     out = tmp_path / CSV
     argv = estimate_args(data, tiny_checkpoints, out)
-    assert run(capsys, *argv)[0] == 0
+    assert run_cli(capsys, *argv)[0] == 0
     run_file = out.with_name(CSV + ".run.json")
     run = json.loads(run_file.read_text())
     assert run["method"] == "3dpvnet" and run["source"] == str(tiny_checkpoints.resolve()) and len(run["code"]) == 12
     # complete, though estimated by another code: reused as it is
     run_file.write_text(json.dumps({**run, "code": "0" * 12}))
-    code, stdout, _ = run(capsys, *argv)
+    code, stdout, _ = run_cli(capsys, *argv)
     assert code == 0 and "0 images estimated (8 already done)" in stdout and rows(out) == reference
     # images left to do: refused, naming what differs
     lines = out.read_text().splitlines(keepends=True)
@@ -375,7 +377,7 @@ def test_results_csv_of_another_run_is_not_resumed(data, tiny_checkpoints, refer
     # another masks source likewise
     run_file.write_text(json.dumps(run))
     fails(capsys, *argv[:-1], "--masks", "plane", "--quiet", says=(CSV, "masks gt -> plane"))
-    assert run(capsys, *argv)[0] == 0 and rows(out) == reference  # the same run resumes
+    assert run_cli(capsys, *argv)[0] == 0 and rows(out) == reference  # the same run resumes
 
 
 def test_out_where_a_file_is(data, tiny_checkpoints, tmp_path, capsys):
@@ -394,9 +396,9 @@ def test_targets_rule_is_the_evaluations(copy_of, tiny_checkpoints, tmp_path, ca
     targets = image_targets(dataset)
     assert (0, 2) not in targets and len(targets) == 7
     out = tmp_path / CSV
-    assert run(capsys, *estimate_args(ds, tiny_checkpoints, out))[0] == 0
+    assert run_cli(capsys, *estimate_args(ds, tiny_checkpoints, out))[0] == 0
     assert {(r.scene_id, r.im_id) for r in read_results(out)} == set(targets)
-    assert run(capsys, "evaluate", "--dataset", str(ds), "--results", str(out), "--metrics", "f1")[0] == 0
+    assert run_cli(capsys, "evaluate", "--dataset", str(ds), "--results", str(out), "--metrics", "f1")[0] == 0
     result = json.loads(out.with_name(out.stem + "_eval.json").read_text())
     assert result["counts"]["targets"] == 7 and "visib_fract >= 0.1" in result["targets"]
     (ds / "test" / "000000" / "scene_gt_info.json").unlink()

@@ -128,9 +128,10 @@ def test_resume_after_kill_equals_uninterrupted(part_models, tmp_path):
 
 
 def test_ddp_two_processes(part_models, tmp_path):
-    """Both ranks end with identical weights (rank 0's are the checkpoint; BatchNorm running statistics,
-    buffers that each rank updates from its own last batch, are not compared); a second run into the
-    same folder stops every rank instead of leaving one blocked in an all-reduce."""
+    """Both ranks end with identical weights and BatchNorm running statistics (each rank updates them from
+    its own batches; they are averaged over the ranks at the end of every epoch), rank 0's are the
+    checkpoint; a second run into the same folder stops every rank instead of leaving one blocked in an
+    all-reduce."""
     torchrun = Path(sys.executable).with_name("torchrun")
     cfg = tiny(train={"epochs": 2})
     # the library entry point under torchrun (the CLI offers no tiny sizes); each rank also saves the
@@ -144,7 +145,7 @@ def test_ddp_two_processes(part_models, tmp_path):
             f"        super().__init__(*a, **k); nets.append(self)\n"
             f"loop.PatchVoteNet = Net\n"
             f"_train(Path({str(part_models)!r}), Path({str(tmp_path)!r}), tiny(train={{'epochs': 2}}))\n"
-            f"save_file({{k: v.detach().contiguous() for k, v in nets[-1].named_parameters()}}, "
+            f"save_file({{k: v.detach().contiguous() for k, v in nets[-1].state_dict().items()}}, "
             f"str(Path({str(tmp_path)!r}) / f\"rank{{os.environ['RANK']}}.safetensors\"))\n")
     script = tmp_path / "ddp_entry.py"
     script.write_text(code)
@@ -158,7 +159,7 @@ def test_ddp_two_processes(part_models, tmp_path):
     assert len((tmp_path / "obj_000001" / "metrics.jsonl").read_text().splitlines()) == 2
     ranks = [load_file(str(tmp_path / f"rank{r}.safetensors")) for r in (0, 1)]
     saved = load_file(str(tmp_path / "obj_000001" / "weights.safetensors"))
-    assert ranks[0].keys() == ranks[1].keys() and len(ranks[0]) > 10 and set(ranks[0]) <= set(saved)
+    assert ranks[0].keys() == ranks[1].keys() == saved.keys() and any("running_var" in k for k in saved)
     for k in ranks[0]:
         assert torch.equal(ranks[0][k], ranks[1][k]) and torch.equal(ranks[0][k], saved[k]), k
     again = subprocess.run(run + ["-m", "patchvote", *_tiny_args(part_models, tmp_path, 1)], env=env,

@@ -61,7 +61,7 @@ def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: 
         raise BopFormatError(models_dir / "models_info.json", f"no entry for object id(s) {missing}; it has {sorted(infos)}")
     out = {}
     for obj_id in tqdm(ids, desc=desc, unit="obj"):
-        mesh = load_model(models_dir / f"obj_{obj_id:06d}.ply")
+        mesh = load_model(models_dir / f"obj_{obj_id:06d}.ply", infos[obj_id])
         model = sampled_model(obj_id, mesh, infos[obj_id], dense_points, seed)
         out[obj_id] = (model, fit(model))
     return out

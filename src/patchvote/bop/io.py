@@ -25,7 +25,12 @@ __all__ = [
     "load_scene_camera", "save_scene_camera", "load_scene_gt", "save_scene_gt",
     "load_scene_gt_info", "save_scene_gt_info", "load_test_targets", "save_test_targets",
     "load_depth", "save_depth", "load_mask", "save_mask", "load_rgb", "save_rgb", "load_model",
+    "MODEL_DIAMETER_MM", "DEPTH_RANGE_MM", "likely_unit", "check_model_diameter",
 ]
+
+MODEL_DIAMETER_MM = (5.0, 5000.0)  # an object's diameter that a CAD model in mm plausibly has
+DEPTH_RANGE_MM = (50.0, 20000.0)  # the depth a camera plausibly measures
+UNITS = (("metres", 1000.0), ("centimetres", 10.0), ("0.1 mm", 0.1), ("micrometres", 0.001))  # name, x to mm
 
 
 # ---------------------------------------------------------------------------------------------- records
@@ -74,6 +79,16 @@ class ModelInfo:
                 T[:3, :3], T[:3, 3] = R, offset - R @ offset
                 cont.append(T)
         return np.stack([c @ d for d in disc for c in cont])
+
+    def scaled(self, s: float) -> "ModelInfo":
+        """The entry of the model scaled by ``s`` (lengths and symmetry offsets; rotations unchanged)."""
+        disc = []
+        for T in self.symmetries_discrete:
+            T = np.array(T, dtype=np.float64)
+            T[:3, 3] *= s
+            disc.append(T)
+        return ModelInfo(self.diameter * s, self.min * s, self.size * s, tuple(disc),
+                         tuple((axis, offset * s) for axis, offset in self.symmetries_continuous))
 
 
 @dataclass(frozen=True)
@@ -200,6 +215,28 @@ def _floats(a: np.ndarray) -> list[float]:
     return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
 
 
+def likely_unit(value_mm: float, limits: tuple[float, float], typical_mm: float) -> tuple[str, float] | None:
+    """The unit a length read as ``value_mm`` was more likely written in: of ``UNITS``, the one whose
+    factor brings it within ``limits`` (mm), nearest ``typical_mm`` on a log scale. Returns (name,
+    factor to mm), or None when none does."""
+    fits = [(abs(np.log(value_mm * f / typical_mm)), name, f) for name, f in UNITS
+            if value_mm > 0 and limits[0] <= value_mm * f <= limits[1]]
+    return min(fits)[1:] if fits else None
+
+
+def check_model_diameter(diameter: float, path: str | Path, field: str) -> None:
+    """Refuse a model diameter outside ``MODEL_DIAMETER_MM``: a model in other units than mm. Raises
+    BopFormatError naming the likely unit and the fix."""
+    lo, hi = MODEL_DIAMETER_MM
+    if lo <= diameter <= hi:
+        return
+    unit = likely_unit(diameter, MODEL_DIAMETER_MM, 100.0)
+    name, f = unit or ("other units than mm", lo / diameter if diameter < lo else hi / diameter)
+    raise BopFormatError(path, f"a diameter of {diameter:.3g} mm is implausible for an object (expected {lo:g} mm to "
+                               f"{hi / 1000:g} m): the model is likely in {name}" + (f" ({diameter * f:.3g} mm)" if unit else "")
+                         + f". Rescale the model and models_info.json to mm, or train with --model-scale {f:g}", field)
+
+
 # ------------------------------------------------------------------------------------------ camera.json
 def load_camera(path: str | Path) -> Camera:
     path = Path(path)
@@ -221,7 +258,9 @@ def save_camera(path: str | Path, cam: Camera) -> None:
 
 
 # ------------------------------------------------------------------------------------ models_info.json
-def load_models_info(path: str | Path) -> dict[int, ModelInfo]:
+def load_models_info(path: str | Path, scale: float = 1.0) -> dict[int, ModelInfo]:
+    """obj_id -> its entry, scaled by ``scale`` (a model in other units: the factor to mm), each
+    diameter checked to be plausible in mm (``check_model_diameter``)."""
     path = Path(path)
     out = {}
     for key, d in _mapping(load_json(path), path, "object ids to model info").items():
@@ -243,7 +282,8 @@ def load_models_info(path: str | Path) -> dict[int, ModelInfo]:
             if not isinstance(s, dict):
                 raise BopFormatError(path, "expected an object with 'axis' and 'offset'", w[:-1])
             cont.append((_array(s, "axis", path, w, 3), _array(s, "offset", path, w, 3)))
-        out[obj_id] = ModelInfo(diameter, mins, size, tuple(disc), tuple(cont))
+        out[obj_id] = ModelInfo(diameter, mins, size, tuple(disc), tuple(cont)).scaled(scale)
+        check_model_diameter(out[obj_id].diameter, path, f"{where}diameter")
     return out
 
 
@@ -394,7 +434,25 @@ def load_depth(path: str | Path, depth_scale: float, shape: tuple[int, int] | No
         raise BopFormatError(path, f"expected a single-channel 16-bit depth PNG, got {img.dtype} of shape {img.shape}")
     if shape is not None and img.shape != tuple(shape):
         raise BopFormatError(path, f"expected a depth image of shape {tuple(shape)}, got {img.shape}")
-    return img.astype(np.float32) * np.float32(depth_scale)
+    depth = img.astype(np.float32) * np.float32(depth_scale)
+    _check_depth_range(depth, depth_scale, path)
+    return depth
+
+
+def _check_depth_range(depth: np.ndarray, depth_scale: float, path: Path) -> None:
+    """Refuse a depth image whose valid pixels lie mostly outside ``DEPTH_RANGE_MM``: a depth_scale
+    that does not give mm. Names the likely unit and the depth_scale that would."""
+    valid = depth[depth > 0]
+    lo, hi = DEPTH_RANGE_MM
+    if valid.size == 0 or np.mean((valid >= lo) & (valid <= hi)) >= 0.5:
+        return
+    median = float(np.median(valid))
+    unit = likely_unit(median, DEPTH_RANGE_MM, 1000.0)
+    guess = (f"PNG value x depth_scale is likely in {unit[0]}, not mm: depth_scale {depth_scale * unit[1]:g} would "
+             f"give mm" if unit else "no depth_scale off by a power of ten fits")
+    raise BopFormatError(path, f"most valid depths lie outside {lo:g} mm - {hi / 1000:g} m (median {median:.3g} mm with "
+                               f"depth_scale {depth_scale:g}): {guess}; fix depth_scale in camera.json or "
+                               f"scene_camera.json (PNG value x depth_scale = mm)")
 
 
 def save_depth(path: str | Path, depth_mm: np.ndarray, depth_scale: float) -> None:
@@ -434,9 +492,22 @@ def save_rgb(path: str | Path, rgb: np.ndarray) -> None:
     _write_image(path, cv2.cvtColor(np.asarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR))
 
 
-def load_model(path: str | Path) -> Mesh:
-    """A BOP object model (PLY, mm, with normals and colours when present). Raises BopFormatError."""
+def load_model(path: str | Path, info: ModelInfo | None = None, scale: float = 1.0) -> Mesh:
+    """A BOP object model (PLY, mm, with normals and colours when present), its vertices scaled by
+    ``scale`` (a model in other units: the factor to mm). With ``info`` (its models_info entry, in mm),
+    the mesh's size must agree with its diameter. Raises BopFormatError."""
     try:
-        return load_mesh(path)
+        mesh = load_mesh(path)
     except MeshError as e:
         raise BopFormatError(path, str(e).split(": ", 1)[-1]) from None
+    if scale != 1.0:
+        mesh = Mesh(mesh.vertices * scale, mesh.faces, mesh.vertex_normals, mesh.vertex_colors)
+    if info is not None:
+        box = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))  # between 1 and sqrt(3) diameters
+        if not 0.2 * info.diameter <= box <= 5 * info.diameter:
+            ratio = box / info.diameter
+            raise BopFormatError(path, f"the mesh spans {box:.3g} mm ({ratio:.3g}x its models_info diameter "
+                                       f"{info.diameter:.3g} mm): the mesh and models_info.json are in different "
+                                       f"units; rescale the mesh to mm" + (f" (--model-scale {scale:g} is applied to both)"
+                                                                           if scale != 1.0 else ""))
+    return mesh

@@ -290,10 +290,12 @@ class _Generator:
             raise ConfigError(f"synth: unknown object id(s) {unknown} in --objects; {models_dir} has {available}")
         self.camera = io.load_camera(cfg.camera) if cfg.camera else LM_CAMERA
         check_K(self.camera.K, (self.camera.height, self.camera.width), where=str(cfg.camera or "LineMOD camera"))
-        self.meshes = {o: io.load_model(models_dir / f"obj_{o:06d}.ply") for o in self.obj_ids}
         info_path = models_dir / "models_info.json"
         known = io.load_models_info(info_path) if info_path.exists() else {}
+        self.meshes = {o: io.load_model(models_dir / f"obj_{o:06d}.ply", known.get(o)) for o in self.obj_ids}
         self.infos = {o: known.get(o) or compute_model_info(m) for o, m in self.meshes.items()}
+        for o in set(self.obj_ids) - set(known):  # sizes from the meshes themselves
+            io.check_model_diameter(self.infos[o].diameter, models_dir / f"obj_{o:06d}.ply", "diameter")
         self.bodies = {o: RestingBody(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
         shapes = _distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
         self.distractor_bodies = {k: RestingBody(m) for k, m in shapes.items()}

@@ -47,8 +47,9 @@ def _complete(folder: Path) -> bool:
 
 @dataclass(frozen=True)
 class TrainJob:
-    """One network to train: ``mesh`` (PLY, mm) of object ``obj_id`` (``info`` its models_info entry)
-    into ``out_root/obj_XXXXXX/`` with ``cfg``; ``label`` names its progress line."""
+    """One network to train: ``mesh`` (PLY, mm, or in the units ``model_scale`` converts to mm) of object
+    ``obj_id`` (``info`` its models_info entry, in mm) into ``out_root/obj_XXXXXX/`` with ``cfg``; ``label``
+    names its progress line."""
 
     mesh: Path
     obj_id: int
@@ -56,6 +57,7 @@ class TrainJob:
     out_root: Path
     cfg: Config
     label: str
+    model_scale: float = 1.0
 
 
 def _train_one(index: int, job: TrainJob, resume: bool, minutes: float | None, threads: int | None, events) -> ObjectRun:
@@ -74,7 +76,7 @@ def _train_one(index: int, job: TrainJob, resume: bool, minutes: float | None, t
     events.put((index, None, None, None))
     try:
         r = train(job.mesh, job.obj_id, job.info, job.out_root, job.cfg, resume=resume, progress=False, minutes=minutes,
-                  on_epoch=report)
+                  on_epoch=report, model_scale=job.model_scale)
         return ObjectRun(job.obj_id, r.folder, r.epochs, r.seconds, r.metrics)
     except PatchvoteError as e:
         return ObjectRun(job.obj_id, folder, 0, 0.0, {}, f"{type(e).__name__}: {e}")
@@ -82,10 +84,11 @@ def _train_one(index: int, job: TrainJob, resume: bool, minutes: float | None, t
 
 def train_objects(models: str | Path, infos: dict[int, ModelInfo], obj_ids: list[int], out_root: str | Path,
                   cfg: Config, workers: int = 1, ray_address: str | None = None, resume: bool = False,
-                  minutes: float | None = None, progress: bool = True) -> list[ObjectRun]:
-    """Train each of ``obj_ids`` (models/obj_XXXXXX.ply, ``infos`` its models_info) into
-    ``out_root/obj_XXXXXX/`` (``train_jobs``, one job per object)."""
-    jobs = [TrainJob(Path(models) / f"obj_{o:06d}.ply", o, infos[o], Path(out_root), cfg, f"train obj {o}") for o in obj_ids]
+                  minutes: float | None = None, progress: bool = True, model_scale: float = 1.0) -> list[ObjectRun]:
+    """Train each of ``obj_ids`` (models/obj_XXXXXX.ply, ``infos`` its models_info in mm, the meshes
+    scaled by ``model_scale``) into ``out_root/obj_XXXXXX/`` (``train_jobs``, one job per object)."""
+    jobs = [TrainJob(Path(models) / f"obj_{o:06d}.ply", o, infos[o], Path(out_root), cfg, f"train obj {o}", model_scale)
+            for o in obj_ids]
     return train_jobs(jobs, workers, ray_address, resume, minutes, progress)
 
 

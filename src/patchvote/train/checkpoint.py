@@ -29,13 +29,15 @@ FORMAT_VERSION = 1
 @dataclass(frozen=True)
 class CheckpointInfo:
     """What config.json records besides the configuration: the object (id, diameter mm, model-file
-    SHA-256, symmetry transforms (S, 4, 4) as nested lists) and the training epoch reached."""
+    SHA-256, symmetry transforms (S, 4, 4) as nested lists), the training epoch reached and the factor
+    to mm the source mesh was scaled by (``train --model-scale``; model.ply is the scaled mesh)."""
 
     obj_id: int
     diameter: float
     model_sha256: str
     symmetries: list
     epoch: int
+    model_scale: float = 1.0
 
 
 def checkpoint_dir(root: str | Path, obj_id: int) -> Path:
@@ -53,7 +55,7 @@ def save_checkpoint(folder: Path, net: PatchVoteNet, cfg: Config, info: Checkpoi
     atomic_write(folder / "weights.safetensors", lambda tmp: save_file(state, str(tmp), metadata={"format_version": str(FORMAT_VERSION)}))
     save_json(folder / "config.json", {"format_version": FORMAT_VERSION, "obj_id": info.obj_id, "diameter": info.diameter,
                                        "model_sha256": info.model_sha256, "symmetries": info.symmetries,
-                                       "epoch": info.epoch, "config": cfg.to_dict(),
+                                       "epoch": info.epoch, "model_scale": info.model_scale, "config": cfg.to_dict(),
                                        "noise_model": preset_parameters(cfg.data.noise)})
 
 
@@ -126,7 +128,10 @@ def _info(meta: dict, path: Path) -> CheckpointInfo:
         ok = False
     if not ok:
         raise bad("symmetries", "a list of finite 4x4 matrices")
-    return CheckpointInfo(integer("obj_id", 1), float(d), sha, syms, integer("epoch", -1))
+    scale = meta.get("model_scale", 1.0)  # absent from checkpoints written before the option
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale <= 0:
+        raise bad("model_scale", "a finite number > 0")
+    return CheckpointInfo(integer("obj_id", 1), float(d), sha, syms, integer("epoch", -1), float(scale))
 
 
 def save_resume(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optimizer, epoch: int) -> None:

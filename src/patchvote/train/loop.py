@@ -12,7 +12,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -21,10 +21,10 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from patchvote.bop.io import ModelInfo, atomic_write
+from patchvote.bop.io import ModelInfo, atomic_write, load_model
 from patchvote.config import Config
 from patchvote.errors import ConfigError, PatchvoteError
-from patchvote.geometry.mesh import load_mesh, sample_surface
+from patchvote.geometry.mesh import sample_surface
 from patchvote.geometry.rotations import rotation_angle
 from patchvote.model.net import PatchVoteNet
 from patchvote.synth.noise import preset_parameters
@@ -104,11 +104,12 @@ def _lr(cfg: Config, epoch: int) -> float:
 
 
 class _Trainer:
-    def __init__(self, mesh_path: Path, obj_id: int, info: ModelInfo, cfg: Config, device: torch.device, rank: int, world: int):
+    def __init__(self, mesh_path: Path, obj_id: int, info: ModelInfo, cfg: Config, device: torch.device, rank: int, world: int,
+                 model_scale: float = 1.0):
         self.cfg, self.device, self.rank, self.world = cfg, device, rank, world
         self.diameter = info.diameter
         self.r = cfg.patch.radius * info.diameter
-        self.mesh = load_mesh(mesh_path)
+        self.mesh = load_model(mesh_path, info, model_scale)
         self.symmetries = info.symmetry_transforms()
         rng = np.random.default_rng([cfg.train.seed, 1])
         pts = sample_surface(self.mesh, LOSS_POINTS, rng)[0]
@@ -199,6 +200,23 @@ class _Trainer:
                 "any_within_15deg_0.1d": float(np.mean(np.concatenate(good_any)))}
 
 
+def _average_buffers(net: torch.nn.Module, world: int) -> None:
+    """Average the floating-point buffers (BatchNorm running means and variances) over the DDP ranks:
+    each rank's are a moving average of its own batches since the last call, the same on every rank
+    then, so their mean is the moving average of the ranks' mean batch statistics."""
+    for b in net.buffers():
+        if b.is_floating_point():
+            dist.all_reduce(b)
+            b /= world
+
+
+def _write_ply(mesh, path: Path) -> None:
+    import open3d as o3d
+
+    if not o3d.io.write_triangle_mesh(str(path), mesh.to_open3d(), write_ascii=False, write_vertex_normals=True):
+        raise PatchvoteError(f"{path}: could not write the scaled model")
+
+
 def budget_epochs(budget_s: float, elapsed_s: float, epoch_s: float) -> int:
     """Epochs that fit a wall-clock budget, one of them done: ``elapsed_s`` spent so far (setup and
     the first epoch), ``epoch_s`` per further epoch, with a 5 % margin. Returns: at least 1."""
@@ -207,17 +225,19 @@ def budget_epochs(budget_s: float, elapsed_s: float, epoch_s: float) -> int:
 
 def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | Path, cfg: Config,
           resume: bool = False, progress: bool = True, minutes: float | None = None,
-          on_epoch: Callable[[dict], None] | None = None) -> TrainResult:
+          on_epoch: Callable[[dict], None] | None = None, model_scale: float = 1.0) -> TrainResult:
     """Train 3DPVNet for one object from its mesh alone, into ``out_root/obj_{obj_id:06d}/``.
 
-    Args: mesh_path: the object model (PLY, mm); info: its models_info entry (diameter, symmetries);
+    Args: mesh_path: the object model (PLY, mm, or in the units ``model_scale`` converts to mm); info:
+    its models_info entry in mm (diameter, symmetries; ``io.load_models_info(..., scale=model_scale)``);
     cfg: configuration; resume: continue from ``resume.safetensors`` if present (the configuration
     must equal the saved one, and so must the noise preset's parameters where the checkpoint records
     them); progress: show a progress bar; minutes: a wall-clock budget: after the
     first epoch the schedule is scaled to the epochs that fit (``Config.with_epochs``, saved with the
     checkpoint, so ``resume`` goes on with it), and training stops early if epochs slow down; a
     resumed run counts the time already logged (its clock, and so its budget, goes on);
-    on_epoch: called with each epoch's log line (rank 0).
+    on_epoch: called with each epoch's log line (rank 0); model_scale: the mesh's factor to mm, recorded
+    in the checkpoint, whose model.ply is then the scaled mesh (what estimation uses).
     Returns: TrainResult. Launched by torchrun (WORLD_SIZE > 1), trains with DDP; rank 0 writes.
     """
     start = time.perf_counter()
@@ -236,24 +256,30 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
             cfg = cfg.with_epochs(saved.train.epochs)
         if saved != cfg:
             raise ConfigError(f"{cfg_file}: the saved configuration differs from the requested one; resume with the same options")
+        if meta.get("model_scale", 1.0) != model_scale:
+            raise ConfigError(f"{cfg_file}: trained with --model-scale {meta.get('model_scale', 1.0):g}, resumed with "
+                              f"{model_scale:g}; resume with the same scale")
         noise = preset_parameters(cfg.data.noise)
         if meta.get("noise_model", noise) != noise:  # a checkpoint without the record is taken as it is
             raise ConfigError(f"{cfg_file}: its views were rendered with other parameters of the noise preset "
                               f"'{cfg.data.noise}' than this version's; train into another --out")
     torch.manual_seed(cfg.train.seed)
-    trainer = _Trainer(Path(mesh_path), obj_id, info, cfg, device, rank, world)
+    trainer = _Trainer(Path(mesh_path), obj_id, info, cfg, device, rank, world, model_scale)
     net = training_network(cfg, device)
     optimizer = training_optimizer(net, cfg)
     first = 0
     if resume and (folder / "resume.safetensors").exists():
         first = load_resume(folder, net, optimizer) + 1
-    model = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
-    ckpt = CheckpointInfo(obj_id, info.diameter, file_sha256(mesh_path), trainer.symmetries.tolist(), first - 1)
+    # Each rank's BatchNorm statistics follow its own batches, averaged over the ranks after each epoch.
+    model = torch.nn.parallel.DistributedDataParallel(net, broadcast_buffers=False) if world > 1 else net
     writer = None
     if rank == 0:
         folder.mkdir(parents=True, exist_ok=True)
-        if not (folder / "model.ply").exists():  # the checkpoint carries its CAD model (ICP, scoring)
-            atomic_write(folder / "model.ply", lambda tmp: shutil.copyfile(mesh_path, tmp))
+        if not (folder / "model.ply").exists():  # the checkpoint carries its CAD model in mm (ICP, scoring)
+            atomic_write(folder / "model.ply", lambda tmp: shutil.copyfile(mesh_path, tmp) if model_scale == 1.0
+                         else _write_ply(trainer.mesh, tmp))
+        ckpt = CheckpointInfo(obj_id, info.diameter, file_sha256(folder / "model.ply"), trainer.symmetries.tolist(),
+                              first - 1, model_scale)
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(folder / "tensorboard"), purge_step=first)
@@ -283,6 +309,8 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
             net.wnff.generator = gen
         net.train()
         losses = [trainer.step(net, model, optimizer, b, epoch) for b in trainer.epoch_batches(epoch)]
+        if world > 1:
+            _average_buffers(net, world)
         if rank == 0:
             val = trainer.validate(net, trainer.val_batches)
             val_model = trainer.validate(net, trainer.val_model)
@@ -300,7 +328,7 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
             with open(log_path, "a") as f:
                 f.write(json.dumps(last) + "\n")
             save_resume(folder, net, optimizer, epoch)
-            save_checkpoint(folder, net, cfg, CheckpointInfo(ckpt.obj_id, ckpt.diameter, ckpt.model_sha256, ckpt.symmetries, epoch))
+            save_checkpoint(folder, net, cfg, replace(ckpt, epoch=epoch))
             writer.add_scalar("loss/train", last["train_loss"], epoch)
             for name, v in (("views", val), ("model", val_model)):
                 for key, x in v.items():
