@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"patchvote {args.command}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a read-only or full disk, a folder where a file should be, ...
-        where = f"{e.filename}: " if e.filename else ""
+        where = e.filename or getattr(args, "out", None)  # a failed write names no file: the output's
+        where = f"{where}: " if where else ""
         print(f"patchvote {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -292,6 +292,7 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     n_rows = 0
     bar = tqdm(total=len(jobs), desc=f"estimate {spec.method}", unit="image", disable=not progress)
     timings = timings_path(out_csv)
+    _drop_torn_line(timings)
     failed: list[tuple[int, int, str]] = []
     for scene_id, im_id, rows, sk, times, failure in _run(jobs, init, workers, ray_address):
         bar.update(1)
@@ -352,6 +353,17 @@ def read_timings(out_csv: str | Path) -> dict[tuple[int, int], list[dict]]:
             continue
         out[(int(d["scene_id"]), int(d["im_id"]))] = d["targets"]
     return out
+
+
+def _drop_torn_line(path: Path) -> None:
+    """Cut a log file after its last newline (a run killed mid-line, a full disk), so that lines
+    appended next stay whole."""
+    if not path.exists():
+        return
+    with open(path, "rb+") as fh:
+        data = fh.read()
+        if data and not data.endswith(b"\n"):
+            fh.truncate(data.rfind(b"\n") + 1)
 
 
 def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:

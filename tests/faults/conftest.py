@@ -1,5 +1,5 @@
-"""The dataset the fault tests break: 8 noisy frames of the test part, and the rows of an
-uninterrupted run on it (the tiny network of tests/conftest.py)."""
+"""The datasets the fault tests break: 8 (and 24) noisy frames of the test part, and the rows of an
+uninterrupted run on the 8 (the tiny network of tests/conftest.py)."""
 from __future__ import annotations
 
 import shutil
@@ -19,6 +19,15 @@ def data(part_models, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("bad") / "part"
     return generate_dataset(part_models, out, SynthConfig(scenes=1, images=8, instances=1, distractors=1,
                                                           distance_mm=(500.0, 700.0), seed=5))
+
+
+@pytest.fixture(scope="session")
+def data24(part_models, tmp_path_factory) -> Path:
+    """24 frames in two scenes, for runs to be interrupted mid-way."""
+    from patchvote.synth.scenes import SynthConfig, generate_dataset
+
+    return generate_dataset(part_models, tmp_path_factory.mktemp("long") / "part",
+                            SynthConfig(scenes=2, images=12, instances=1, distractors=1, distance_mm=(500.0, 700.0), seed=8))
 
 
 @pytest.fixture(scope="session")

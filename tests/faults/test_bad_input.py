@@ -415,11 +415,8 @@ def test_bench_results_page_defaults_inside_out():
 
 
 # ------------------------------------------------------------------------------------- kill, resume
-def test_kill_workers_mid_run_then_resume(part_models, tiny_checkpoints, tmp_path):
-    from patchvote.synth.scenes import SynthConfig, generate_dataset
-
-    ds = generate_dataset(part_models, tmp_path / "part", SynthConfig(scenes=2, images=12, instances=1, distractors=1,
-                                                                       distance_mm=(500.0, 700.0), seed=8))
+def test_kill_workers_mid_run_then_resume(data24, tiny_checkpoints, tmp_path):
+    ds = data24
     argv = ["-m", "patchvote", *estimate_args(ds, tiny_checkpoints, tmp_path / "full" / CSV, "--workers", "2")]
     assert subprocess.run([sys.executable, *argv], env=ENV, cwd=REPO, capture_output=True, timeout=600).returncode == 0
     full = rows(tmp_path / "full" / CSV)
