@@ -5,12 +5,15 @@ least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; i
 tight box, its label the object's class index. Augmentation: colour jitter (brightness, contrast,
 saturation) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
 learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
-(atomically) after every epoch, and when training is interrupted (Ctrl-C) or reaches its time limit;
-``resume`` continues from it, mid-epoch if need be.
+(atomically) after every epoch, and when training is interrupted (Ctrl-C, SIGTERM) or reaches its time
+limit; ``resume`` continues from it, mid-epoch if need be. Every random draw of a step (augmentation,
+torchvision's box samplers) derives from (seed, step) alone, and an interruption is held back while the
+optimiser updates the weights, so a run resumed from any checkpoint ends where an uninterrupted one does.
 """
 from __future__ import annotations
 
 import logging
+import signal
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -142,6 +145,7 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
     else:
         if config is None:
             raise ConfigError("a network configuration is needed to start training")
+        torch.manual_seed(opt.seed)  # the layers initialised at random
         model = build_model(config)
         log.info("starting from %s", initialise(model, config, weights))
         optimizer = _optimizer(model, opt)
@@ -154,11 +158,9 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
     items = [(f.scene_id, f.im_id) for f in dataset.frames(scene_ids, load_rgb=False, load_masks=False)]
     if not items:
         raise ConfigError(f"{dataset.root / dataset.split}: no frames to train on")
-    torch.manual_seed(state.seed + state.step)  # torchvision's RPN / RoI samplers use the global generator
     model.train()
     start = time.monotonic()
     for epoch in range(state.epoch, opt.epochs):
-        gen = torch.Generator().manual_seed(state.seed * 100003 + epoch * 1009 + state.epoch_images)
         order = torch.randperm(len(items), generator=torch.Generator().manual_seed(state.seed * 100003 + epoch)).tolist()
         order = order[state.epoch_images:]  # a resumed epoch goes on with the images not yet seen
         batches = [order[i:i + opt.batch] for i in range(0, len(order), opt.batch)]
@@ -166,6 +168,9 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
         running = None
         try:
             for idx in bar:
+                draw = 2 * (state.seed * 100003 + state.step)
+                gen = torch.Generator().manual_seed(draw)
+                torch.manual_seed(draw + 1)  # torchvision's RPN / RoI samplers use the global generator
                 images, targets = [], []
                 for i in idx:
                     frame = dataset.frame(*items[i])
@@ -185,8 +190,12 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-                optimizer.step()
-                state = replace(state, step=state.step + 1, epoch_images=state.epoch_images + len(idx))
+                held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+                try:  # the weights and the step count saved on an interruption agree
+                    optimizer.step()
+                    state = replace(state, step=state.step + 1, epoch_images=state.epoch_images + len(idx))
+                finally:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, held)
                 running = loss.item() if running is None else 0.9 * running + 0.1 * loss.item()
                 bar.set_postfix(loss=f"{running:.3f}", mask=f"{losses['loss_mask'].item():.3f}")
                 if opt.time_limit_s is not None and time.monotonic() - start > opt.time_limit_s:
