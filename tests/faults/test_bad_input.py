@@ -255,7 +255,7 @@ def test_config_round_trip_and_types():
 
 
 # ---------------------------------------------------------------------------- dataset-level estimate
-def test_bad_frame_is_reported_and_retried_after_fixing(copy_of, tiny_checkpoints, reference, tmp_path, capsys):
+def test_bad_or_missing_file_is_reported_and_retried_after_fixing(copy_of, tiny_checkpoints, reference, tmp_path, capsys):
     ds = copy_of()
     depth = ds / "test" / "000000" / "depth" / "000003.png"
     good = depth.read_bytes()
@@ -263,16 +263,23 @@ def test_bad_frame_is_reported_and_retried_after_fixing(copy_of, tiny_checkpoint
     mask = ds / "test" / "000000" / "mask_visib" / "000005_000000.png"
     good_mask = mask.read_bytes()
     mask.write_text("not a png")
+    gone = {p: p.read_bytes() for p in (ds / "test" / "000000" / "depth" / "000001.png",
+                                          ds / "test" / "000000" / "mask_visib" / "000006_000000.png")}
+    for p in gone:
+        p.unlink()
     out = tmp_path / CSV
     err = fails(capsys, *estimate_args(ds, tiny_checkpoints, out),
-                 says=("2 images not estimated", "000003.png: not a readable image", "000005_000000.png"))
-    assert "scene 0 image 3" in err and "scene 0 image 5" in err
-    assert {(r[0], r[1]) for r in rows(out)} == {(r[0], r[1]) for r in reference} - {(0, 3), (0, 5)}
+                says=("4 images not estimated", "000003.png: not a readable image", "000005_000000.png",
+                      "depth/000001.png: depth image not found", "mask_visib/000006_000000.png: mask file not found"))
+    assert all(f"scene 0 image {i}:" in err for i in (1, 3, 5, 6))
+    assert {(r[0], r[1]) for r in rows(out)} == {(r[0], r[1]) for r in reference} - {(0, 1), (0, 3), (0, 5), (0, 6)}
     depth.write_bytes(good)
     mask.write_bytes(good_mask)
+    for p, b in gone.items():
+        p.write_bytes(b)
     code, stdout, err = run_cli(capsys, *estimate_args(ds, tiny_checkpoints, out))
     assert code == 0, err
-    assert "2 images estimated (6 already done)" in stdout
+    assert "4 images estimated (4 already done)" in stdout
     assert rows(out) == reference
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from patchvote.bop.dataset import BopDataset, Frame
-from patchvote.errors import ConfigError, EstimationError
+from patchvote.errors import BopFormatError, ConfigError, EstimationError
 from patchvote.segment.coco import Segmentation, read_segmentations
 from patchvote.segment.maskrcnn import load_segmenter, missing_input, predict
 from patchvote.segment.plane import PlaneParams, expected_instances, segment_plane
@@ -69,9 +69,14 @@ def _ranked(dets: list[Detection]) -> list[Detection]:
 
 
 class GtMasks(MaskSource):
-    """The ground-truth visible masks (``mask_visib``) of the frame's annotated instances, score 1."""
+    """The ground-truth visible masks (``mask_visib``) of the frame's annotated instances, score 1. A
+    missing mask file is an error of the frame's input (BopFormatError; the image is not done), not a
+    target without a pose; ``dataset`` names its path."""
 
     name = "gt"
+
+    def __init__(self, dataset: BopDataset | None = None):
+        self.dataset = dataset
 
     def masks(self, frame: Frame, obj_ids, counts=None) -> list[Detection]:
         wanted = set(obj_ids)
@@ -80,8 +85,10 @@ class GtMasks(MaskSource):
             if inst.obj_id not in wanted:
                 continue
             if inst.mask_visib is None:
-                raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no mask_visib file for "
-                                      f"ground-truth instance {inst.gt_id}")
+                name = Path(f"{frame.scene_id:06d}", "mask_visib", f"{frame.im_id:06d}_{inst.gt_id:06d}.png")
+                where = self.dataset.scene_dir(frame.scene_id).parent / name if self.dataset else name
+                raise BopFormatError(where, f"mask file not found (ground-truth instance {inst.gt_id} of "
+                                            f"scene {frame.scene_id} image {frame.im_id})")
             if inst.mask_visib.any():
                 out.append(Detection(inst.obj_id, inst.mask_visib, 1.0))
         return out
@@ -207,7 +214,7 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
     Raises ConfigError for an unknown spec, CheckpointError / BopFormatError for unreadable files."""
     kw = {} if score_threshold is None else {"score_threshold": score_threshold}
     if spec == "gt":
-        return GtMasks()
+        return GtMasks(dataset)
     if spec == "plane" or spec.startswith("plane:"):
         head, _, rest = spec.partition(":")
         items = [x for x in rest.split(",") if x.strip()]
