@@ -36,6 +36,7 @@ __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "targ
 
 log = logging.getLogger(__name__)
 METHODS = ("3dpvnet", "ppf", "fpfh")
+RAY_RETRIES = 3  # restarts of a Ray worker that died, and retries of the image it was estimating
 
 
 @dataclass(frozen=True)
@@ -376,7 +377,9 @@ def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
         ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
                  include_dashboard=False, log_to_driver=False)
         n = max(1, workers)
-        pool = ActorPool([ray.remote(num_cpus=1)(_RayWorker).remote(*init, 1) for _ in range(n)])
+        # A worker that dies (a node lost, a process killed) is restarted and its image estimated again.
+        worker = ray.remote(num_cpus=1, max_restarts=RAY_RETRIES, max_task_retries=RAY_RETRIES)(_RayWorker)
+        pool = ActorPool([worker.remote(*init, 1) for _ in range(n)])
         yield from pool.map_unordered(lambda actor, job: actor.work.remote(job), jobs)
         return
     if workers <= 1:  # in this process, whose state estimate_dataset prepared
