@@ -36,3 +36,7 @@ class ConfigError(PatchvoteError):
 
 class EstimationError(PatchvoteError):
     """A single pose-estimation target cannot be processed (empty mask, invalid depth, ...)."""
+
+
+class OutputLocked(PatchvoteError):
+    """Another run is writing the output: its lock (``patchvote.lock``) is held."""

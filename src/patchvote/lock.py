@@ -18,20 +18,16 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-from patchvote.errors import PatchvoteError
+from patchvote.errors import OutputLocked
 
-__all__ = ["OutputLocked", "lock_path", "output_lock"]
+__all__ = ["lock_path", "output_lock"]
 
 log = logging.getLogger(__name__)
 
 
-class OutputLocked(PatchvoteError):
-    """Another run is writing the output (its lock is held)."""
-
-
 def lock_path(output: str | Path) -> Path:
-    """The lock file of an output: ``OUT.lock`` beside it."""
-    output = Path(output)
+    """The lock file of an output: ``OUT.lock`` beside it (``--out .`` too: beside the folder)."""
+    output = Path(os.path.abspath(output))
     return output.with_name(output.name + ".lock")
 
 

@@ -380,7 +380,11 @@ def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
         # A worker that dies (a node lost, a process killed) is restarted and its image estimated again.
         worker = ray.remote(num_cpus=1, max_restarts=RAY_RETRIES, max_task_retries=RAY_RETRIES)(_RayWorker)
         pool = ActorPool([worker.remote(*init, 1) for _ in range(n)])
-        yield from pool.map_unordered(lambda actor, job: actor.work.remote(job), jobs)
+        try:
+            yield from pool.map_unordered(lambda actor, job: actor.work.remote(job), jobs)
+        except ray.exceptions.RayActorError as e:  # died more often than it is restarted
+            raise PatchvoteError(f"a Ray worker died more than {RAY_RETRIES} times ({e.__class__.__name__}); the images "
+                                 f"estimated are kept: re-run to estimate the rest") from None
         return
     if workers <= 1:  # in this process, whose state estimate_dataset prepared
         for job in jobs:

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from patchvote.lock import OutputLocked, lock_path, output_lock
+from patchvote.errors import OutputLocked
+from patchvote.lock import lock_path, output_lock
 from tests.faults.cli import CSV, cli, estimate_args, lines, rows, start, wait_until
 
 

@@ -28,6 +28,7 @@ from patchvote.geometry.mesh import sample_surface
 from patchvote.geometry.rotations import rotation_angle
 from patchvote.model.net import PatchVoteNet
 from patchvote.synth.noise import preset_parameters
+from patchvote.synth.objects import write_model
 from patchvote.train import data
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_resume, save_checkpoint, save_resume
 from patchvote.train.loss import hypotheses_loss, point_matching_distances
@@ -210,13 +211,6 @@ def _average_buffers(net: torch.nn.Module, world: int) -> None:
             b /= world
 
 
-def _write_ply(mesh, path: Path) -> None:
-    import open3d as o3d
-
-    if not o3d.io.write_triangle_mesh(str(path), mesh.to_open3d(), write_ascii=False, write_vertex_normals=True):
-        raise PatchvoteError(f"{path}: could not write the scaled model")
-
-
 def budget_epochs(budget_s: float, elapsed_s: float, epoch_s: float) -> int:
     """Epochs that fit a wall-clock budget, one of them done: ``elapsed_s`` spent so far (setup and
     the first epoch), ``epoch_s`` per further epoch, with a 5 % margin. Returns: at least 1."""
@@ -276,8 +270,10 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     if rank == 0:
         folder.mkdir(parents=True, exist_ok=True)
         if not (folder / "model.ply").exists():  # the checkpoint carries its CAD model in mm (ICP, scoring)
-            atomic_write(folder / "model.ply", lambda tmp: shutil.copyfile(mesh_path, tmp) if model_scale == 1.0
-                         else _write_ply(trainer.mesh, tmp))
+            if model_scale == 1.0:
+                atomic_write(folder / "model.ply", lambda tmp: shutil.copyfile(mesh_path, tmp))
+            else:
+                write_model(folder / "model.ply", trainer.mesh)
         ckpt = CheckpointInfo(obj_id, info.diameter, file_sha256(folder / "model.ply"), trainer.symmetries.tolist(),
                               first - 1, model_scale)
         from torch.utils.tensorboard import SummaryWriter
