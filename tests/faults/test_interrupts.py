@@ -13,7 +13,9 @@ from safetensors.torch import load_file
 
 from tests.faults.cli import cli, lines, start, wait_until
 
-STOPS = [("SIGTERM", 130), ("SIGKILL", -signal.SIGKILL)]
+# SIGKILL resumes from the last saved epoch, SIGTERM from where the run stopped; the former is also
+# tested for train through the library (tests/train), so its CLI runs are among the slow tests.
+STOPS = [("SIGTERM", 130), pytest.param("SIGKILL", -signal.SIGKILL, marks=pytest.mark.slow)]
 
 
 def _same_weights(a: Path, b: Path) -> None:
@@ -101,7 +103,7 @@ def test_segment_train_stopped_then_resumed_equals_uninterrupted(segment_referen
     ("weights.safetensors", lambda b: b[: len(b) // 2], "weights.safetensors: not a readable safetensors file"),
     ("optimizer.safetensors", lambda b: b[: len(b) // 2], "optimizer.safetensors: not a readable safetensors file"),
     ("config.json", lambda b: b[:40], "config.json: not valid JSON"),
-])
+], ids=["garbage weights", "truncated weights", "truncated optimiser state", "truncated config"])
 def test_segment_train_resume_from_a_corrupt_checkpoint(segment_reference, tmp_path, file, damage, says):
     argv, ref = segment_reference
     out = tmp_path / "ck"
