@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"patchvote {args.command}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a read-only or full disk, a folder where a file should be, ...
-        where = f"{e.filename}: " if e.filename else ""
+        where = e.filename or getattr(args, "out", None)  # a failed write names no file: the output's
+        where = f"{where}: " if where else ""
         print(f"patchvote {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -95,6 +96,15 @@ def main(argv: list[str] | None = None) -> int:
 
 def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
+
+
+def _lock(args, output: str):
+    """The exclusive lock of a command's output (``patchvote.lock``), recording its command line."""
+    import shlex
+
+    from patchvote.lock import output_lock
+
+    return output_lock(output, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
 
 
 # ------------------------------------------------------------------------------------------------ train
@@ -121,6 +131,9 @@ def _train(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="objects trained at once, one process and one thread each")
     p.add_argument("--ray-address", help="train the objects as tasks of a Ray cluster ('local' starts one here)")
     p.add_argument("--resume", action="store_true", help="continue interrupted objects; complete ones are kept")
+    p.add_argument("--model-scale", type=float, default=1.0,
+                   help="factor from the models' units to mm, applied to the meshes and models_info.json and recorded "
+                        "in the checkpoint (e.g. 1000 for models in metres; default 1: models in mm)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_train)
 
@@ -134,7 +147,9 @@ def _run_train(args) -> int:
     from patchvote.train.catalog import train_objects
 
     models = Path(args.models)
-    infos = load_models_info(models / "models_info.json")
+    if not args.model_scale > 0:
+        raise ConfigError(f"--model-scale: expected a positive factor to mm, got {args.model_scale:g}")
+    infos = load_models_info(models / "models_info.json", args.model_scale)
     if args.obj_id.strip() == "all":
         obj_ids = sorted(o for o in infos if (models / f"obj_{o:06d}.ply").is_file())
     else:
@@ -153,8 +168,10 @@ def _run_train(args) -> int:
         net=pick(fusion=args.fusion, rotation=args.rotation, hypotheses=args.hypotheses), patch=pick(neighbours=args.neighbours))
     if args.epochs is not None:
         cfg = cfg.with_epochs(args.epochs)
-    runs = train_objects(models, infos, obj_ids, args.out, cfg, workers=args.workers, ray_address=args.ray_address,
-                         resume=args.resume, minutes=args.minutes, progress=not args.quiet)
+    with _lock(args, args.out):
+        runs = train_objects(models, infos, obj_ids, args.out, cfg, workers=args.workers, ray_address=args.ray_address,
+                             resume=args.resume, minutes=args.minutes, progress=not args.quiet,
+                             model_scale=args.model_scale)
     for r in runs:
         v = r.metrics.get("val_views") or r.metrics.get("val_model")
         if r.error:
@@ -340,8 +357,9 @@ def _segment_train(args) -> int:
         raise ConfigError(f"--minutes: expected a positive number, got {args.minutes}")
     opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed,
                         time_limit_s=None if args.minutes is None else 60 * args.minutes)
-    state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,
-                            scene_ids=args.scenes)
+    with _lock(args, args.out):
+        state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,
+                                scene_ids=args.scenes)
     print(f"checkpoint {args.out}: {state.epoch} epochs, {state.step} steps")
     return 0
 
@@ -400,8 +418,9 @@ def _run_estimate(args) -> int:
         raise ConfigError(f"--workers: expected at least 1, got {args.workers}")
     spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None, tuple(args.set))
     masks = _plane_spec(args) if args.masks == "plane" else args.masks
-    s = estimate_dataset(args.dataset, spec, masks, args.out, args.split, args.targets, args.workers,
-                         args.ray_address, progress=not args.quiet, instances=args.instances)
+    with _lock(args, args.out):
+        s = estimate_dataset(args.dataset, spec, masks, args.out, args.split, args.targets, args.workers,
+                             args.ray_address, progress=not args.quiet, instances=args.instances)
     print(f"{args.out}: {s.images - len(s.failed)} images estimated ({s.skipped_images} already done), {s.estimates} "
           f"poses, {len(s.skips)} targets without a pose, {s.seconds:.1f} s")
     reasons: dict[str, int] = {}
@@ -651,6 +670,8 @@ def _run_bench(args) -> int:
     cfg = BenchConfig(args.models, args.out, tuple(args.objects) if args.objects else None, args.frames, args.epochs,
                       tuple(m.strip() for m in args.methods.split(",") if m.strip()), args.ablations,
                       tuple(args.k_sweep) if args.k_sweep else None, args.ablation_object, args.tiny,
-                      args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes, tuple(args.set))
-    run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
+                      args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes,
+                      tuple(args.set))
+    with _lock(args, args.out):
+        run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
     return 0

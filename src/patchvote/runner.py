@@ -37,6 +37,7 @@ __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "esti
 
 log = logging.getLogger(__name__)
 METHODS = ("3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
+RAY_RETRIES = 3  # restarts of a Ray worker that died, and retries of the image it was estimating
 
 
 @dataclass(frozen=True)
@@ -296,6 +297,7 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     n_rows = 0
     bar = tqdm(total=len(jobs), desc=f"estimate {spec.method}", unit="image", disable=not progress)
     timings = timings_path(out_csv)
+    _drop_torn_line(timings)
     failed: list[tuple[int, int, str]] = []
     for scene_id, im_id, rows, sk, times, failure in _run(jobs, init, workers, ray_address):
         bar.update(1)
@@ -359,6 +361,17 @@ def read_timings(out_csv: str | Path) -> dict[tuple[int, int], list[dict]]:
     return out
 
 
+def _drop_torn_line(path: Path) -> None:
+    """Cut a log file after its last newline (a run killed mid-line, a full disk), so that lines
+    appended next stay whole."""
+    if not path.exists():
+        return
+    with open(path, "rb+") as fh:
+        data = fh.read()
+        if data and not data.endswith(b"\n"):
+            fh.truncate(data.rfind(b"\n") + 1)
+
+
 def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
     if not jobs:
         return
@@ -369,8 +382,14 @@ def _run(jobs, init, workers: int, ray_address: str | None) -> Iterator:
         ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
                  include_dashboard=False, log_to_driver=False)
         n = max(1, workers)
-        pool = ActorPool([ray.remote(num_cpus=1)(_RayWorker).remote(*init, 1) for _ in range(n)])
-        yield from pool.map_unordered(lambda actor, job: actor.work.remote(job), jobs)
+        # A worker that dies (a node lost, a process killed) is restarted and its image estimated again.
+        worker = ray.remote(num_cpus=1, max_restarts=RAY_RETRIES, max_task_retries=RAY_RETRIES)(_RayWorker)
+        pool = ActorPool([worker.remote(*init, 1) for _ in range(n)])
+        try:
+            yield from pool.map_unordered(lambda actor, job: actor.work.remote(job), jobs)
+        except ray.exceptions.RayActorError as e:  # died more often than it is restarted
+            raise PatchvoteError(f"a Ray worker died more than {RAY_RETRIES} times ({e.__class__.__name__}); the images "
+                                 f"estimated are kept: re-run to estimate the rest") from None
         return
     if workers <= 1:  # in this process, whose state estimate_dataset prepared
         for job in jobs:
