@@ -310,6 +310,16 @@ def _segment(sub) -> None:
     q.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
     q.add_argument("--score-threshold", type=float, default=0.5, help="drop detections scoring below (default 0.5)")
     q.set_defaults(run=_segment_predict)
+    e = seg.add_parser("evaluate", help="score a BOP/COCO segmentation JSON against a dataset's ground truth: "
+                                        "AP50, AP 0.50:0.95, top-1 recall, mask IoU per object")
+    e.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, scene_gt.json, scene_gt_info.json)")
+    e.add_argument("--detections", required=True, help="results file of `segment predict` (BOP/COCO segmentation JSON)")
+    e.add_argument("--models", help="BOP models folder for the rendered GT masks (default: DATASET/models)")
+    e.add_argument("--split", default="test")
+    e.add_argument("--min-visib", type=float, default=0.1, help="ground truths less visible are ignore regions (default 0.1)")
+    e.add_argument("--out", help="report JSON to write")
+    e.add_argument("--plot", help="PNG of precision and recall against the score threshold")
+    e.set_defaults(run=_segment_evaluate)
 
 
 def _segment_train(args) -> int:
@@ -349,6 +359,30 @@ def _segment_predict(args) -> int:
         raise ConfigError(f"--score-threshold: expected a value in [0, 1], got {args.score_threshold}")
     n = predict_dataset(BopDataset(args.dataset, args.split), args.checkpoint, args.out, args.score_threshold, args.scenes)
     print(f"{args.out}: {n} detections")
+    return 0
+
+
+def _segment_evaluate(args) -> int:
+    from pathlib import Path
+
+    from patchvote.bop import io
+    from patchvote.bop.dataset import BopDataset
+    from patchvote.errors import ConfigError
+    from patchvote.segment import evaluation
+    from patchvote.segment.coco import read_segmentations
+
+    if not 0 <= args.min_visib <= 1:
+        raise ConfigError(f"--min-visib: expected a value in [0, 1], got {args.min_visib}")
+    dataset = BopDataset(args.dataset, args.split, **({"models_dir": str(Path(args.models).resolve())} if args.models else {}))
+    report = evaluation.evaluate_segmentations(dataset, read_segmentations(args.detections), args.min_visib,
+                                               source=args.detections)
+    print(evaluation.format_table(report))
+    if args.out:
+        io.save_json(args.out, {**report, "objects": {str(o): r for o, r in report["objects"].items()}})
+        print(f"wrote {args.out}")
+    if args.plot:
+        evaluation.plot_threshold_curve(report, args.plot)
+        print(f"wrote {args.plot}")
     return 0
 
 
