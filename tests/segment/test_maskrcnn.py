@@ -42,6 +42,20 @@ def test_flip_moves_boxes_with_masks(tiny_dataset):
             assert box.tolist() == [x, y, x + w, y + h]
 
 
+def test_camera_effects(tiny_dataset):
+    frame = next(BopDataset(tiny_dataset).frames())
+    t = frame_targets(frame, {1: 1, 2: 2, 3: 3})
+    image = torch.from_numpy(frame.rgb).permute(2, 0, 1).float() / 255
+    draws = [augment(image, t, torch.Generator().manual_seed(s), jitter=0.0, flip=False, effects=True) for s in (0, 0, 1)]
+    (a, ta), (b, _), (c, _) = draws
+    torch.testing.assert_close(a, b)  # the generator's draws, nothing else
+    assert a.shape == image.shape and 0 <= a.min() and a.max() <= 1 and not torch.equal(a, c)
+    assert (a - image).abs().mean() > 0.01  # a visible change of the image...
+    assert ta is t  # ... and none of the targets
+    # Without effects (and without jitter and flip) the image is left as it is.
+    torch.testing.assert_close(augment(image, t, torch.Generator(), jitter=0.0, flip=False)[0], image)
+
+
 def test_checkpoint_round_trip(tiny_checkpoint, tiny_dataset):
     model, config, state, _ = load_segmenter(tiny_checkpoint)
     assert config.backbone == "efficientnet_lite0" and config.obj_ids == (1, 2, 3) and config.min_size == 120

@@ -3,7 +3,8 @@
 Targets come from ``mask_visib``: one instance per annotated object whose visible fraction is at
 least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; its box is the mask's
 tight box, its label the object's class index. Augmentation: colour jitter (brightness, contrast,
-saturation) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
+saturation), optionally camera effects (white balance, tone curve, blur or sharpening, noise, JPEG;
+``camera_effects``) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
 learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
 (atomically) after every epoch, and when training is interrupted (Ctrl-C) or reaches its time limit;
 ``resume`` continues from it, mid-epoch if need be.
@@ -15,8 +16,12 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import math
+
 import numpy as np
 import torch
+import torchvision.transforms.functional as TF
+from torchvision.io import decode_jpeg, encode_jpeg
 from tqdm import tqdm
 
 from patchvote.bop.dataset import BopDataset, Frame
@@ -24,7 +29,7 @@ from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, frame_tensor, initialise, load_segmenter,
                                         save_segmenter)
 
-__all__ = ["TrainOptions", "frame_targets", "augment", "train_segmenter"]
+__all__ = ["TrainOptions", "frame_targets", "camera_effects", "augment", "train_segmenter"]
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +42,8 @@ class TrainOptions:
     learning rate; lr_steps: epochs from which lr is divided by 10 (once per step passed; None: at
     3/4 of the epochs when there are at least 4, see ``steps``);
     weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance filter; jitter:
-    colour-jitter strength in [0, 1); flip: horizontal flips; seed; time_limit_s: stop (with a
+    colour-jitter strength in [0, 1); camera_effects: see ``camera_effects``; flip: horizontal flips;
+    seed; time_limit_s: stop (with a
     checkpoint, resumable mid-epoch) once training has run this long; the rate is then also divided
     by 10 once ``TIME_DECAY`` of it has passed, if no epoch of ``steps`` came first, so that a budget
     shorter than the epochs still ends at the low rate."""
@@ -51,6 +57,7 @@ class TrainOptions:
     min_visib: float = 0.1
     min_pixels: int = 32
     jitter: float = 0.3
+    camera_effects: bool = False
     flip: bool = True
     seed: int = 0
     time_limit_s: float | None = None
@@ -94,10 +101,35 @@ def frame_targets(frame: Frame, class_of: dict[int, int], min_visib: float = 0.1
             "masks": torch.from_numpy(np.stack(masks).astype(np.uint8)) if masks else torch.zeros((0, h, w), dtype=torch.uint8)}
 
 
+def _uniform(gen: torch.Generator, lo: float, hi: float) -> float:
+    return lo + (hi - lo) * torch.rand(1, generator=gen).item()
+
+
+def camera_effects(rgb: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """What a real camera does to an image and the renderer does not: a white balance (per-channel
+    gain 0.75-1.25), a tone curve (gamma 0.7-1.4), a Gaussian blur (sigma 0.5-1.5 px, 30 % of the
+    draws) or an unsharp mask (amount 0.5-1.5, 30 %), Gaussian noise (sigma 0-0.03) and JPEG
+    compression (quality 30-90, half the draws). Args: rgb (3, H, W) float in [0, 1].
+    Returns: (3, H, W) float in [0, 1] (a new tensor)."""
+    gain = torch.tensor([_uniform(gen, 0.75, 1.25) for _ in range(3)])[:, None, None]
+    rgb = (rgb * gain).clamp(0, 1) ** _uniform(gen, 0.7, 1.4)
+    pick = torch.rand(1, generator=gen).item()
+    if pick < 0.6:
+        sigma = _uniform(gen, 0.5, 1.5) if pick < 0.3 else 1.0
+        blurred = TF.gaussian_blur(rgb, [2 * math.ceil(3 * sigma) + 1] * 2, [sigma, sigma])
+        rgb = blurred if pick < 0.3 else rgb + _uniform(gen, 0.5, 1.5) * (rgb - blurred)
+    rgb = (rgb + _uniform(gen, 0.0, 0.03) * torch.randn(rgb.shape, generator=gen)).clamp(0, 1)
+    if torch.rand(1, generator=gen).item() < 0.5:
+        jpeg = encode_jpeg((rgb * 255).round().to(torch.uint8), quality=int(_uniform(gen, 30, 90)))
+        rgb = decode_jpeg(jpeg).float() / 255
+    return rgb
+
+
 def augment(image: torch.Tensor, target: dict[str, torch.Tensor], gen: torch.Generator, jitter: float = 0.3,
-            flip: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Colour jitter (of the RGB channels) and horizontal flip. Args: image (C, H, W) float, RGB in
-    [0, 1] first; target as frame_targets. Returns: the augmented pair (new tensors)."""
+            flip: bool = True, effects: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Colour jitter (of the RGB channels), camera effects when ``effects`` (see camera_effects) and
+    horizontal flip. Args: image (C, H, W) float, RGB in [0, 1] first; target as frame_targets.
+    Returns: the augmented pair (new tensors)."""
     if jitter > 0:
         b, c, s = (1 + jitter * (2 * torch.rand(3, generator=gen) - 1)).tolist()
         rgb = image[:3] * b
@@ -105,6 +137,8 @@ def augment(image: torch.Tensor, target: dict[str, torch.Tensor], gen: torch.Gen
         rgb = (rgb - mean) * c + mean
         grey = (0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2])[None]
         image = torch.cat([((rgb - grey) * s + grey).clamp_(0, 1), image[3:]])
+    if effects:
+        image = torch.cat([camera_effects(image[:3], gen), image[3:]])
     if flip and torch.rand(1, generator=gen).item() < 0.5:
         w = image.shape[-1]
         image = image.flip(-1)
@@ -170,7 +204,7 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                 for i in idx:
                     frame = dataset.frame(*items[i])
                     image, target = augment(frame_tensor(frame, config), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels),
-                                            gen, opt.jitter, opt.flip)
+                                            gen, opt.jitter, opt.flip, opt.camera_effects)
                     images.append(image)
                     targets.append(target)
                 decay = 0.1 ** sum(epoch >= e for e in opt.steps)
