@@ -36,3 +36,7 @@ class ConfigError(PatchvoteError):
 
 class EstimationError(PatchvoteError):
     """A single pose-estimation target cannot be processed (empty mask, invalid depth, ...)."""
+
+
+class BagError(PatchvoteError):
+    """A ROS bag is missing or unreadable, or lacks a topic, message type, field or encoding asked for."""
