@@ -499,6 +499,45 @@ def _run_estimate_frame(args) -> int:
     return 0
 
 
+@command
+def _add_estimate_bag(sub) -> None:
+    p = sub.add_parser("estimate-bag", help="estimate poses in every frame of a ROS 2 (or ROS 1) bag",
+                       description="Read a ROS 2 bag (MCAP or sqlite3) or a ROS 1 bag: depth images (16UC1 mm or "
+                                   "32FC1 m), their camera_info and optionally colour (registered depth), paired by "
+                                   "stamp. Writes OUT/poses.jsonl (one line a frame, mm) and OUT/bag, a ROS 2 bag of "
+                                   "geometry_msgs/PoseArray per object and vision_msgs/Detection3DArray. A re-run "
+                                   "resumes with the frames not yet done.")
+    p.add_argument("--bag", required=True, help="rosbag2 folder (MCAP or sqlite3) or ROS 1 .bag file")
+    p.add_argument("--depth-topic", required=True, help="sensor_msgs/Image depth topic")
+    p.add_argument("--camera-info-topic", required=True, help="sensor_msgs/CameraInfo topic of the depth images")
+    p.add_argument("--rgb-topic", help="sensor_msgs/Image colour topic (the depth must be registered to it)")
+    p.add_argument("--sync-tolerance", type=float, default=0.02,
+                   help="largest stamp difference between a depth and its colour image, s (default 0.02)")
+    p.add_argument("--checkpoints", required=True, help="3DPVNet checkpoints folder")
+    p.add_argument("--objects", type=_int_list, required=True, help="object ids to look for, e.g. 1 or 1,5,6")
+    p.add_argument("--instances", type=int, default=1, help="instances of each object per frame (default 1)")
+    p.add_argument("--masks", default="plane", help="'plane' (what stands on the support plane; options below) or "
+                                                    "maskrcnn:CKPT (needs --rgb-topic)")
+    p.add_argument("--out", required=True, help="output folder (poses.jsonl, run.json, bag/)")
+    p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording of every frame")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _plane_args(p)
+    p.set_defaults(run=_run_estimate_bag)
+
+
+def _run_estimate_bag(args) -> int:
+    from patchvote.rosbag import Topics, estimate_bag
+
+    masks = _plane_spec(args) if args.masks == "plane" else args.masks
+    s = estimate_bag(args.bag, Topics(args.depth_topic, args.camera_info_topic, args.rgb_topic), args.checkpoints,
+                     {o: args.instances for o in args.objects}, masks, args.out, args.sync_tolerance, args.rerun,
+                     progress=not args.quiet)
+    unpaired = f", {s.unpaired} depth images without a colour image left out" if s.unpaired else ""
+    print(f"{s.jsonl}: {s.frames + s.done_before} frames ({s.done_before} already done), {s.poses} poses in this "
+          f"run{unpaired}, {s.seconds:.1f} s; {s.bag}" + (f"; {s.rerun}" if s.rerun else ""))
+    return 0
+
+
 # ---------------------------------------------------------------------------------- pictures, export
 @command
 def _add_show(sub) -> None:

@@ -38,14 +38,14 @@ OTHER_VOTES = (158, 158, 158)
 @dataclass(frozen=True)
 class SceneFrame:
     """One frame to log. index: its place on the timeline; stamp_ns: its time or None; K (3, 3); depth
-    (H, W) mm; rgb (H, W, 3) uint8 or None; poses: (obj_id, score, T_m2c (4, 4) mm), best first;
+    (H, W) mm or None (no scene points); rgb (H, W, 3) uint8 or None; poses: (obj_id, score, T_m2c (4, 4) mm), best first;
     ground_truth: (obj_id, T_m2c); overlay: the 2D picture (H', W, 3) uint8 RGB, or None to draw one
     (every pose yellow, as without ground truth)."""
 
     index: int
     stamp_ns: int | None
     K: np.ndarray
-    depth: np.ndarray
+    depth: np.ndarray | None
     rgb: np.ndarray | None
     poses: list[tuple[int, float, np.ndarray]]
     ground_truth: list[tuple[int, np.ndarray]] = field(default_factory=list)
@@ -79,13 +79,14 @@ class SceneRecording:
         rec.set_time("frame", sequence=f.index)
         if f.stamp_ns is not None:
             rec.set_time("stamp", timestamp=np.datetime64(int(f.stamp_ns), "ns"))
-        h, w = f.depth.shape
+        h, w = (f.depth if f.depth is not None else f.rgb).shape[:2]
         rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(f.K, np.float32), resolution=[w, h]))
-        points, pixels = depth_to_cloud(f.depth, f.K)
-        rng = np.random.default_rng(f.index)
-        keep = rng.choice(len(points), min(len(points), SCENE_POINTS), replace=False) if len(points) else np.zeros(0, int)
-        colours = f.rgb[pixels[keep, 1], pixels[keep, 0]] if f.rgb is not None else (120, 140, 170)
-        rec.log("world/scene", rr.Points3D(points[keep], colors=colours, radii=rr.Radius.ui_points(1.5)))
+        points = np.zeros((0, 3))
+        if f.depth is not None:
+            points, pixels = depth_to_cloud(f.depth, f.K)
+            keep = np.random.default_rng(f.index).choice(len(points), min(len(points), SCENE_POINTS), replace=False)
+            colours = f.rgb[pixels[keep, 1], pixels[keep, 0]] if f.rgb is not None else (120, 140, 170)
+            rec.log("world/scene", rr.Points3D(points[keep], colors=colours, radii=rr.Radius.ui_points(1.5)))
         for entity in ("world/estimates", "world/ground_truth", "world/votes", "world/clusters"):
             rec.log(entity, rr.Clear(recursive=True))
         for n, (obj_id, score, T) in enumerate(f.poses):

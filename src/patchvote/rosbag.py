@@ -430,8 +430,10 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
         raise ConfigError(f"--masks: expected 'plane' or 'maskrcnn:CHECKPOINT', got '{masks_spec}'")
     if masks_spec.startswith("maskrcnn:") and not topics.rgb:
         raise ConfigError("--masks maskrcnn segments the colour images: give --rgb-topic")
-    if not objects or min(objects.values()) < 1:
-        raise ConfigError(f"--objects / --instances: expected object ids and at least 1 instance, got {objects}")
+    if not objects:
+        raise ConfigError("--objects: expected at least one object id, e.g. 1 or 1,5,6")
+    if min(objects.values()) < 1:
+        raise ConfigError(f"--instances: expected at least 1, got {min(objects.values())}")
     frames = BagFrames(bag, topics, tolerance_s)
     estimator = PatchVoteEstimator.load(checkpoints, sorted(objects))
     diameters = {o: m.info.diameter for o, m in estimator.objects.items()}

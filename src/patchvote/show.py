@@ -18,6 +18,7 @@ the ICP basin (15 deg, 0.1 · d) drawn as a box.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,14 +188,17 @@ def _text(img: np.ndarray, text: str, at: tuple[int, int], colour: tuple[int, in
 
 def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Path, split: str = "test",
                  images: int | None = None, models_dir: str = "models", add_th: float = 0.1,
-                 progress: bool = True, no_gt: bool = False) -> Path:
-    """Write one overlay PNG per image with results and an ``index.json`` describing them.
+                 progress: bool = True, no_gt: bool = False, rerun: str | Path | None = None) -> Path:
+    """Write one overlay PNG per image with results and an ``index.json`` describing them; with ``rerun``,
+    also a Rerun recording of the same images in 3D (patchvote.rerun_log: the depth's points, each
+    model at its estimated pose coloured by score, the ground truths, the overlays).
 
     Args: dataset_dir: a BOP dataset; results: a BOP results CSV of any method; out_dir: created if
     needed; split; images: only the first N images with results (scene, image order); models_dir: the
     dataset's models folder to render and score with; add_th: correctness threshold, · d; no_gt: ignore
     any ground truth (as for a dataset without it: every pose yellow, with its depth-to-model distance).
-    Returns: the path of index.json: ``{"dataset", "results", "split", "add_th", "images": [{"scene_id",
+    Returns: the path of index.json: ``{"dataset", "results", "split", "add_th", "rerun" (the recording's
+    path relative to out_dir, or None), "images": [{"scene_id",
     "im_id", "png" (relative to out_dir), "source" ("rgb" | "depth" | "none"), "annotated", "poses":
     [{"obj_id", "score", "add_over_d", "gt_id", "correct", "surface_mm"}]}], "counts": {"poses", "correct",
     "wrong", "unknown"}}``; surface_mm: the median distance between the observed depth and the model's
@@ -229,8 +233,13 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
     symmetric = {o: infos[o].symmetric for o in meshes}
     diameters = {o: infos[o].diameter for o in meshes}
     out.mkdir(parents=True, exist_ok=True)
+    recording = None
+    if rerun is not None:
+        from patchvote.rerun_log import SceneFrame, SceneRecording
+
+        recording = SceneRecording(rerun, meshes)
     entries, counts = [], {"poses": 0, "correct": 0, "wrong": 0, "unknown": 0}
-    for scene_id, im_id in tqdm(keys, desc="show", unit="image", disable=not progress):
+    for n, (scene_id, im_id) in enumerate(tqdm(keys, desc="show", unit="image", disable=not progress)):
         rows_i = sorted(by_image[(scene_id, im_id)], key=lambda r: -r.score)
         cams, gts, gt_infos = scenes[scene_id]
         has_gt = gts is not None and im_id in gts
@@ -249,7 +258,11 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
             checker = checker or SurfaceCheck(meshes, renderer)
             surface = [checker.median(frame.depth, frame.K, r.obj_id, r.T_m2c) for r in rows_i]
         name = f"{scene_id:06d}_{im_id:06d}.png"
-        save_rgb(out / name, overlay(image, frame.K, renderer, rows_i, verdicts, gt, surface=surface))
+        picture = overlay(image, frame.K, renderer, rows_i, verdicts, gt, surface=surface)
+        save_rgb(out / name, picture)
+        if recording is not None:
+            recording.log(SceneFrame(n, None, frame.K, frame.depth, frame.rgb,
+                                     [(r.obj_id, r.score, r.T_m2c) for r in rows_i], gt, picture))
         poses = [{"obj_id": v.obj_id, "score": v.score, "add_over_d": v.error, "gt_id": v.gt_id, "correct": v.correct,
                   "surface_mm": sm} for v, sm in zip(verdicts, surface)]
         for v in verdicts:
@@ -257,9 +270,13 @@ def show_results(dataset_dir: str | Path, results: str | Path, out_dir: str | Pa
             counts["unknown" if v.correct is None else ("correct" if v.correct else "wrong")] += 1
         entries.append({"scene_id": scene_id, "im_id": im_id, "png": name, "source": source, "annotated": has_gt,
                         "poses": poses})
+    rel = None
+    if recording is not None:
+        path = recording.close()
+        rel = os.path.relpath(path.resolve(), out.resolve())
     index = out / "index.json"
     save_json(index, {"dataset": str(dataset.root), "results": str(results), "split": split, "add_th": add_th,
-                      "images": entries, "counts": counts})
+                      "rerun": rel, "images": entries, "counts": counts})
     return index
 
 
