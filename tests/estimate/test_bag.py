@@ -284,11 +284,11 @@ def test_a_missing_bag_is_refused(tiny_checkpoints, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------------------------- resuming
-def test_a_killed_run_resumes_without_duplicate_frames(frames, part_checkpoints, tmp_path, capsys):
+def test_a_killed_run_resumes_without_duplicate_frames(frames, tiny_checkpoints, tmp_path, capsys):
     bag = write_bag(tmp_path / "bag", frames, repeat=2)
     n = 2 * len(frames)
     out = tmp_path / "out"
-    argv = bag_args(bag, out, part_checkpoints)
+    argv = bag_args(bag, out, tiny_checkpoints)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, "-m", "patchvote", *argv], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
