@@ -203,3 +203,26 @@ def test_mask_overlay_tints_each_mask_in_its_colour():
     np.testing.assert_array_equal(out[45, 55], ((100 + np.array(PALETTE[1])) / 2).astype(np.uint8))
     np.testing.assert_array_equal(out[5, 75], image[5, 75])  # outside every mask, untouched
     np.testing.assert_array_equal(image, 100)  # the input is not drawn on
+
+
+def test_show_writes_a_rerun_recording_of_the_same_images(dataset, tmp_path):
+    from rerun.chunk import RrdReader
+
+    csv, rows = _results(dataset, tmp_path / "gt_synth-test.csv")
+    index = json.loads(show_results(dataset, csv, tmp_path / "out", progress=False, rerun=tmp_path / "seen.rrd").read_text())
+    assert index["rerun"] == "../seen.rrd"
+    chunks = RrdReader(tmp_path / "seen.rrd").stream().to_chunks()
+    rows_of = lambda entity: sum(c.num_rows for c in chunks if c.entity_path == entity)  # noqa: E731
+    assert rows_of("/world/scene") == rows_of("/overlay") == rows_of("/world/camera") == len(index["images"]) == 2
+    for n in range(2):  # two instances a frame: two estimates, two ground truths, each with its mesh
+        assert rows_of(f"/world/estimates/{n}_obj_000001/mesh") == rows_of(f"/world/ground_truth/{n}_obj_000001/mesh") == 2
+    got = []
+    for c in chunks:
+        if c.entity_path.startswith("/world/estimates/") and c.entity_path.count("/") == 3:
+            batch = c.to_record_batch()
+            column = next(n for n in batch.schema.names if n.endswith("Transform3D:translation"))
+            got += [t[0] for t in batch.column(column).to_pylist()]
+    want = [r.t for r in rows]
+    assert len(got) == len(want)
+    for t in got:  # every logged pose is one of the results
+        assert min(np.abs(np.array(t) - w).max() for w in want) < 1e-4

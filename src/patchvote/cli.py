@@ -555,6 +555,8 @@ def _add_show(sub) -> None:
     p.add_argument("--no-gt", action="store_true",
                    help="ignore any ground truth: every pose yellow, with its score and the median distance of the "
                         "observed depth in its silhouette to the model (automatic for images without ground truth)")
+    p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording of the images in 3D (scene points, "
+                                                       "models at their poses coloured by score, ground truths, overlays)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_show)
 
@@ -565,10 +567,10 @@ def _run_show(args) -> int:
     from patchvote.show import show_results
 
     index = show_results(args.dataset, args.results, args.out, args.split, args.images, args.models,
-                         progress=not args.quiet, no_gt=args.no_gt)
+                         progress=not args.quiet, no_gt=args.no_gt, rerun=args.rerun)
     c = json.loads(index.read_text())["counts"]
     print(f"{index}: {c['poses']} poses drawn ({c['correct']} correct, {c['wrong']} wrong, {c['unknown']} without "
-          "ground truth)")
+          "ground truth)" + (f"; {args.rerun}" if args.rerun else ""))
     return 0
 
 

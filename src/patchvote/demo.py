@@ -1,7 +1,10 @@
 """The demo, end to end, with no external data: the project's demo parts, a noisy synthetic test set
 with occlusion, 3DPVNet trained for each part (reused when present), poses estimated by 3DPVNet and by
-the PPF baseline, both evaluated, and ``report.html``: the overlays, the votes of one object and the
-accuracy/time table. Every stage reuses what an earlier run left in the same folder."""
+the PPF baseline, both evaluated, and ``report.html``: the overlays (and a Rerun recording of them in 3D,
+``show-3dpvnet.rrd``), the votes of one object and the accuracy/time table. The first scene's frames are
+also written as a ROS 2 bag (``bag/``, MCAP: 16UC1 depth, camera_info, rgb8 colour) to try
+``patchvote estimate-bag`` on (see :data:`BAG_TOPICS`). Every stage reuses what an earlier run left in the
+same folder."""
 from __future__ import annotations
 
 import html
@@ -17,6 +20,7 @@ from patchvote.config import Config
 from patchvote.errors import PatchvoteError
 from patchvote.estimate import FrameContext, PatchVoteEstimator
 from patchvote.metrics import evaluate
+from patchvote.rosbag import Topics, write_frames_bag
 from patchvote.runner import MethodSpec, estimate_dataset
 from patchvote.segment.masks import object_cloud
 from patchvote.show import show_results, vote_picture
@@ -24,7 +28,12 @@ from patchvote.synth.objects import write_demo_models
 from patchvote.synth.scenes import SynthConfig, generate_dataset
 from patchvote.train.catalog import train_objects
 
-__all__ = ["DemoConfig", "run_demo"]
+__all__ = ["DemoConfig", "run_demo", "BAG_TOPICS", "BAG_FRAME_ID"]
+
+# The demo bag's topics and camera frame, as a RealSense driver names its registered streams.
+BAG_TOPICS = Topics("/camera/aligned_depth_to_color/image_raw", "/camera/aligned_depth_to_color/camera_info",
+                    "/camera/color/image_raw")
+BAG_FRAME_ID = "camera_color_optical_frame"
 
 # Sized for about ten minutes on two CPU cores, two parts at a time (docs/RESULTS.md has the fast
 # preset's figures): 128 views, the fast schedule scaled to 48 epochs.
@@ -64,6 +73,8 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> Path:
     if not (data / "test_targets_bop19.json").exists():
         generate_dataset(models, data, SynthConfig(scenes=config.scenes, images=config.images, distractors=3,
                                                    seed=config.seed, overwrite=True))
+    if not (out / "bag" / "metadata.yaml").exists():
+        _write_bag(out / "bag", BopDataset(data))
 
     _say(3, steps, f"training 3DPVNet for objects {sorted(infos)}, {config.workers} at a time -> checkpoints/")
     cfg = Config.preset("fast").replace(**config.training)
@@ -87,7 +98,9 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> Path:
         rows = read_results(csv)
         scores[method] = evaluate(dataset, rows, metrics=("add", "bop"), progress=False)
         save_json(csv.with_name(csv.stem + "_eval.json"), scores[method])
-        shown[method] = show_results(data, csv, out / f"show-{method}", images=config.pictures, progress=False)
+        rerun = out / "show-3dpvnet.rrd" if method == "3dpvnet" else None
+        shown[method] = show_results(data, csv, out / f"show-{method}", images=config.pictures, progress=False,
+                                     rerun=rerun)
 
     _say(6, steps, "votes of one object -> votes.png; report.html")
     votes_png = _votes_picture(out, dataset)
@@ -96,6 +109,14 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> Path:
     print(_summary_table(scores))
     print(f"\ndemo finished in {time.perf_counter() - start:.0f} s; open {report.resolve()}")
     return report
+
+
+def _write_bag(path: Path, dataset: BopDataset) -> Path:
+    """The first scene's frames as a ROS 2 bag, 10 Hz from an arbitrary start time."""
+    start, period = 1_700_000_000 * 10**9, 100_000_000
+    frames = [(start + n * period, f.depth, f.K, f.rgb)
+              for n, f in enumerate(dataset.frames(scene_ids=dataset.scene_ids()[:1], load_masks=False))]
+    return write_frames_bag(path, frames, BAG_TOPICS, BAG_FRAME_ID)
 
 
 def _votes_picture(out: Path, dataset: BopDataset) -> Path:
@@ -136,6 +157,10 @@ def _report(out: Path, scores: dict, shown: dict, votes_png: Path, train_seconds
     for method, index in shown.items():
         idx = json.loads(Path(index).read_text())
         parts.append(f"<h2>{e(method)}</h2>")
+        if idx.get("rerun"):
+            rrd = (Path(index).parent / idx["rerun"]).resolve().relative_to(out.resolve())
+            parts.append(f"<p>In 3D: <a href='{e(str(rrd))}'>{e(str(rrd))}</a>, a Rerun recording (open it with "
+                         f"<code>rerun {e(str(rrd))}</code>, from <code>pip install rerun-sdk</code>).</p>")
         for im in idx["images"]:
             rel = (Path(index).parent / im["png"]).relative_to(out)
             parts.append(f"<img src='{e(str(rel))}' title='scene {im['scene_id']} image {im['im_id']}'>")
