@@ -33,7 +33,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -137,6 +137,16 @@ def _K(msg, where: str) -> np.ndarray:
     return k.reshape(3, 3)
 
 
+class _Seen(NamedTuple):
+    """What the frames need of a message: its size, header and, for a camera_info, K."""
+
+    width: int
+    height: int
+    stamp_ns: int
+    frame_id: str
+    K: np.ndarray | None
+
+
 @dataclass(frozen=True)
 class _Ref:
     index: int
@@ -168,12 +178,9 @@ class BagFrames:
         try:
             with self._open() as reader:
                 self._connections(reader, wanted)
-                depth = self._scan(reader, topics.depth, lambda m, w: (m.width, m.height, m.encoding, _stamp_ns(m),
-                                                                       m.header.frame_id, depth_mm(m, w).shape))
-                infos = self._scan(reader, topics.camera_info, lambda m, w: (m.width, m.height, _K(m, w), _stamp_ns(m),
-                                                                             m.header.frame_id))
-                rgbs = self._scan(reader, topics.rgb, lambda m, w: (m.width, m.height, colour_rgb(m, w).shape,
-                                                                     _stamp_ns(m), m.header.frame_id)) if topics.rgb else []
+                depth = self._scan(reader, topics.depth, depth_mm)
+                infos = self._scan(reader, topics.camera_info, _K)
+                rgbs = self._scan(reader, topics.rgb, colour_rgb) if topics.rgb else []
         except BagError:
             raise
         except Exception as e:  # rosbags' own errors: not a bag, a torn file, an unknown storage plugin
@@ -183,13 +190,13 @@ class BagFrames:
         if not infos:
             raise BagError(f"{self.path}: topic {topics.camera_info} (--camera-info-topic) has no message: the "
                            f"depth images' intrinsics are needed (record the camera_info topic too)")
-        info_stamps = np.array([s for _, _, _, s, _ in infos])
-        rgb_stamps = np.array([s for _, _, _, s, _ in rgbs])
+        info_stamps = np.array([x.stamp_ns for x in infos])
+        rgb_stamps = np.array([x.stamp_ns for x in rgbs])
         self.frames: list[_Ref] = []
         self.unpaired = 0
-        for i, (w, h, _, stamp, frame_id, _) in enumerate(depth):
+        for i, (w, h, stamp, frame_id, _) in enumerate(depth):
             where = f"{self.path}: topic {topics.depth}: message {i}"
-            iw, ih, K, _, info_frame = infos[int(np.argmin(np.abs(info_stamps - stamp)))]
+            iw, ih, _, info_frame, K = infos[int(np.argmin(np.abs(info_stamps - stamp)))]
             if (iw, ih) != (w, h):
                 raise BagError(f"{where}: a {w}x{h} image, but its camera_info on {topics.camera_info} is {iw}x{ih} "
                                f"(fields 'width', 'height'): give the depth image's own camera_info topic")
@@ -205,7 +212,7 @@ class BagFrames:
                 if abs(int(rgb_stamps[j]) - stamp) > tolerance_s * 1e9:
                     self.unpaired += 1
                     continue
-                cw, ch, _, _, rgb_frame = rgbs[j]
+                cw, ch, _, rgb_frame, _ = rgbs[j]
                 if (cw, ch) != (w, h) or (rgb_frame and frame_id and rgb_frame != frame_id):
                     raise BagError(f"{where}: the depth is not registered to the colour image on {topics.rgb}: depth "
                                    f"{w}x{h} in frame '{frame_id}', colour {cw}x{ch} in frame '{rgb_frame}'. Record "
@@ -225,10 +232,14 @@ class BagFrames:
             if have[topic].replace("/msg/", "/") != msgtype.replace("/msg/", "/"):
                 raise BagError(f"{self.path}: topic {topic} ({flag}) holds {have[topic]} messages, expected {msgtype}")
 
-    def _scan(self, reader, topic: str, read) -> list[tuple]:
-        conns = [c for c in reader.connections if c.topic == topic]
-        return [read(reader.deserialize(raw, c.msgtype), f"{self.path}: topic {topic}: message {i}")
-                for i, (c, _, raw) in enumerate(reader.messages(connections=conns))]
+    def _scan(self, reader, topic: str, decode) -> list[_Seen]:
+        """Each message of ``topic``, decoded (to check it) by ``decode(msg, where)``; only a K is kept."""
+        out = []
+        for i, (c, _, raw) in enumerate(reader.messages(connections=[c for c in reader.connections if c.topic == topic])):
+            msg = reader.deserialize(raw, c.msgtype)
+            value = decode(msg, f"{self.path}: topic {topic}: message {i}")
+            out.append(_Seen(msg.width, msg.height, _stamp_ns(msg), msg.header.frame_id, value if decode is _K else None))
+        return out
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -446,7 +457,12 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
            "masks": masks_spec if not masks_spec.startswith("maskrcnn:") else "maskrcnn:" + resolved(masks_spec[9:]),
            "sync_tolerance_s": tolerance_s, "code": code_fingerprint()}
     done = read_pose_log(jsonl)
-    before = json.loads(run_file.read_text()) if done and run_file.exists() else run
+    before = run
+    if done and run_file.exists():
+        try:
+            before = json.loads(run_file.read_text())
+        except json.JSONDecodeError:
+            raise BagError(f"{run_file}: not JSON; delete it and {jsonl.name} to start afresh") from None
     changed = [f"{k} {before.get(k)} -> {v}" for k, v in run.items() if before.get(k) != v]
     todo = [f for f in frames.frames if f.index not in done]
     if changed and todo:
