@@ -289,16 +289,19 @@ def pose_typestore():
 
 
 def _fresh(path: Path) -> Path:
-    """A temporary folder beside ``path`` for a bag to be moved onto it when whole."""
-    tmp = path.with_name(f".{path.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    return tmp
+    """Where a bag for ``path`` is written until whole: a folder of the same name (rosbags names the
+    storage file after it) inside a hidden one beside ``path``."""
+    hidden = path.with_name(f".{path.name}.partial")
+    shutil.rmtree(hidden, ignore_errors=True)
+    hidden.mkdir(parents=True)
+    return hidden / path.name
 
 
 def _replace(tmp: Path, path: Path) -> None:
     if path.exists():
         shutil.rmtree(path)
     os.replace(tmp, path)
+    tmp.parent.rmdir()
 
 
 def write_frames_bag(path: str | Path, frames: list[tuple[int, np.ndarray, np.ndarray, np.ndarray | None]],
@@ -312,7 +315,6 @@ def write_frames_bag(path: str | Path, frames: list[tuple[int, np.ndarray, np.nd
     store = pose_typestore()
     T = store.types
     tmp = _fresh(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         conns = {t: w.add_connection(t, m, typestore=store) for t, m in
                  [(topics.depth, IMAGE), (topics.camera_info, CAMERA_INFO)] + ([(topics.rgb, IMAGE)] if topics.rgb else [])}
