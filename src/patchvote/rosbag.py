@@ -452,26 +452,14 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     diameters = {o: m.info.diameter for o, m in estimator.objects.items()}
     masks = open_mask_source(masks_spec, diameters=diameters)
     out = Path(out_dir)
-    jsonl, run_file = out / "poses.jsonl", out / "run.json"
+    jsonl = out / "poses.jsonl"
     resolved = lambda p: str(Path(p).resolve()) if Path(p).exists() else str(p)  # noqa: E731
     run = {"bag": resolved(bag), "topics": [topics.depth, topics.camera_info, topics.rgb],
            "checkpoints": resolved(checkpoints), "objects": {str(o): n for o, n in sorted(objects.items())},
            "masks": masks_spec if not masks_spec.startswith("maskrcnn:") else "maskrcnn:" + resolved(masks_spec[9:]),
            "sync_tolerance_s": tolerance_s, "code": code_fingerprint()}
-    done = read_pose_log(jsonl)
-    before = run
-    if done and run_file.exists():
-        try:
-            before = json.loads(run_file.read_text())
-        except json.JSONDecodeError:
-            raise BagError(f"{run_file}: not JSON; delete it and {jsonl.name} to start afresh") from None
-    changed = [f"{k} {before.get(k)} -> {v}" for k, v in run.items() if before.get(k) != v]
+    done = _resume(jsonl, out / "run.json", run, {f.index for f in frames.frames})
     todo = [f for f in frames.frames if f.index not in done]
-    if changed and todo:
-        raise ConfigError(f"{jsonl}: its {len(done)} frames done were estimated otherwise ({'; '.join(changed)}); "
-                          f"resuming would mix two runs in one file: move it away or choose another --out")
-    if not done:
-        save_json(run_file, run)
     n_poses = 0
     bar = tqdm(total=len(frames), initial=len(frames) - len(todo), desc="estimate-bag", unit="frame",
                disable=not progress)
@@ -509,6 +497,24 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
                                     progress=progress)
     return BagSummary(len(todo), len(frames) - len(todo), frames.unpaired, n_poses, jsonl, out_bag, recording,
                       time.perf_counter() - start)
+
+
+def _resume(jsonl: Path, run_file: Path, run: dict, frames: set[int]) -> dict[int, dict]:
+    """The frames done (see read_pose_log), after checking that they were made as ``run`` says when
+    ``frames`` are left to do; ``run`` is recorded in ``run_file`` while none is done."""
+    done = read_pose_log(jsonl)
+    if not done:
+        save_json(run_file, run)
+        return done
+    try:
+        before = json.loads(run_file.read_text()) if run_file.exists() else run
+    except json.JSONDecodeError:
+        raise BagError(f"{run_file}: not JSON; delete it and {jsonl.name} to start afresh") from None
+    changed = [f"{k} {before.get(k)} -> {v}" for k, v in run.items() if before.get(k) != v]
+    if changed and frames - set(done):
+        raise ConfigError(f"{jsonl}: its {len(done)} frames done were estimated otherwise ({'; '.join(changed)}); "
+                          f"resuming would mix two runs in one file: move it away or choose another --out")
+    return done
 
 
 def _T(pose: dict) -> np.ndarray:
