@@ -535,6 +535,12 @@ def _run_estimate_bag(args) -> int:
     unpaired = f", {s.unpaired} depth images without a colour image left out" if s.unpaired else ""
     print(f"{s.jsonl}: {s.frames + s.done_before} frames ({s.done_before} already done), {s.poses} poses in this "
           f"run{unpaired}, {s.seconds:.1f} s; {s.bag}" + (f"; {s.rerun}" if s.rerun else ""))
+    if s.failed:
+        print(f"patchvote estimate-bag: error: {len(s.failed)} frames not estimated (re-run to try them again):",
+              file=sys.stderr)
+        for index, why in s.failed[:5]:
+            print(f"  frame {index}: {why}", file=sys.stderr)
+        return 1
     return 0
 
 

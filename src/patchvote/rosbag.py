@@ -17,7 +17,8 @@ Output (:func:`estimate_bag`), in OUT/:
 - ``poses.jsonl``: one line a frame, written as each frame is done: ``{"frame", "stamp": {"sec",
   "nanosec"}, "frame_id", "poses": [{"obj_id", "score", "cam_R_m2c" (9, row-major), "cam_t_m2c" (3, mm)}],
   "skipped": [{"obj_id", "reason"}], "seconds"}``. It is the record of the frames done: a killed run
-  resumes with the frames it lacks (a torn last line is dropped), so no frame is estimated twice;
+  resumes with the frames it lacks (a torn last line is dropped), so no frame is estimated twice, and a
+  frame whose estimation raised (a segment of a size no depth in mm can give) is left out and retried;
   ``run.json`` beside it says what made it, and a run made otherwise is refused rather than mixed in.
 - ``bag/``: a rosbag2 (MCAP) written from poses.jsonl at the end, in place of any earlier one: per object
   ``/patchvote/obj_XXXXXX/poses`` (``geometry_msgs/PoseArray``, one message a frame, empty when the
@@ -31,7 +32,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
@@ -41,7 +42,7 @@ from tqdm import tqdm
 
 from patchvote.bop.dataset import Frame
 from patchvote.bop.io import atomic_write, save_json
-from patchvote.errors import BagError, ConfigError
+from patchvote.errors import BagError, ConfigError, PatchvoteError
 from patchvote.geometry.camera import check_K
 
 __all__ = ["Topics", "BagFrame", "BagFrames", "depth_mm", "colour_rgb", "pose_typestore", "write_frames_bag",
@@ -411,7 +412,9 @@ def read_pose_log(path: str | Path) -> dict[int, dict]:
 @dataclass(frozen=True)
 class BagSummary:
     """frames: estimated in this run; done_before: found in poses.jsonl; unpaired: depth images without
-    a colour image; poses: in this run; jsonl, bag: the outputs; rerun: the recording or None; seconds."""
+    a colour image; poses: in this run; jsonl, bag: the outputs; rerun: the recording or None; seconds;
+    failed: (frame, why) of the frames whose estimation raised, not recorded as done (a re-run tries
+    them again)."""
 
     frames: int
     done_before: int
@@ -421,6 +424,7 @@ class BagSummary:
     bag: Path
     rerun: Path | None
     seconds: float
+    failed: list[tuple[int, str]] = field(default_factory=list)
 
 
 def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objects: dict[int, int], masks_spec: str,
@@ -463,11 +467,17 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     n_poses = 0
     bar = tqdm(total=len(frames), initial=len(frames) - len(todo), desc="estimate-bag", unit="frame",
                disable=not progress)
+    failed: list[tuple[int, str]] = []
     with open(jsonl, "a") as fh:
         for f in frames.read(skip=set(done)):
             t0 = time.perf_counter()
             frame = Frame(0, f.index, f.K, f.rgb, f.depth, ())
-            found, skips, _ = estimate_in_frame(frame, masks, estimator, dict(objects), diameters)
+            try:
+                found, skips, _ = estimate_in_frame(frame, masks, estimator, dict(objects), diameters)
+            except PatchvoteError as e:  # e.g. a segment no depth in mm can give: the frame is not done
+                failed.append((f.index, str(e)))
+                bar.update(1)
+                continue
             line = {"frame": f.index, "stamp": {"sec": f.stamp_ns // 10**9, "nanosec": f.stamp_ns % 10**9},
                     "frame_id": f.frame_id,
                     "poses": [{"obj_id": e.obj_id, "score": e.score, "cam_R_m2c": e.R.reshape(-1).tolist(),
@@ -481,7 +491,7 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
             n_poses += len(found)
             bar.update(1)
     bar.close()
-    lines = [done[f.index] for f in frames.frames]
+    lines = [done[f.index] for f in frames.frames if f.index in done]
     boxes = {}
     for o, m in estimator.objects.items():
         lo, hi = m.mesh.vertices.min(axis=0), m.mesh.vertices.max(axis=0)
@@ -492,11 +502,12 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
         from patchvote.rerun_log import SceneFrame, write_recording
 
         scenes = (SceneFrame(f.index, f.stamp_ns, f.K, f.depth, f.rgb,
-                             [(p["obj_id"], p["score"], _T(p)) for p in done[f.index]["poses"]]) for f in frames.read())
+                             [(p["obj_id"], p["score"], _T(p)) for p in done[f.index]["poses"]])
+                  for f in frames.read(skip={f.index for f in frames.frames} - set(done)))
         recording = write_recording(rerun, scenes, {o: m.mesh for o, m in estimator.objects.items()}, estimator,
                                     progress=progress)
-    return BagSummary(len(todo), len(frames) - len(todo), frames.unpaired, n_poses, jsonl, out_bag, recording,
-                      time.perf_counter() - start)
+    return BagSummary(len(todo) - len(failed), len(frames) - len(todo), frames.unpaired, n_poses, jsonl, out_bag,
+                      recording, time.perf_counter() - start, failed)
 
 
 def _resume(jsonl: Path, run_file: Path, run: dict, frames: set[int]) -> dict[int, dict]:

@@ -318,3 +318,26 @@ def test_a_killed_run_resumes_without_duplicate_frames(frames, tiny_checkpoints,
     (out / "poses.jsonl").write_text("\n".join(json.dumps(x) for x in lines[:2]) + "\n")
     code, _, err = run_cli(argv + ["--instances", "1"], capsys)
     assert code == 2 and "were estimated otherwise (objects {'1': 2} -> {'1': 1})" in err
+
+
+def test_maskrcnn_masks_segment_the_colour_images(frames, part_scenes, tiny_checkpoints, tmp_path, capsys):
+    """A Mask R-CNN (trained for two steps here) gets each frame's colour image from the bag: no frame
+    is skipped for want of one, as a frame without colour would be. Its masks are poor: a frame whose
+    mask no depth in mm can give is reported and left out of poses.jsonl, to be tried again."""
+    from patchvote.bop.dataset import Frame
+    from patchvote.segment.sources import open_mask_source
+
+    seg = tmp_path / "maskrcnn"
+    assert cli.main(["segment", "train", "--dataset", str(part_scenes), "--out", str(seg), "--backbone", "mobilenet",
+                     "--epochs", "1", "--batch", "2", "--min-size", "120", "--max-size", "160", "--scenes", "1"]) == 0
+    bag = write_bag(tmp_path / "bag", frames)
+    code, _, err = run_cli(bag_args(bag, tmp_path / "out", tiny_checkpoints, "--rgb-topic", RGB, "--masks",
+                                    f"maskrcnn:{seg}"), capsys)
+    lines = read_lines(tmp_path / "out" / "poses.jsonl")
+    failed = [int(x) for x in __import__("re").findall(r"^  frame (\d+): ", err, __import__("re").M)]
+    assert code == (1 if failed else 0), err
+    assert sorted([x["frame"] for x in lines] + failed) == list(range(len(frames)))
+    assert "no rgb image" not in err + json.dumps(lines)
+    source = open_mask_source(f"maskrcnn:{seg}")
+    with pytest.raises(Exception, match="no rgb image for Mask R-CNN"):  # what a frame without colour gets
+        source.masks(Frame(0, 0, frames[0][1], None, frames[0][0].astype(np.float32), ()), [1])
