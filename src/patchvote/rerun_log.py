@@ -38,9 +38,9 @@ OTHER_VOTES = (158, 158, 158)
 @dataclass(frozen=True)
 class SceneFrame:
     """One frame to log. index: its place on the timeline; stamp_ns: its time or None; K (3, 3); depth
-    (H, W) mm or None (no scene points); rgb (H, W, 3) uint8 or None; poses: (obj_id, score, T_m2c (4, 4) mm), best first;
-    ground_truth: (obj_id, T_m2c); overlay: the 2D picture (H', W, 3) uint8 RGB, or None to draw one
-    (every pose yellow, as without ground truth)."""
+    (H, W) mm or None (no scene points); rgb (H, W, 3) uint8 or None (neither: no camera); poses:
+    (obj_id, score, T_m2c (4, 4) mm), best first; ground_truth: (obj_id, T_m2c); overlay: the 2D picture
+    (H', W, 3) uint8 RGB, or None to draw one (every pose yellow, as without ground truth)."""
 
     index: int
     stamp_ns: int | None
@@ -79,8 +79,10 @@ class SceneRecording:
         rec.set_time("frame", sequence=f.index)
         if f.stamp_ns is not None:
             rec.set_time("stamp", timestamp=np.datetime64(int(f.stamp_ns), "ns"))
-        h, w = (f.depth if f.depth is not None else f.rgb).shape[:2]
-        rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(f.K, np.float32), resolution=[w, h]))
+        image = f.depth if f.depth is not None else f.rgb
+        if image is not None:
+            h, w = image.shape[:2]
+            rec.log("world/camera", rr.Pinhole(image_from_camera=np.asarray(f.K, np.float32), resolution=[w, h]))
         points = np.zeros((0, 3))
         if f.depth is not None:
             points, pixels = depth_to_cloud(f.depth, f.K)
