@@ -40,3 +40,7 @@ class EstimationError(PatchvoteError):
 
 class OutputLocked(PatchvoteError):
     """Another run is writing the output: its lock (``patchvote.lock``) is held."""
+
+
+class BagError(PatchvoteError):
+    """A ROS bag is missing or unreadable, or lacks a topic, message type, field or encoding asked for."""
