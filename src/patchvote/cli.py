@@ -594,9 +594,10 @@ def _run_estimate_bag(args) -> int:
     from patchvote.rosbag import Topics, estimate_bag
 
     masks = _plane_spec(args) if args.masks == "plane" else args.masks
-    s = estimate_bag(args.bag, Topics(args.depth_topic, args.camera_info_topic, args.rgb_topic), args.checkpoints,
-                     {o: args.instances for o in args.objects}, masks, args.out, args.sync_tolerance, args.rerun,
-                     progress=not args.quiet)
+    with _lock(args, args.out):
+        s = estimate_bag(args.bag, Topics(args.depth_topic, args.camera_info_topic, args.rgb_topic), args.checkpoints,
+                         {o: args.instances for o in args.objects}, masks, args.out, args.sync_tolerance, args.rerun,
+                         progress=not args.quiet)
     unpaired = f", {s.unpaired} depth images without a colour image left out" if s.unpaired else ""
     print(f"{s.jsonl}: {s.frames + s.done_before} frames ({s.done_before} already done), {s.poses} poses in this "
           f"run{unpaired}, {s.seconds:.1f} s; {s.bag}" + (f"; {s.rerun}" if s.rerun else ""))

@@ -453,8 +453,7 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
         raise ConfigError(f"--instances: expected at least 1, got {min(objects.values())}")
     frames = BagFrames(bag, topics, tolerance_s)
     estimator = PatchVoteEstimator.load(checkpoints, sorted(objects))
-    diameters = {o: m.info.diameter for o, m in estimator.objects.items()}
-    masks = open_mask_source(masks_spec, diameters=diameters)
+    masks = open_mask_source(masks_spec, diameters=estimator.diameters)
     out = Path(out_dir)
     jsonl = out / "poses.jsonl"
     resolved = lambda p: str(Path(p).resolve()) if Path(p).exists() else str(p)  # noqa: E731
@@ -473,7 +472,7 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
             t0 = time.perf_counter()
             frame = Frame(0, f.index, f.K, f.rgb, f.depth, ())
             try:
-                found, skips, _ = estimate_in_frame(frame, masks, estimator, dict(objects), diameters)
+                found, skips, _ = estimate_in_frame(frame, masks, estimator, dict(objects))
             except PatchvoteError as e:  # e.g. a segment no depth in mm can give: the frame is not done
                 failed.append((f.index, str(e)))
                 bar.update(1)

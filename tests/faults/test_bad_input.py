@@ -22,11 +22,10 @@ from patchvote import errors
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.results import read_results
-from patchvote.cli import main
 from patchvote.config import Config
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.estimate import PatchVoteEstimator, Target
-from patchvote.runner import MethodSpec, estimate_dataset, image_targets
+from patchvote.runner import image_targets
 from tests.faults.cli import CSV, ENV, REPO, estimate_args, fails, rows
 from tests.faults.cli import run as run_cli
 from tests.procs import alive, children

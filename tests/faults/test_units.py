@@ -4,7 +4,6 @@ with the likely unit and the fix; ``train --model-scale`` trains such a model in
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 

@@ -12,7 +12,6 @@ import pytest
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.cli import main
-from patchvote.errors import BopFormatError
 from patchvote.segment import evaluation as ev
 from patchvote.segment.coco import Segmentation, mask_bbox, write_segmentations
 from patchvote.synth.render import Renderer
