@@ -175,8 +175,8 @@ class VoteConfig:
 @dataclass(frozen=True)
 class EstimatorConfig:
     """3DPVNet's settings, a section a stage: the generator's (votes, cluster) and the back-end's
-    (``patchvote.pipeline``: rank, coarse, symmetries, refine, search, and the score's verify); seed: of the patch sampling
-    and of each segment's draws (estimates are deterministic)."""
+    (``patchvote.pipeline``: rank, coarse, symmetries, refine, search, and the score's verify); seed:
+    of the patch sampling and of each segment's draws (estimates are deterministic)."""
 
     votes: VoteConfig = field(default_factory=VoteConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)

@@ -12,7 +12,8 @@ by these named stages, run in this order, each switched and set by its section o
 
 A pose's score is its soft fit to the segment times its consistency with the whole depth image (both
 in [0, 1]): the share of its visible samples the observed depth does not lie behind, or with
-``verify.enabled`` the verification of ``patchvote.verify`` (surface explained, free space violated). Every stage's seconds are recorded and a trace hook sees each stage's output.
+``verify.enabled`` the verification of ``patchvote.verify`` (surface explained, free space violated).
+Every stage's seconds are recorded and a trace hook sees each stage's output.
 """
 from __future__ import annotations
 
