@@ -77,7 +77,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert table in printed
     rows = [line.split() for line in table.splitlines()[2:]]
     runs = ("lm", "lmo", "lmo-predicted", "bin", "bin-merged")
-    assert [(r[0], r[1]) for r in rows] == [(d, m) for d in runs for m in ("3dpvnet", "ppf", "fpfh")]
+    assert [(r[0], r[1]) for r in rows] == [(d, m) for d in runs for m in bench.METHODS]
     assert res["object_table"] in printed and len(res["object_table"].splitlines()) == 2 + 5  # one object, 5 runs
     # ablations: the three variants and the k sweep, k = 0 being the no-fusion variant itself
     abl = res["ablations"]
