@@ -222,7 +222,8 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         shutil.copyfile(p, img / p.name)
         links.append(f"![{p.stem}](img/{path.stem}/{p.name})")
     m, c = results["machine"], results["config"]
-    baselines = " and ".join(b.upper() for b in c["methods"] if b != "3dpvnet")  # "" when 3DPVNet ran alone
+    # each baseline named once, classic or through the back-end; "" when 3DPVNet ran alone
+    baselines = " and ".join(dict.fromkeys(b.split("-")[0].upper() for b in c["methods"] if b != "3dpvnet"))
     title = ("Ablations: the paper's Table 4 and Fig. 5, and this project's additions" if results.get("ablations") and not baselines
              else f"Results: 3DPVNet against {baselines}" if baselines else "Results: 3DPVNet")
     lines = [
