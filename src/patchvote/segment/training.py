@@ -8,8 +8,9 @@ saturation), optionally camera effects (white balance, tone curve, blur or sharp
 learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
 (atomically) after every epoch, and when training is interrupted (Ctrl-C, SIGTERM) or reaches its time
 limit; ``resume`` continues from it, mid-epoch if need be. Every random draw of a step (augmentation,
-torchvision's box samplers) derives from (seed, step) alone, and an interruption is held back while the
-optimiser updates the weights, so a run resumed from any checkpoint ends where an uninterrupted one does.
+torchvision's box samplers) derives from (seed, step) alone, and an interruption is held back until the
+step in progress (forward pass, BatchNorm statistics, optimiser update) is done, so a run resumed from any
+checkpoint ends where an uninterrupted one does.
 """
 from __future__ import annotations
 
@@ -217,15 +218,17 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                     decay = 0.1
                 for g in optimizer.param_groups:
                     g["lr"] = opt.lr * decay * min(1.0, (state.step + 1) / max(opt.warmup_steps, 1))
-                losses = model(images, targets)
-                loss = sum(losses.values())
-                if not torch.isfinite(loss):
-                    raise ConfigError(f"training diverged at step {state.step} (loss {loss.item()}); lower --lr")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+                # An interruption waits for the step: the forward pass updates the BatchNorm statistics, so
+                # the weights, those statistics and the step count saved on an interruption agree.
                 held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-                try:  # the weights and the step count saved on an interruption agree
+                try:
+                    losses = model(images, targets)
+                    loss = sum(losses.values())
+                    if not torch.isfinite(loss):
+                        raise ConfigError(f"training diverged at step {state.step} (loss {loss.item()}); lower --lr")
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
                     optimizer.step()
                     state = replace(state, step=state.step + 1, epoch_images=state.epoch_images + len(idx))
                 finally:
