@@ -14,8 +14,10 @@ checkpoint ends where an uninterrupted one does.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -81,6 +83,29 @@ class TrainOptions:
             return self.lr_steps
         return (round(0.75 * self.epochs),) if self.epochs >= 4 else ()
 
+
+
+@contextlib.contextmanager
+def _step_uninterrupted():
+    """Hold Ctrl-C and SIGTERM back until the block ends, then act on them as their handlers would.
+    Python runs signal handlers in the main thread whichever thread the signal reached, so swapping the
+    handlers holds them back reliably where a thread's signal mask does not."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if caught:
+        handler = previous[caught[0]]
+        if callable(handler):
+            handler(caught[0], None)
+        elif handler != signal.SIG_IGN:
+            raise KeyboardInterrupt
 
 def frame_targets(frame: Frame, class_of: dict[int, int], min_visib: float = 0.1, min_pixels: int = 32) -> dict[str, torch.Tensor]:
     """torchvision detection targets of one frame. Args: class_of: obj_id -> class index (objects not
@@ -220,8 +245,7 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                     g["lr"] = opt.lr * decay * min(1.0, (state.step + 1) / max(opt.warmup_steps, 1))
                 # An interruption waits for the step: the forward pass updates the BatchNorm statistics, so
                 # the weights, those statistics and the step count saved on an interruption agree.
-                held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-                try:
+                with _step_uninterrupted():
                     losses = model(images, targets)
                     loss = sum(losses.values())
                     if not torch.isfinite(loss):
@@ -231,8 +255,6 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                     torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
                     optimizer.step()
                     state = replace(state, step=state.step + 1, epoch_images=state.epoch_images + len(idx))
-                finally:
-                    signal.pthread_sigmask(signal.SIG_SETMASK, held)
                 running = loss.item() if running is None else 0.9 * running + 0.1 * loss.item()
                 bar.set_postfix(loss=f"{running:.3f}", mask=f"{losses['loss_mask'].item():.3f}")
                 if opt.time_limit_s is not None and time.monotonic() - start > opt.time_limit_s:
