@@ -26,10 +26,11 @@ def _set_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _plane_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("plane masks (--masks plane)",
+    g = p.add_argument_group("plane masks (--masks plane, none)",
                              "Class-agnostic masks: the dominant support plane (Open3D RANSAC) and the connected "
                              "components standing on it (Euclidean clustering in 3D). Lengths in units of d, the "
-                             "diameter of the (smallest) object asked for.")
+                             "diameter of the (smallest) object asked for. --masks none: the whole scene less the "
+                             "plane (d: the largest object's diameter).")
     g.add_argument("--plane-distance", type=float, help="RANSAC inlier distance to the plane, x d (default 0.04)")
     g.add_argument("--plane-min-height", type=float, help="lowest foreground point above the plane, x d (default 0.06)")
     g.add_argument("--plane-max-height", type=float, help="highest foreground point above the plane, x d (default 2.5)")
@@ -45,14 +46,26 @@ def _plane_args(p: argparse.ArgumentParser) -> None:
                         "components for several")
 
 
-def _plane_spec(args) -> str:
-    """The ``--masks plane:...`` value of the plane options."""
+def _masks_spec(args) -> str:
+    """The ``--masks`` value, with the plane options for 'plane' and 'none' ('plane:...', 'none:...')."""
+    from patchvote.errors import ConfigError
+
+    if args.masks not in ("plane", "none"):
+        return args.masks
+    if args.masks == "none" and args.plane_targets != "auto":
+        raise ConfigError("--plane-targets: an option of --masks plane; --masks none searches the whole scene")
     names = {"plane_distance": "plane_distance", "plane_min_height": "min_height", "plane_max_height": "max_height",
              "plane_cluster_tol": "cluster_tolerance", "plane_min_pixels": "min_pixels",
              "plane_wall_extent": "wall_extent"}
     items = [f"{field}={getattr(args, arg)}" for arg, field in names.items() if getattr(args, arg) is not None]
     items += [] if args.plane_targets == "auto" else [f"whole={int(args.plane_targets == 'whole')}"]
-    return "plane" + (":" + ",".join(items) if items else "")
+    return args.masks + (":" + ",".join(items) if items else "")
+
+
+def _min_score_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--min-score", type=float, default=0.0,
+                   help="leave out poses scoring less (fewer poses rather than wrong ones; the object's skip says "
+                        "so); default 0: every pose, as BOP's evaluation expects")
 
 
 # Each command: a function adding its parser to ``sub``; its ``run`` imports what it needs lazily.
@@ -425,8 +438,10 @@ def _add_estimate(sub) -> None:
                    help="ppf-backend, fpfh-backend: the baseline's hypotheses through 3DPVNet's back-end")
     p.add_argument("--out", required=True, help="results CSV, named METHOD_DATASET-SPLIT.csv")
     _set_arg(p)
-    p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, maskrcnn:CKPT, or "
-                                                 "'plane' (what stands on the support plane; options below)")
+    p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, maskrcnn:CKPT, "
+                                                 "'plane' (what stands on the support plane; options below) or "
+                                                 "'none' (each object searched for in the whole scene)")
+    _min_score_arg(p)
     p.add_argument("--targets", help="BOP test targets JSON (default: the dataset's test_targets_bop19.json)")
     p.add_argument("--instances", type=int, help="look for this many instances of each object (--objects, default all) "
                                                  "in every image, instead of targets (datasets without targets or GT)")
@@ -454,10 +469,11 @@ def _run_estimate(args) -> int:
     if args.workers < 1:
         raise ConfigError(f"--workers: expected at least 1, got {args.workers}")
     spec = MethodSpec(args.method, source, tuple(args.objects) if args.objects else None, tuple(args.set))
-    masks = _plane_spec(args) if args.masks == "plane" else args.masks
+    masks = _masks_spec(args)
     with _lock(args, args.out):
         s = estimate_dataset(args.dataset, spec, masks, args.out, args.split, args.targets, args.workers,
-                             args.ray_address, progress=not args.quiet, instances=args.instances)
+                             args.ray_address, progress=not args.quiet, instances=args.instances,
+                             min_score=args.min_score)
     print(f"{args.out}: {s.images - len(s.failed)} images estimated ({s.skipped_images} already done), {s.estimates} "
           f"poses, {len(s.skips)} targets without a pose, {s.seconds:.1f} s")
     reasons: dict[str, int] = {}
@@ -479,19 +495,22 @@ def _add_estimate_frame(sub) -> None:
     p = sub.add_parser("estimate-frame", help="estimate poses in one RGB-D frame of your own camera",
                        description="One frame: depth PNG (x depth_scale = mm), camera JSON (BOP camera.json: fx, fy, "
                                    "cx, cy, width, height, depth_scale), and either one mask PNG per object (--mask, "
-                                   "non-zero = object) or --masks plane --obj IDS (what stands on the support plane). "
+                                   "non-zero = object), --masks plane --obj IDS (what stands on the support plane) or "
+                                   "--masks none --obj IDS (each object searched for in the whole scene). "
                                    "Prints poses as JSON.")
     p.add_argument("--depth", required=True, help="16-bit depth PNG")
     p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
     p.add_argument("--mask", action="append", metavar="OBJ_ID:MASK.png",
                    help="an object's mask, e.g. 1:mask_1.png (repeatable)")
-    p.add_argument("--masks", choices=["plane"], help="plane: masks from the scene itself, for the objects of --obj")
-    p.add_argument("--obj", type=_int_list, help="with --masks plane: the object ids to look for, e.g. 1 or 1,5,6")
+    p.add_argument("--masks", choices=["plane", "none"],
+                   help="plane: masks from the scene itself; none: the whole scene; for the objects of --obj")
+    p.add_argument("--obj", type=_int_list, help="with --masks plane or none: the object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--checkpoints", required=True)
     p.add_argument("--rgb", help="RGB image (only checked for size)")
     p.add_argument("--instances", type=int, default=1, help="instances to look for per mask, at least 1 "
-                                                            "(--masks plane: per object)")
+                                                            "(--masks plane, none: per object)")
     p.add_argument("--out", help="also write the poses to this JSON file")
+    _min_score_arg(p)
     _set_arg(p)
     _plane_args(p)
     p.set_defaults(run=_run_estimate_frame)
@@ -525,20 +544,24 @@ def _run_estimate_frame(args) -> int:
         rgb = io.load_rgb(args.rgb)
         if rgb.shape[:2] != depth.shape:
             raise ConfigError(f"--rgb {args.rgb}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the depth image's")
-    if args.masks == "plane":
+    if not 0 <= args.min_score <= 1:
+        raise ConfigError(f"--min-score: expected a score in [0, 1], got {args.min_score}")
+    if args.masks:
         from patchvote.runner import estimate_depth
         from patchvote.segment.sources import open_mask_source
 
         if args.mask:
-            raise ConfigError("--mask and --masks plane exclude each other: give mask files or let the plane find them")
+            raise ConfigError(f"--mask and --masks {args.masks} exclude each other: give mask files or let the "
+                              f"{'plane find them' if args.masks == 'plane' else 'whole scene be searched'}")
         if not args.obj:
-            raise ConfigError("--masks plane needs --obj, the object ids to look for (e.g. --obj 1)")
+            raise ConfigError(f"--masks {args.masks} needs --obj, the object ids to look for (e.g. --obj 1)")
         estimator = PatchVoteEstimator.load(args.checkpoints, sorted(set(args.obj)), config)
-        source = open_mask_source(_plane_spec(args), diameters=estimator.diameters)
-        estimates, skips = estimate_depth(estimator, depth, K, {o: args.instances for o in sorted(set(args.obj))}, source)
+        source = open_mask_source(_masks_spec(args), diameters=estimator.diameters)
+        estimates, skips = estimate_depth(estimator, depth, K, {o: args.instances for o in sorted(set(args.obj))}, source,
+                                          args.min_score)
     else:
         if not masks:
-            raise ConfigError("give each object's mask (--mask OBJ_ID:MASK.png) or --masks plane --obj IDS")
+            raise ConfigError("give each object's mask (--mask OBJ_ID:MASK.png), or --masks plane or none with --obj IDS")
         estimator = PatchVoteEstimator.load(args.checkpoints, sorted({o for o, _ in masks}), config)
         targets = []
         for obj_id, path in masks:  # a mask that cannot be used is an error here, not a skip
@@ -581,8 +604,8 @@ def _add_estimate_bag(sub) -> None:
     p.add_argument("--checkpoints", required=True, help="3DPVNet checkpoints folder")
     p.add_argument("--objects", type=_int_list, required=True, help="object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--instances", type=int, default=1, help="instances of each object per frame (default 1)")
-    p.add_argument("--masks", default="plane", help="'plane' (what stands on the support plane; options below) or "
-                                                    "maskrcnn:CKPT (needs --rgb-topic)")
+    p.add_argument("--masks", default="plane", help="'plane' (what stands on the support plane; options below), "
+                                                    "'none' (the whole scene) or maskrcnn:CKPT (needs --rgb-topic)")
     p.add_argument("--out", required=True, help="output folder (poses.jsonl, run.json, bag/)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording of every frame")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -593,7 +616,7 @@ def _add_estimate_bag(sub) -> None:
 def _run_estimate_bag(args) -> int:
     from patchvote.rosbag import Topics, estimate_bag
 
-    masks = _plane_spec(args) if args.masks == "plane" else args.masks
+    masks = _masks_spec(args)
     with _lock(args, args.out):
         s = estimate_bag(args.bag, Topics(args.depth_topic, args.camera_info_topic, args.rgb_topic), args.checkpoints,
                          {o: args.instances for o in args.objects}, masks, args.out, args.sync_tolerance, args.rerun,

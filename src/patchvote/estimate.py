@@ -36,17 +36,21 @@ __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "V
 log = logging.getLogger(__name__)
 
 VOXEL = 0.25  # voxel size / r of the surface measure that sizes a segment's patch count
+SAME_PLACE = 0.25  # two objects' poses whose origins are closer than this x their mean diameter compete
 
 
 @dataclass(frozen=True)
 class Target:
     """What to find: obj_id, and either its mask (H, W) bool or its cloud (N, 3) mm camera frame.
-    max_instances: at most this many poses are returned for it (BOP ``inst_count``)."""
+    max_instances: at most this many poses are returned for it (BOP ``inst_count``); whole_scene: the
+    mask or cloud is the whole scene, not the object's segment: the object is searched for in it (the
+    whole-scene targets of one ``estimate`` call share its places, see there)."""
 
     obj_id: int
     mask: np.ndarray | None = None
     cloud: np.ndarray | None = None
     max_instances: int = 1
+    whole_scene: bool = False
 
     def __post_init__(self):
         if not isinstance(self.max_instances, (int, np.integer)) or self.max_instances < 1:
@@ -102,16 +106,21 @@ class PoseEstimator(abc.ABC):
         nothing to check."""
 
     @abc.abstractmethod
-    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
+    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
+                        whole_scene: bool = False) -> list[PoseEstimate]:
         """Poses of up to ``max_instances`` instances of ``obj_id`` in ``cloud`` (N, 3) mm, camera
-        frame, best first. Raise EstimationError when the input cannot be used."""
+        frame, best first; ``whole_scene``: the cloud is a whole scene (``Target.whole_scene``). Raise
+        EstimationError when the input cannot be used."""
 
     def estimate(self, depth: np.ndarray, K: np.ndarray, targets: list[Target]) -> list[PoseEstimate]:
         """Estimate the poses of all targets of one frame.
 
         Args: depth (H, W) mm (0 or non-finite = missing); K (3, 3); targets.
         Returns: estimates of every target that could be processed, in target order. Targets that
-        could not are recorded in ``self.skips`` (cleared at each call) and logged.
+        could not are recorded in ``self.skips`` (cleared at each call) and logged. Whole-scene targets
+        share the scene: going down all their candidate poses by score, a pose is kept unless its object
+        has its ``max_instances`` or another object's kept pose lies at the same place (origins closer
+        than SAME_PLACE x the two diameters' mean).
         """
         self.skips = []
         depth = np.asarray(depth, dtype=np.float32)
@@ -127,6 +136,7 @@ class PoseEstimator(abc.ABC):
             return []
         frame = FrameContext(depth, K)
         out: list[PoseEstimate] = []
+        scene: list[tuple[PoseEstimate, Target]] = []
         for t in targets:
             try:
                 if t.obj_id not in self.obj_ids:
@@ -137,18 +147,36 @@ class PoseEstimator(abc.ABC):
                     cloud = cloud[np.all(np.isfinite(cloud), axis=1)] if cloud.ndim == 2 and cloud.shape[1:] == (3,) else None
                     if cloud is None or len(cloud) < self.min_points:
                         raise EstimationError(f"object cloud needs at least {self.min_points} finite (N, 3) points")
-                elif t.mask is not None:
-                    cloud = target_cloud(depth, K, np.asarray(t.mask, dtype=bool), self.diameters[t.obj_id],
-                                         self.min_points, t.max_instances)
+                elif t.mask is not None:  # a whole scene has no size to check
+                    cloud = target_cloud(depth, K, np.asarray(t.mask, dtype=bool),
+                                         None if t.whole_scene else self.diameters[t.obj_id], self.min_points,
+                                         t.max_instances)
                 else:
                     raise EstimationError("target has neither a mask nor a cloud")
                 cut = time.perf_counter() - start
-                for e in self.estimate_object(t.obj_id, cloud, t.max_instances, frame)[: t.max_instances]:
+                found = self.estimate_object(t.obj_id, cloud, t.max_instances, frame, t.whole_scene)
+                for e in found:
                     e.timings["cloud"] = cut
-                    out.append(e)
+                if t.whole_scene:
+                    scene += [(e, t) for e in found]
+                else:
+                    out += found[: t.max_instances]
             except EstimationError as e:
                 self._skip(t.obj_id, str(e))
-        return out
+        return out + self._share(scene)
+
+    def _share(self, candidates: list[tuple[PoseEstimate, Target]]) -> list[PoseEstimate]:
+        """The whole-scene targets' poses kept (see ``estimate``), grouped by target, best first."""
+        kept: list[tuple[PoseEstimate, Target]] = []
+        for e, t in sorted(candidates, key=lambda c: -c[0].score):
+            if sum(k is t for _, k in kept) >= t.max_instances:
+                continue
+            if any(k.obj_id != e.obj_id and np.linalg.norm(k.t - e.t) < SAME_PLACE *
+                   (self.diameters[k.obj_id] + self.diameters[e.obj_id]) / 2 for k, _ in kept):
+                continue
+            kept.append((e, t))
+        order = {id(t): i for i, (_, t) in enumerate(candidates)}
+        return [e for e, _ in sorted(kept, key=lambda c: order[id(c[1])])]
 
     def _skip(self, obj_id: int, reason: str) -> None:
         self.skips.append(Skip(obj_id, reason))
@@ -161,15 +189,19 @@ class VoteConfig:
     """per_patch: how many of a patch's M hypotheses vote, the most confident (0: all M), sharing the
     patch's unit weight by confidence; max_patch_factor: a segment gets m patches (the checkpoint's
     ``patch.patches``) times the surface it shows over one typical view of the object, at most this
-    many times m per expected instance (the K-means seeds and check points grow with it)."""
+    many times m per expected instance (the K-means seeds and check points grow with it);
+    scene_patch_factor: the same bound for a whole scene (``Target.whole_scene``), which shows many
+    objects' surface."""
 
     per_patch: int = 0
     max_patch_factor: float = 2.0
+    scene_patch_factor: float = 12.0
 
     def __post_init__(self):
         validate(self)
-        if self.max_patch_factor < 1:
-            raise ConfigError(f"votes.max_patch_factor: expected at least 1, got {self.max_patch_factor}")
+        for name in ("max_patch_factor", "scene_patch_factor"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"votes.{name}: expected at least 1, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -259,23 +291,25 @@ class PatchVoteEstimator(PoseEstimator):
                                       f"{o.info.model_sha256[:12]}...; bounding boxes differ by {gap:.1f} mm); "
                                       f"train it on this model or use the matching dataset")
 
-    def patch_count(self, o: TrainedObject, cloud: np.ndarray, max_instances: int = 1) -> int:
+    def patch_count(self, o: TrainedObject, cloud: np.ndarray, max_instances: int = 1, whole_scene: bool = False) -> int:
         """Patches for a segment (N, 3) mm: m times the surface it shows over one typical view of the
-        object, at least m, at most ``votes.max_patch_factor`` m per expected instance."""
+        object, at least m, at most ``votes.max_patch_factor`` m per expected instance
+        (``votes.scene_patch_factor`` m for a whole scene)."""
         m = o.cfg.patch.patches
         shown = occupied_voxels(cloud, VOXEL * o.cfg.patch.radius * o.info.diameter) / o.view_voxels
-        return int(np.clip(round(m * shown), m, max(m, round(self.config.votes.max_patch_factor * m * max_instances))))
+        factor = self.config.votes.scene_patch_factor if whole_scene else self.config.votes.max_patch_factor
+        return int(np.clip(round(m * shown), m, max(m, round(factor * m * max_instances))))
 
-    def vote(self, obj_id: int, cloud: np.ndarray, max_instances: int = 1,
-             timings: dict[str, float] | None = None) -> tuple[Patches, np.ndarray, np.ndarray]:
+    def vote(self, obj_id: int, cloud: np.ndarray, max_instances: int = 1, timings: dict[str, float] | None = None,
+             whole_scene: bool = False) -> tuple[Patches, np.ndarray, np.ndarray]:
         """Cut the cloud into patches and let every patch vote. Args: cloud (N, 3) mm camera frame;
         max_instances: instances the segment may hold (sizes the patch count); timings: if given,
-        receives the seconds of 'patches' and 'network'.
+        receives the seconds of 'patches' and 'network'; whole_scene: the cloud is a whole scene.
         Returns: the patches, their votes P (V, 4, 4) T_m2c (``votes.per_patch`` or M per patch, patch
         by patch) and the votes' weights (V,), summing to 1 per patch."""
         o = self.objects[obj_id]
         t0 = time.perf_counter()
-        m = self.patch_count(o, cloud, max_instances)
+        m = self.patch_count(o, cloud, max_instances, whole_scene)
         patches = cut_patches(cloud, o.info.diameter, o.cfg.patch, np.random.default_rng(self.config.seed), patches=m)
         t1 = time.perf_counter()
         if len(patches) == 0:
@@ -296,13 +330,13 @@ class PatchVoteEstimator(PoseEstimator):
             timings.update(patches=t1 - t0, network=time.perf_counter() - t1)
         return patches, P, weights.reshape(-1)
 
-    def hypotheses(self, obj_id: int, cloud: np.ndarray, max_instances: int,
-                   timings: dict[str, float] | None = None) -> tuple[list[Hypothesis], float]:
+    def hypotheses(self, obj_id: int, cloud: np.ndarray, max_instances: int, timings: dict[str, float] | None = None,
+                   whole_scene: bool = False) -> tuple[list[Hypothesis], float]:
         """The generator: the clusters of the segment's votes as hypotheses (support: their votes), and
         the segment's size in patches over m (more seeds and check points for a larger one). Raises
         EstimationError when no patch or no cluster comes out."""
         o = self.objects[obj_id]
-        patches, P, weights = self.vote(obj_id, cloud, max_instances, timings)
+        patches, P, weights = self.vote(obj_id, cloud, max_instances, timings, whole_scene)
         start = time.perf_counter()
         if len(P) == 0:
             raise EstimationError(f"no usable patch in the {len(cloud)}-point cloud: every ball of r = "
@@ -320,10 +354,11 @@ class PatchVoteEstimator(PoseEstimator):
         total = sum(c.support for c in clusters)
         return [Hypothesis(c.T_m2c, c.support / total, len(c.members)) for c in clusters], scale
 
-    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
+    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
+                        whole_scene: bool = False) -> list[PoseEstimate]:
         o = self.objects[obj_id]
         timings: dict[str, float] = {}
-        hyps, scale = self.hypotheses(obj_id, cloud, max_instances, timings)
-        segment = Segment(cloud, max_instances, frame, o.info.diameter, scale, self.config.seed)
+        hyps, scale = self.hypotheses(obj_id, cloud, max_instances, timings, whole_scene)
+        segment = Segment(cloud, max_instances, frame, o.info.diameter, scale, self.config.seed, whole_scene)
         poses = self.backend.run(o.model, hyps, segment, timings)
         return [PoseEstimate(obj_id, h.T_m2c, h.score, int(h.support), dict(timings)) for h in poses]

@@ -10,6 +10,12 @@ by these named stages, run in this order, each switched and set by its section o
     search      a local search around the refined poses of a segment whose best pose scores low
     select      the best poses of distinct instances, at most the segment's expected count
 
+A whole scene (``Segment.whole_scene``: no mask, the object searched for everywhere) is first split into
+places: its hypotheses grouped by where they put the object, the best-supported ``PLACES`` per expected
+instance each searched as a segment of its own (the scene points near the group's posed models), and
+each refined there, the best-scoring ``max_instances`` places searched, and the poses of all places then
+ranked as one segment's (``PoseEstimator.estimate`` shares the places among the objects of a frame).
+
 A pose's score is its soft fit to the segment times its consistency with the whole depth image (both
 in [0, 1]): the share of its visible samples the observed depth does not lie behind, or with
 ``verify.enabled`` the verification of ``patchvote.verify`` (surface explained, free space violated).
@@ -49,6 +55,11 @@ COARSE_SCHEDULE = (0.1,)      # the coarse ICP's correspondence distance
 COARSE_ITERATIONS = 10
 ALTERNATIVE_OVERLAP = 0.5     # share of the fewer's explained points that both explain
 NEAR_SYMMETRY_TOLERANCE = 0.05
+PLACE = 0.5                   # hypotheses putting the model's centre closer than this are one place of a scene
+CROP = 0.2                    # a place's segment: the scene points within this of its posed models
+CROP_POSES = 4                # of a place's hypotheses, the most confident this many cut its segment
+PLACES = 8                    # places of a whole scene refined per expected instance
+MIN_PLACE_POINTS = 20         # a place whose segment holds fewer points is not searched
 
 
 @dataclass(frozen=True)
@@ -95,10 +106,10 @@ class PoseModel:
     def normals(self) -> np.ndarray:
         return self.cloud.normals
 
-    def inliers(self, points: np.ndarray, T_m2c: np.ndarray) -> np.ndarray:
-        """Which of ``points`` (S, 3) mm lie within INLIER x D of the model at each pose T_m2c (H, 4, 4).
-        Returns: (H, S) bool."""
-        tol = INLIER * self.diameter
+    def inliers(self, points: np.ndarray, T_m2c: np.ndarray, tolerance: float = INLIER) -> np.ndarray:
+        """Which of ``points`` (S, 3) mm lie within ``tolerance`` x D of the model at each pose T_m2c
+        (H, 4, 4). Returns: (H, S) bool."""
+        tol = tolerance * self.diameter
         d, _ = self.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
         return d < tol
 
@@ -141,8 +152,9 @@ class PoseModel:
 class Segment:
     """What the stages know of one segment: cloud (N, 3) mm camera frame; max_instances it may hold;
     frame; diameter of the object sought, mm; scale: its size in typical views (more check points);
-    seed. Derived: rng, the segment's seeded generator; check, points sampled from it to rank
-    hypotheses (CHECK_POINTS x scale); scene, its ICP form."""
+    seed; whole_scene: the cloud is a whole scene, not the object's segment (split into places first).
+    Derived: rng, the segment's seeded generator; check, points sampled from it to rank hypotheses
+    (CHECK_POINTS x scale); scene, its ICP form."""
 
     cloud: np.ndarray
     max_instances: int
@@ -150,6 +162,7 @@ class Segment:
     diameter: float
     scale: float = 1.0
     seed: int = 0
+    whole_scene: bool = False
     rng: np.random.Generator = field(init=False)
     check: np.ndarray = field(init=False)
     scene: np.ndarray = field(init=False)
@@ -264,19 +277,63 @@ class Backend:
 
     def run(self, model: PoseModel, hyps: list[Hypothesis], segment: Segment,
             timings: dict[str, float] | None = None) -> list[Hypothesis]:
-        """The distinct poses of ``segment``, best first, from the generator's ``hyps``; ``timings``, if
-        given, receives each stage's seconds."""
-        for name in STAGES:
+        """The distinct poses of ``segment``, best first, from the generator's ``hyps``, at most its
+        ``max_instances`` (a whole scene: the best pose of each place, for the caller to share the places
+        among objects); ``timings``, if given, receives each stage's seconds (a whole scene's: summed over
+        its places, and 'places')."""
+        timings = {} if timings is None else timings
+        if not segment.whole_scene:
+            return self.stages(model, hyps, segment, timings)
+        start = time.perf_counter()
+        places = self.places(model, hyps, segment)
+        timings["places"] = time.perf_counter() - start
+        # Every place up to the refinement; the search only at the best-scoring places, one per instance.
+        refined = [(self.stages(model, h, place, timings, STAGES[:4]), place) for h, place in places]
+        refined.sort(key=lambda r: -max((h.score for h in r[0]), default=0.0))
+        n = segment.max_instances
+        found = [h for i, (h, place) in enumerate(refined) for h in
+                 self.stages(model, h, place, timings, STAGES[4:] if i < n else STAGES[5:])]
+        return self.distinct(model, found, len(places), segment.check)
+
+    def stages(self, model: PoseModel, hyps: list[Hypothesis], segment: Segment, timings: dict[str, float],
+               names: tuple[str, ...] = STAGES) -> list[Hypothesis]:
+        """The stages ``names`` (of STAGES) over one segment's hypotheses, their seconds added to ``timings``."""
+        for name in names:
             section = getattr(self.config, name, None)
             if section is not None and not section.enabled:
                 continue
             start = time.perf_counter()
             hyps = getattr(self, name)(model, hyps, segment)
-            if timings is not None:
-                timings[name] = time.perf_counter() - start
+            timings[name] = timings.get(name, 0.0) + time.perf_counter() - start
             if self.trace is not None:
                 self.trace(name, hyps, segment)
         return hyps
+
+    def places(self, model: PoseModel, hyps: list[Hypothesis], scene: Segment) -> list[tuple[list[Hypothesis], Segment]]:
+        """A whole scene's hypotheses grouped by place (model centres within PLACE x D of the group's
+        first), most confident first (the generator's score), the PLACES x ``max_instances`` groups of
+        most summed score, each with its segment: the scene points within CROP x D of its CROP_POSES
+        first posed models."""
+        d = model.diameter
+        centre = (model.cloud.points.min(axis=0) + model.cloud.points.max(axis=0)) / 2
+        reach = float(np.linalg.norm(model.cloud.points - centre, axis=1).max()) + CROP * d
+        groups: list[tuple[np.ndarray, list[Hypothesis]]] = []
+        for h in sorted(hyps, key=lambda h: -h.score):
+            c = h.T_m2c[:3, :3] @ centre + h.T_m2c[:3, 3]
+            near = next((g for lead, g in groups if np.linalg.norm(c - lead) < PLACE * d), None)
+            if near is None:
+                groups.append((c, [h]))
+            else:
+                near.append(h)
+        groups.sort(key=lambda g: -sum(h.score for h in g[1]))
+        out = []
+        for lead, group in groups[: PLACES * scene.max_instances]:
+            around = scene.cloud[np.linalg.norm(scene.cloud - lead, axis=1) < reach]
+            T = np.array([h.T_m2c for h in group[:CROP_POSES]])
+            cut = around[model.inliers(around, T, CROP).any(axis=0)] if len(around) else around
+            if len(cut) >= MIN_PLACE_POINTS:
+                out.append((group, Segment(cut, 1, scene.frame, d, seed=scene.seed)))
+        return out
 
     # -------------------------------------------------------------------------------------- stages
     def rank(self, model: PoseModel, hyps: list[Hypothesis], seg: Segment) -> list[Hypothesis]:

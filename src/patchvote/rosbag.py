@@ -431,8 +431,8 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
                  out_dir: str | Path, tolerance_s: float = 0.02, rerun: str | Path | None = None,
                  progress: bool = True) -> BagSummary:
     """Estimate the poses of ``objects`` (obj_id -> instances per frame) in every frame of a bag with
-    3DPVNet (``checkpoints``) and the masks of ``masks_spec`` ('plane[:...]' or 'maskrcnn:CKPT', which
-    needs the colour topic), frame by frame as ``patchvote estimate-frame`` does, into OUT/poses.jsonl,
+    3DPVNet (``checkpoints``) and the masks of ``masks_spec`` ('plane[:...]', 'none[:...]' or
+    'maskrcnn:CKPT', which needs the colour topic), frame by frame as ``patchvote estimate-frame`` does, into OUT/poses.jsonl,
     then OUT/bag (see the module's docstring) and, when ``rerun`` is given, a Rerun recording of every
     frame (patchvote.rerun_log). Resumes a killed run. Raises BagError / ConfigError before writing."""
     from patchvote.estimate import PatchVoteEstimator
@@ -440,11 +440,8 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     from patchvote.segment.sources import open_mask_source
 
     start = time.perf_counter()
-    if masks_spec == "none":
-        raise ConfigError("--masks none: not available for bags yet; use --masks plane (what stands on the support "
-                          "plane) or --masks maskrcnn:CHECKPOINT (with --rgb-topic)")
-    if not (masks_spec == "plane" or masks_spec.startswith(("plane:", "maskrcnn:"))):
-        raise ConfigError(f"--masks: expected 'plane' or 'maskrcnn:CHECKPOINT', got '{masks_spec}'")
+    if not (masks_spec in ("plane", "none") or masks_spec.startswith(("plane:", "none:", "maskrcnn:"))):
+        raise ConfigError(f"--masks: expected 'plane', 'none' or 'maskrcnn:CHECKPOINT', got '{masks_spec}'")
     if masks_spec.startswith("maskrcnn:") and not topics.rgb:
         raise ConfigError("--masks maskrcnn segments the colour images: give --rgb-topic")
     if not objects:

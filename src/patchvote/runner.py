@@ -4,7 +4,8 @@ worker processes or on a Ray cluster.
 
 Beside RESULTS.csv, ``RESULTS.csv.timings.jsonl`` gets one JSON line per image, written before the
 image's rows: ``{"scene_id", "im_id", "targets": [{"obj_id", "seconds", "estimates", "stages"}]}``, the
-wall time of each target (cloud cut and estimation, seconds) and its first estimate's stage timings.
+wall time of each target (cloud cut and estimation, seconds; the whole-scene targets of an image, estimated
+together: the sum of its stage timings) and its first estimate's stage timings.
 A line may repeat for an image that was re-run after a kill; :func:`read_timings` keeps the last."""
 from __future__ import annotations
 
@@ -120,7 +121,7 @@ def load_frame(dataset: BopDataset, scene_id: int, im_id: int, load_rgb: bool = 
 
 
 def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_id: int, im_id: int,
-                   wanted: dict[int, int]) -> tuple[list[ResultRow], list[Skip], list[dict]]:
+                   wanted: dict[int, int], min_score: float = 0.0) -> tuple[list[ResultRow], list[Skip], list[dict]]:
     """Find the wanted objects in one image. Returns: its result rows (one shared time, seconds, for
     the whole image: masks and estimation), the targets skipped, with reasons, and each target's
     timing ``{"obj_id", "seconds", "estimates", "stages"}`` (targets estimated one at a time).
@@ -128,22 +129,25 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
     scale): the image is then not done, and a re-run after fixing the input estimates it."""
     start = time.perf_counter()
     frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
-    found, skips, times = estimate_in_frame(frame, masks, estimator, wanted)
+    found, skips, times = estimate_in_frame(frame, masks, estimator, wanted, min_score)
     seconds = time.perf_counter() - start
     rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for e in found]
     return rows, skips, times
 
 
-def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator,
-                      wanted: dict[int, int]) -> tuple[list[PoseEstimate], list[Skip], list[dict]]:
+def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dict[int, int],
+                      min_score: float = 0.0) -> tuple[list[PoseEstimate], list[Skip], list[dict]]:
     """The core of :func:`estimate_frame`, on a loaded frame (also for frames outside a dataset). Each
     target's cloud is cut, and its scale checked, by the estimator (``Target.mask``).
 
     Targets: a class-specific source's detections, up to twice the instance count per object (a single
     detection holding them all); a class-agnostic source's segments (``Detection.segment``), the best
-    ``max(2 count, 4)`` per object by its score, each holding its ``Detection.instances``. A segment
-    offered to several objects goes to the one whose best pose scores highest. Per object, the
-    ``wanted`` best poses are kept. Returns: estimates grouped by object, best first; skips; timings."""
+    ``max(2 count, 4)`` per object by its score, each holding its ``Detection.instances``; a whole
+    scene (``Detection.whole_scene``), searched for all the object's instances. A segment offered to
+    several objects goes to the one whose best pose scores highest. Per object, the ``wanted`` best
+    poses scoring at least ``min_score`` are kept. Every wanted object gets a pose or a skip saying why
+    not (no mask, no pose, its segments taken by other objects, its poses below ``min_score``).
+    Returns: estimates grouped by object, best first; skips; timings."""
     try:  # a frame the source finds nothing usable in (no support plane...): a skip, not a failure
         detections = masks.masks(frame, set(wanted), counts=dict(wanted))
     except EstimationError as e:
@@ -156,44 +160,66 @@ def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator,
         dets = by_obj.get(obj_id, [])
         if not dets:
             skips.append(Skip(obj_id, masks.cannot(obj_id) or "no mask/detection"))
-        if any(d.segment is not None for d in dets):
+        if any(d.whole_scene for d in dets):
+            chosen = [(d, count, None) for d in dets[:1]]
+        elif any(d.segment is not None for d in dets):
             chosen = [(d, d.instances or 1, d.segment) for d in dets[: max(count * 2, 4)]]
         else:  # one detection for several instances: a segment that may hold all of them
             each = count if len(dets) == 1 else 1
             chosen = [(d, each, None) for d in dets[: max(count * 2, 1)]]
-        targets += [(Target(obj_id, mask=d.mask, max_instances=each), segment) for d, each, segment in chosen]
+        targets += [(Target(obj_id, mask=d.mask, max_instances=each, whole_scene=d.whole_scene), segment)
+                    for d, each, segment in chosen]
     estimates, times = [], []
-    for target, segment in targets:
+    scene = [t for t, _ in targets if t.whole_scene]  # estimated together: they share the scene's places
+    calls = [([t], segment) for t, segment in targets if not t.whole_scene] + ([(scene, None)] if scene else [])
+    for call, segment in calls:
         t0 = time.perf_counter()
-        found = estimator.estimate(frame.depth, frame.K, [target])
-        times.append({"obj_id": target.obj_id, "seconds": time.perf_counter() - t0, "estimates": len(found),
-                      "stages": dict(found[0].timings) if found else {}})
+        found = estimator.estimate(frame.depth, frame.K, call)
+        seconds = time.perf_counter() - t0
+        for target in call:
+            mine = [e for e in found if e.obj_id == target.obj_id]
+            times.append({"obj_id": target.obj_id, "estimates": len(mine), "stages": dict(mine[0].timings) if mine else {},
+                          "seconds": seconds if len(call) == 1 else sum(mine[0].timings.values()) if mine else 0.0})
+            if not mine and not any(s.obj_id == target.obj_id for s in estimator.skips):
+                skips.append(Skip(target.obj_id, "no pose in the whole scene (none found, or each where another object's "
+                                                 "pose scored higher)" if target.whole_scene else
+                                  f"no pose found in a segment of {int(target.mask.sum())} pixels"))
         estimates += [(e, segment) for e in found]
         skips += estimator.skips
-        if not found and not estimator.skips:
-            skips.append(Skip(target.obj_id, f"no pose found in a segment of {int(target.mask.sum())} pixels"))
     # A segment offered to several objects: the object whose best pose there scores highest keeps it.
     owner: dict[int, tuple[float, int]] = {}
     for e, segment in estimates:
         if segment is not None and (segment not in owner or e.score > owner[segment][0]):
             owner[segment] = (e.score, e.obj_id)
-    best = defaultdict(list)
+    best, lost, low = defaultdict(list), defaultdict(int), defaultdict(list)
     for e, segment in sorted(estimates, key=lambda x: -x[0].score):
         if segment is not None and owner[segment][1] != e.obj_id and len(wanted) > 1:
-            continue
-        if len(best[e.obj_id]) < wanted[e.obj_id]:
+            lost[e.obj_id] += 1
+        elif e.score < min_score:
+            low[e.obj_id].append(e.score)
+        elif len(best[e.obj_id]) < wanted[e.obj_id]:
             best[e.obj_id].append(e)
+    skipped = {s.obj_id for s in skips}
+    for obj_id in wanted:
+        if best[obj_id] or obj_id in skipped:
+            continue
+        if low[obj_id]:
+            skips.append(Skip(obj_id, f"its best pose scored {low[obj_id][0]:.2f}, below --min-score {min_score:g}"))
+        elif lost[obj_id]:
+            skips.append(Skip(obj_id, f"the {lost[obj_id]} segment(s) it was found in went to other objects, "
+                                      f"whose poses there scored higher"))
     return [e for o in best for e in best[o]], skips, times
 
 
 def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int],
-                   masks) -> tuple[list[PoseEstimate], list[Skip]]:
-    """One frame of your own camera with a mask source (e.g. plane masks), as :func:`estimate_in_frame`.
-    Args: depth (H, W) mm; K (3, 3); wanted: obj_id -> instances; masks: a MaskSource that needs only the
-    depth ('plane', or 'json' for scene 0 image 0). Returns: the estimates, best first per object, and
-    the skips with their reasons."""
+                   masks, min_score: float = 0.0) -> tuple[list[PoseEstimate], list[Skip]]:
+    """One frame of your own camera with a mask source (e.g. plane masks, or none), as
+    :func:`estimate_in_frame`. Args: depth (H, W) mm; K (3, 3); wanted: obj_id -> instances; masks: a
+    MaskSource that needs only the depth ('plane', 'none', or 'json' for scene 0 image 0); min_score: poses
+    scoring less are left out. Returns: the estimates, best first per object, and the skips with their
+    reasons."""
     frame = Frame(0, 0, np.asarray(K, dtype=np.float64), None, np.asarray(depth, dtype=np.float32), ())
-    found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted)
+    found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted, min_score)
     return found, skips
 
 
@@ -201,7 +227,8 @@ def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int],
 _state: dict = {}
 
 
-def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threads: int | None = None) -> None:
+def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, min_score: float = 0.0,
+                 threads: int | None = None) -> None:
     from patchvote.segment.sources import open_mask_source
 
     if threads:
@@ -212,7 +239,8 @@ def _init_worker(root: str, split: str, spec: MethodSpec, masks_spec: str, threa
     # Plane masks scale with the objects' diameters: the checkpoints' own (3DPVNet), else the dataset's.
     objects = getattr(estimator, "objects", None)
     diameters = {o: m.info.diameter for o, m in objects.items()} if isinstance(objects, dict) else None
-    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset, diameters=diameters), estimator=estimator)
+    _state.update(dataset=dataset, masks=open_mask_source(masks_spec, dataset, diameters=diameters), estimator=estimator,
+                  min_score=min_score)
 
 
 def _init_pool_worker(*args) -> None:
@@ -225,7 +253,8 @@ def _work(job: tuple[int, int, dict[int, int]]):
     why the image's input could not be used (then nothing else is returned)."""
     scene_id, im_id, wanted = job
     try:
-        rows, skips, times = estimate_frame(_state["dataset"], _state["masks"], _state["estimator"], scene_id, im_id, wanted)
+        rows, skips, times = estimate_frame(_state["dataset"], _state["masks"], _state["estimator"], scene_id, im_id, wanted,
+                                            _state["min_score"])
     except PatchvoteError as e:
         return scene_id, im_id, [], [], [], str(e)
     return scene_id, im_id, rows, skips, times, None
@@ -257,18 +286,21 @@ class RunSummary:
 
 def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_csv: str | Path, split: str = "test",
                      targets_file: str | Path | None = None, workers: int = 1, ray_address: str | None = None,
-                     progress: bool = True, instances: int | None = None) -> RunSummary:
+                     progress: bool = True, instances: int | None = None, min_score: float = 0.0) -> RunSummary:
     """Estimate the poses of every target of a dataset split into a BOP results CSV, appending image
     by image; images already in the CSV are skipped, so a killed run continues where it stopped.
 
     Args: root: BOP dataset folder; spec: the method; masks_spec: 'gt' | SEGM.json | 'maskrcnn:CKPT' |
     'plane[:...]'; out_csv: METHOD_DATASET-SPLIT.csv; workers: processes on this machine; ray_address: a
     Ray cluster ('local' starts one here), overriding workers; instances: look for this many instances of
-    each object (spec.obj_ids, else all) in every image instead of the targets (see image_targets).
+    each object (spec.obj_ids, else all) in every image instead of the targets (see image_targets);
+    min_score: poses scoring less are not written (the object's skip says so; 0: every pose, as BOP expects).
     """
     start = time.perf_counter()
     parse_result_name(out_csv)
-    init = (str(Path(root)), split, spec, masks_spec)
+    if not 0 <= min_score <= 1:
+        raise ConfigError(f"--min-score: expected a score in [0, 1], got {min_score}")
+    init = (str(Path(root)), split, spec, masks_spec, min_score)
     _init_worker(*init)  # refuse a bad method, checkpoint, --masks or targets before writing anything
     dataset = _state["dataset"]
     targets = image_targets(dataset, targets_file, instances, list(spec.obj_ids) if spec.obj_ids else None)
@@ -282,7 +314,7 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     unknown = sorted({o for v in targets.values() for o in v} - set(dataset.models_info))
     if unknown:
         raise BopFormatError(dataset.models_dir / "models_info.json", f"no entry for target object(s) {unknown}")
-    run = run_record(spec, masks_spec, split, targets_file, instances, _state["estimator"].config)
+    run = run_record(spec, masks_spec, split, targets_file, instances, _state["estimator"].config, min_score)
     appender = ResultsAppender(out_csv, run)
     jobs = [(s, i, targets[(s, i)]) for (s, i) in sorted(targets) if (s, i) not in appender.done]
     before = appender.begun_with or run
@@ -328,15 +360,16 @@ def code_fingerprint() -> str:
 
 
 def run_record(spec: MethodSpec, masks_spec: str, split: str, targets_file: str | Path | None,
-               instances: int | None, config) -> dict:
+               instances: int | None, config, min_score: float = 0.0) -> dict:
     """What produces a results CSV's rows, kept beside it (see ResultsAppender): the method, its
     source and objects, its settings (``config``, the estimator's whole configuration tree), the masks,
-    the split, the targets and the code."""
+    the split, the targets, the least score written and the code."""
     resolved = lambda p: str(Path(p).resolve()) if p is not None and Path(p).exists() else p  # noqa: E731
     return {"method": spec.method, "source": resolved(spec.source),
             "objects": list(spec.obj_ids) if spec.obj_ids is not None else None,
             "masks": resolved(masks_spec), "split": split, "targets": resolved(targets_file),
-            "instances": instances, "settings": dataclasses.asdict(config), "code": code_fingerprint()}
+            "instances": instances, "settings": dataclasses.asdict(config), "min_score": min_score,
+            "code": code_fingerprint()}
 
 
 def timings_path(out_csv: str | Path) -> Path:

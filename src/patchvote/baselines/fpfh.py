@@ -131,7 +131,8 @@ class FPFHEstimator(PoseEstimator):
                             lambda m: model_features(m, config), "FPFH model features")
         return cls(models, config, backend)
 
-    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
+    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
+                        whole_scene: bool = False) -> list[PoseEstimate]:
         """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; classic score:
         share of the cloud's points within the final ICP distance of the instance (its ICP fitness on
         the points left by earlier instances, times their share of the cloud)."""
@@ -188,5 +189,6 @@ class FPFHEstimator(PoseEstimator):
         if self.backend is None:
             return sorted(out, key=lambda e: -e.score)
         timings = {"features": features, "ransac": ransac_seconds}
-        found = self.backend.run(model.pose, hyps, Segment(cloud, max_instances, frame, model.diameter, seed=cfg.seed), timings)
+        found = self.backend.run(model.pose, hyps, Segment(cloud, max_instances, frame, model.diameter, seed=cfg.seed,
+                                                       whole_scene=whole_scene), timings)
         return [PoseEstimate(obj_id, h.T_m2c, h.score, 0, dict(timings)) for h in found]

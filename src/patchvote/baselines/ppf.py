@@ -92,7 +92,8 @@ class PPFEstimator(PoseEstimator):
                             lambda m: train_detector(m, config), "PPF training")
         return cls(models, config, backend)
 
-    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext) -> list[PoseEstimate]:
+    def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
+                        whole_scene: bool = False) -> list[PoseEstimate]:
         """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; classic score:
         ICP fitness (share of the cloud within the final ICP distance); votes: the detector's votes for
         the hypothesis."""
@@ -112,7 +113,8 @@ class PPFEstimator(PoseEstimator):
         if self.backend is not None:
             most = max(p.numVotes for p in poses)
             hyps = [Hypothesis(np.asarray(p.pose, dtype=np.float64), p.numVotes / most, p.numVotes) for p in poses]
-            found = self.backend.run(model.pose, hyps, Segment(cloud, max_instances, frame, d, seed=cfg.seed), timings)
+            segment = Segment(cloud, max_instances, frame, d, seed=cfg.seed, whole_scene=whole_scene)
+            found = self.backend.run(model.pose, hyps, segment, timings)
             return [PoseEstimate(obj_id, h.T_m2c, h.score, int(h.support), dict(timings)) for h in found]
         start = time.perf_counter()
         poses = poses[: cfg.hypotheses * max_instances]

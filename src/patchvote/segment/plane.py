@@ -97,9 +97,9 @@ class PlaneParams:
 
     @classmethod
     def parse(cls, spec: str) -> "PlaneParams":
-        """Parse 'plane' or 'plane:name=value,...' (names of the fields). Raises ConfigError."""
+        """Parse 'plane' or 'plane:name=value,...' (names of the fields; 'none' for 'plane'). Raises ConfigError."""
         head, _, rest = spec.partition(":")
-        if head != "plane":
+        if head not in ("plane", "none"):
             raise ConfigError(f"--masks: expected 'plane' or 'plane:name=value,...', got '{spec}'")
         kw: dict = {}
         names = {f.name: f.type for f in fields(cls)}

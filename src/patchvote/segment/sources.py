@@ -4,7 +4,9 @@
 - ``PATH.json``: an external segmentation results file (BOP/COCO format, see patchvote.segment.coco);
 - ``maskrcnn:CKPT``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image;
 - ``plane`` (or ``plane:name=value,...``): class-agnostic components standing on the frame's support
-  plane (patchvote.segment.plane), offered to every requested object.
+  plane (patchvote.segment.plane), offered to every requested object;
+- ``none`` (or ``none:name=value,...``, the plane's options): no mask, the whole scene: every valid
+  depth pixel but the support plane and its walls when there is one; the estimator searches it.
 """
 from __future__ import annotations
 
@@ -18,9 +20,10 @@ from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import BopFormatError, ConfigError, EstimationError
 from patchvote.segment.coco import Segmentation, read_segmentations
 from patchvote.segment.maskrcnn import load_segmenter, missing_input, predict
-from patchvote.segment.plane import PlaneParams, expected_instances, segment_plane
+from patchvote.segment.plane import NoPlaneError, PlaneParams, expected_instances, segment_plane
 
-__all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "open_mask_source"]
+__all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "WholeScene",
+           "open_mask_source"]
 
 
 @dataclass(frozen=True)
@@ -28,19 +31,21 @@ class Detection:
     """One object instance found in a frame. mask (H, W) bool; score in [0, 1], higher is better.
     Class-agnostic sources offer one segment to several objects: ``segment`` numbers it (the same for
     each object it is offered to; None for class-specific sources) and ``instances`` is how many
-    instances it may hold (None: the runner decides)."""
+    instances it may hold (None: the runner decides). ``whole_scene``: the mask is the whole scene, not
+    a segment of the object: the estimator searches it for the object (``Target.whole_scene``)."""
 
     obj_id: int
     mask: np.ndarray
     score: float
     segment: int | None = None
     instances: int | None = None
+    whole_scene: bool = False
 
 
 class MaskSource(abc.ABC):
     """Gives the masks of the requested objects in a frame. ``name``: the kind of source, 'gt',
-    'json', 'maskrcnn' or 'plane' (what a frame must load for it: mask_visib files, nothing, the RGB
-    image, nothing)."""
+    'json', 'maskrcnn', 'plane' or 'none' (what a frame must load for it: mask_visib files, nothing, the
+    RGB image, nothing, nothing)."""
 
     name: str = ""
 
@@ -203,11 +208,50 @@ class PlaneMasks(MaskSource):
         return _ranked(out)
 
 
+class WholeScene(MaskSource):
+    """No segmentation: each requested object is searched for in the whole scene, one Detection (score 1,
+    ``whole_scene``) per object holding all its requested instances. The scene: when a support plane is found
+    (``segment_plane``, d the largest requested diameter), its foreground (between ``params.min_height``
+    d and ``params.max_height`` d above it, walls left out); else every valid depth pixel."""
+
+    name = "none"
+
+    def __init__(self, diameters: dict[int, float], params: PlaneParams = PlaneParams()):
+        self.diameters = dict(diameters)
+        self.params = params.check()
+
+    def masks(self, frame: Frame, obj_ids, counts=None) -> list[Detection]:
+        wanted = sorted(set(obj_ids))
+        unknown = [o for o in wanted if o not in self.diameters]
+        if unknown:
+            raise ConfigError(f"--masks none: no diameter known for object(s) {unknown} (models_info.json); "
+                              f"known: {sorted(self.diameters)}")
+        if not wanted:
+            return []
+        if frame.depth is None:
+            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for --masks none")
+        try:
+            scene = segment_plane(frame.depth, frame.K, max(self.diameters[o] for o in wanted), self.params).foreground
+        except NoPlaneError:
+            scene = np.isfinite(frame.depth) & (frame.depth > 0)
+        counts = counts or {}
+        return [Detection(o, scene, 1.0, instances=counts.get(o, 1), whole_scene=True) for o in wanted]
+
+
+def _plane_options(spec: str) -> tuple[PlaneParams, list[str]]:
+    """The plane options of a 'plane:...' or 'none:...' spec, and the items that are not (``whole=``)."""
+    head, _, rest = spec.partition(":")
+    items = [x for x in rest.split(",") if x.strip()]
+    whole = [x for x in items if x.strip().startswith("whole=")]
+    return PlaneParams.parse(":".join([head, ",".join(x for x in items if x not in whole)]).rstrip(":")), whole
+
+
 def open_mask_source(spec: str, dataset: BopDataset | None = None, score_threshold: float | None = None,
                      diameters: dict[int, float] | None = None) -> MaskSource:
-    """Parse a ``--masks`` value: 'gt', 'maskrcnn:CKPT', the path of a segmentation JSON file, or
+    """Parse a ``--masks`` value: 'gt', 'maskrcnn:CKPT', the path of a segmentation JSON file,
     'plane[:name=value,...]' (with whole=1: the whole foreground is one segment; whole=0: each
-    component is one; default auto: whole for one object, components for several).
+    component is one; default auto: whole for one object, components for several), or
+    'none[:name=value,...]' (the whole scene, the plane's options deciding what is the support plane).
     ``dataset``: when given, a Mask R-CNN checkpoint sharing no object with it is refused, and the plane
     source takes the objects' diameters from it (else from ``diameters``, obj_id -> mm).
     ``score_threshold``: None keeps each source's default (JSON 0, Mask R-CNN 0.5).
@@ -215,15 +259,16 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
     kw = {} if score_threshold is None else {"score_threshold": score_threshold}
     if spec == "gt":
         return GtMasks(dataset)
-    if spec == "plane" or spec.startswith("plane:"):
-        head, _, rest = spec.partition(":")
-        items = [x for x in rest.split(",") if x.strip()]
-        whole = [x for x in items if x.strip().startswith("whole=")]
-        params = PlaneParams.parse(":".join([head, ",".join(x for x in items if x not in whole)]).rstrip(":"))
+    if spec in ("plane", "none") or spec.startswith(("plane:", "none:")):
+        params, whole = _plane_options(spec)
         if diameters is None:
             if dataset is None:
-                raise ConfigError("--masks plane: needs the objects' diameters (a dataset or diameters=)")
+                raise ConfigError(f"--masks {spec}: needs the objects' diameters (a dataset or diameters=)")
             diameters = {o: i.diameter for o, i in dataset.models_info.items()}
+        if spec.startswith("none"):
+            if whole:
+                raise ConfigError(f"--masks {spec}: whole= is an option of plane masks, not of none")
+            return WholeScene(diameters, params)
         flag = whole[-1].split("=", 1)[1].strip().lower() if whole else "auto"
         if flag not in ("0", "1", "auto"):
             raise ConfigError(f"--masks {spec}: whole must be 0, 1 or auto, got '{flag}'")
@@ -239,5 +284,5 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
         if not path.is_file():
             raise ConfigError(f"--masks: segmentation file {path} not found")
         return SegmentationFile(path, **kw)
-    raise ConfigError(f"--masks: expected 'gt', 'plane[:name=value,...]', 'maskrcnn:CHECKPOINT' or a segmentation "
-                      f".json file, got '{spec}'")
+    raise ConfigError(f"--masks: expected 'gt', 'plane[:name=value,...]', 'none[:name=value,...]', "
+                      f"'maskrcnn:CHECKPOINT' or a segmentation .json file, got '{spec}'")
