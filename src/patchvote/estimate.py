@@ -100,6 +100,12 @@ class PoseEstimator(abc.ABC):
         self.config = config
         self.skips: list[Skip] = []
 
+    @property
+    def uses_colour(self) -> bool:
+        """Whether its poses are verified against the colour image too (``verify.colour_tolerance``)."""
+        verify_config = getattr(self.config, "verify", None)
+        return bool(verify_config and verify_config.enabled and verify_config.colour_tolerance > 0)
+
     def check_models(self, dataset) -> None:
         """Raise CheckpointError when this estimator was built for other CAD models than those of
         ``dataset`` (a BopDataset). The baselines read their models from a folder the user names:
@@ -112,10 +118,12 @@ class PoseEstimator(abc.ABC):
         frame, best first; ``whole_scene``: the cloud is a whole scene (``Target.whole_scene``). Raise
         EstimationError when the input cannot be used."""
 
-    def estimate(self, depth: np.ndarray, K: np.ndarray, targets: list[Target]) -> list[PoseEstimate]:
+    def estimate(self, depth: np.ndarray, K: np.ndarray, targets: list[Target],
+                 rgb: np.ndarray | None = None) -> list[PoseEstimate]:
         """Estimate the poses of all targets of one frame.
 
-        Args: depth (H, W) mm (0 or non-finite = missing); K (3, 3); targets.
+        Args: depth (H, W) mm (0 or non-finite = missing); K (3, 3); targets; rgb (H, W, 3) uint8 or None,
+        for the verification's colour factor (``verify.colour_tolerance``).
         Returns: estimates of every target that could be processed, in target order. Targets that
         could not are recorded in ``self.skips`` (cleared at each call) and logged. Whole-scene targets
         share the scene: going down all their candidate poses by score, a pose is kept unless its object
@@ -134,7 +142,11 @@ class PoseEstimator(abc.ABC):
             for t in targets:
                 self._skip(t.obj_id, str(e))
             return []
-        frame = FrameContext(depth, K)
+        if rgb is not None and np.shape(rgb) != depth.shape + (3,):
+            for t in targets:
+                self._skip(t.obj_id, f"rgb: expected an (H, W, 3) image like the depth {depth.shape}, got {np.shape(rgb)}")
+            return []
+        frame = FrameContext(depth, K, rgb)
         out: list[PoseEstimate] = []
         scene: list[tuple[PoseEstimate, Target]] = []
         for t in targets:

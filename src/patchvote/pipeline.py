@@ -11,10 +11,11 @@ by these named stages, run in this order, each switched and set by its section o
     select      the best poses of distinct instances, at most the segment's expected count
 
 A whole scene (``Segment.whole_scene``: no mask, the object searched for everywhere) is first split into
-places: its hypotheses grouped by where they put the object, the best-supported ``PLACES`` per expected
-instance each searched as a segment of its own (the scene points near the group's posed models), and
-each refined there, the best-scoring ``max_instances`` places searched, and the poses of all places then
-ranked as one segment's (``PoseEstimator.estimate`` shares the places among the objects of a frame).
+places: its hypotheses grouped by where they put the object. The best-supported ``PLACES`` per expected
+instance are each a segment of their own (the scene points near the group's posed models) and go
+through rank and coarse; the ``REFINED_PLACES`` best-scoring then through symmetries and refine, the
+best ``max_instances`` of those through the search; their poses are ranked as one segment's
+(``PoseEstimator.estimate`` shares the places among the objects of a frame).
 
 A pose's score is its soft fit to the segment times its consistency with the whole depth image (both
 in [0, 1]): the share of its visible samples the observed depth does not lie behind, or with
@@ -58,7 +59,8 @@ NEAR_SYMMETRY_TOLERANCE = 0.05
 PLACE = 0.5                   # hypotheses putting the model's centre closer than this are one place of a scene
 CROP = 0.2                    # a place's segment: the scene points within this of its posed models
 CROP_POSES = 4                # of a place's hypotheses, the most confident this many cut its segment
-PLACES = 8                    # places of a whole scene refined per expected instance
+PLACES = 8                    # places of a whole scene tried (to the coarse ICP) per expected instance
+REFINED_PLACES = 3            # of them, the best-scoring refined per expected instance
 MIN_PLACE_POINTS = 20         # a place whose segment holds fewer points is not searched
 
 
@@ -74,10 +76,12 @@ class Hypothesis:
 
 @dataclass(frozen=True)
 class FrameContext:
-    """The whole frame, for scoring hypotheses against it. depth (H, W) mm; K (3, 3)."""
+    """The whole frame, for scoring hypotheses against it. depth (H, W) mm; K (3, 3); rgb (H, W, 3)
+    uint8 or None (only the verification's colour factor uses it)."""
 
     depth: np.ndarray
     K: np.ndarray
+    rgb: np.ndarray | None = None
 
 
 class PoseModel:
@@ -94,7 +98,8 @@ class PoseModel:
         self.obj_id, self.diameter = int(obj_id), float(diameter)
         pts, nrm = sample_surface(mesh, model_points, np.random.default_rng([seed, obj_id]))
         self.cloud = ModelCloud(pts, nrm, diameter)
-        self.verify = VerifyModel(pts, nrm, diameter)
+        colours = None if mesh.vertex_colors is None else mesh.vertex_colors[cKDTree(mesh.vertices).query(pts)[1]]
+        self.verify = VerifyModel(pts, nrm, diameter, colours)
         self.tree = cKDTree(pts)
         self.points = pts[:COMPARE_POINTS]
         self.symmetries = np.eye(4)[None] if symmetries is None or not len(symmetries) else \
@@ -287,13 +292,14 @@ class Backend:
         start = time.perf_counter()
         places = self.places(model, hyps, segment)
         timings["places"] = time.perf_counter() - start
-        # Every place up to the refinement; the search only at the best-scoring places, one per instance.
-        refined = [(self.stages(model, h, place, timings, STAGES[:4]), place) for h, place in places]
-        refined.sort(key=lambda r: -max((h.score for h in r[0]), default=0.0))
-        n = segment.max_instances
+        # Every place to the coarse ICP, the best-scoring there on, the search only at the best one per instance.
+        n, best = segment.max_instances, lambda r: -max((h.score for h in r[0]), default=0.0)
+        coarse = sorted(((self.stages(model, h, place, timings, STAGES[:2]), place) for h, place in places), key=best)
+        refined = sorted(((self.stages(model, h, place, timings, STAGES[2:4]), place)
+                          for h, place in coarse[: REFINED_PLACES * n]), key=best)
         found = [h for i, (h, place) in enumerate(refined) for h in
                  self.stages(model, h, place, timings, STAGES[4:] if i < n else STAGES[5:])]
-        return self.distinct(model, found, len(places), segment.check)
+        return self.distinct(model, found, len(refined), segment.check)
 
     def stages(self, model: PoseModel, hyps: list[Hypothesis], segment: Segment, timings: dict[str, float],
                names: tuple[str, ...] = STAGES) -> list[Hypothesis]:
@@ -376,7 +382,7 @@ class Backend:
         (the depth consistency, or the verification with ``verify.enabled``). Returns: (H,) in [0, 1]."""
         fit = model.soft_fit(seg.scene, T_m2c, tolerance) if tolerance > 0 else fitness
         cfg, frame = self.config.verify, seg.frame
-        whole = verify(model.verify, T_m2c, frame.depth, frame.K, config=cfg).score if cfg.enabled else \
+        whole = verify(model.verify, T_m2c, frame.depth, frame.K, frame.rgb, cfg).score if cfg.enabled else \
             model.depth_consistency(T_m2c, frame)
         return fit * whole
 

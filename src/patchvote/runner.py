@@ -128,7 +128,11 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
     Raises PatchvoteError when the image's input cannot be used (unreadable files, wrong K or depth
     scale): the image is then not done, and a re-run after fixing the input estimates it."""
     start = time.perf_counter()
-    frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn", load_masks=masks.name == "gt")
+    frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn" or estimator.uses_colour,
+                       load_masks=masks.name == "gt")
+    if estimator.uses_colour and frame.rgb is None:
+        raise BopFormatError(dataset.scene_dir(scene_id) / "rgb" / f"{im_id:06d}.png",
+                             "colour image not found (the verification's colour factor, verify.colour_tolerance, needs it)")
     found, skips, times = estimate_in_frame(frame, masks, estimator, wanted, min_score)
     seconds = time.perf_counter() - start
     rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for e in found]
@@ -174,7 +178,7 @@ def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dic
     calls = [([t], segment) for t, segment in targets if not t.whole_scene] + ([(scene, None)] if scene else [])
     for call, segment in calls:
         t0 = time.perf_counter()
-        found = estimator.estimate(frame.depth, frame.K, call)
+        found = estimator.estimate(frame.depth, frame.K, call, frame.rgb if estimator.uses_colour else None)
         seconds = time.perf_counter() - t0
         for target in call:
             mine = [e for e in found if e.obj_id == target.obj_id]
