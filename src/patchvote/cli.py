@@ -506,7 +506,8 @@ def _add_estimate_frame(sub) -> None:
                    help="plane: masks from the scene itself; none: the whole scene; for the objects of --obj")
     p.add_argument("--obj", type=_int_list, help="with --masks plane or none: the object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--checkpoints", required=True)
-    p.add_argument("--rgb", help="RGB image (only checked for size)")
+    p.add_argument("--rgb", help="RGB image, registered to the depth (for the verification's colour factor, "
+                                 "--set verify.colour_tolerance=DEG)")
     p.add_argument("--instances", type=int, default=1, help="instances to look for per mask, at least 1 "
                                                             "(--masks plane, none: per object)")
     p.add_argument("--out", help="also write the poses to this JSON file")
@@ -540,10 +541,13 @@ def _run_estimate_frame(args) -> int:
     cam = io.load_camera(args.camera)
     depth = io.load_depth(args.depth, cam.depth_scale, (cam.height, cam.width))
     K = check_K(cam.K, depth.shape, where=f"{args.camera}: cx/cy")
+    rgb = None
     if args.rgb:
         rgb = io.load_rgb(args.rgb)
         if rgb.shape[:2] != depth.shape:
             raise ConfigError(f"--rgb {args.rgb}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the depth image's")
+    elif config.verify.enabled and config.verify.colour_tolerance > 0:
+        raise ConfigError("--set verify.colour_tolerance: the colour factor needs the colour image: give --rgb")
     if not 0 <= args.min_score <= 1:
         raise ConfigError(f"--min-score: expected a score in [0, 1], got {args.min_score}")
     if args.masks:
@@ -558,7 +562,7 @@ def _run_estimate_frame(args) -> int:
         estimator = PatchVoteEstimator.load(args.checkpoints, sorted(set(args.obj)), config)
         source = open_mask_source(_masks_spec(args), diameters=estimator.diameters)
         estimates, skips = estimate_depth(estimator, depth, K, {o: args.instances for o in sorted(set(args.obj))}, source,
-                                          args.min_score)
+                                          args.min_score, rgb)
     else:
         if not masks:
             raise ConfigError("give each object's mask (--mask OBJ_ID:MASK.png), or --masks plane or none with --obj IDS")
@@ -574,7 +578,7 @@ def _run_estimate_frame(args) -> int:
             targets.append((Target(obj_id, cloud=cloud, max_instances=args.instances), time.perf_counter() - start))
         estimates, skips = [], []
         for target, cut in targets:
-            for e in estimator.estimate(depth, K, [target]):
+            for e in estimator.estimate(depth, K, [target], rgb):
                 estimates.append(dataclasses.replace(e, timings={**e.timings, "cloud": cut}))
             skips += estimator.skips
     out = {"poses": [{"obj_id": e.obj_id, "score": e.score, "votes": e.votes, "cam_R_m2c": e.R.reshape(-1).tolist(),

@@ -215,14 +215,14 @@ def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dic
     return [e for o in best for e in best[o]], skips, times
 
 
-def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int],
-                   masks, min_score: float = 0.0) -> tuple[list[PoseEstimate], list[Skip]]:
+def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int], masks, min_score: float = 0.0,
+                   rgb=None) -> tuple[list[PoseEstimate], list[Skip]]:
     """One frame of your own camera with a mask source (e.g. plane masks, or none), as
     :func:`estimate_in_frame`. Args: depth (H, W) mm; K (3, 3); wanted: obj_id -> instances; masks: a
     MaskSource that needs only the depth ('plane', 'none', or 'json' for scene 0 image 0); min_score: poses
-    scoring less are left out. Returns: the estimates, best first per object, and the skips with their
-    reasons."""
-    frame = Frame(0, 0, np.asarray(K, dtype=np.float64), None, np.asarray(depth, dtype=np.float32), ())
+    scoring less are left out; rgb (H, W, 3) uint8 or None, for the verification's colour factor. Returns:
+    the estimates, best first per object, and the skips with their reasons."""
+    frame = Frame(0, 0, np.asarray(K, dtype=np.float64), rgb, np.asarray(depth, dtype=np.float32), ())
     found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted, min_score)
     return found, skips
 

@@ -26,16 +26,24 @@ def estimator(part_checkpoints):
 
 @pytest.fixture(scope="module")
 def twins(part_models, tmp_path_factory):
-    """Frames of the part (object 1) among distractors, whose models folder also holds the same part as
-    object 2: two objects no geometry tells apart, one instance of object 1 in each frame."""
+    """Frames of the part in blue (object 2) among distractors, whose models folder also holds the same
+    part in red as object 1: two objects only their colour tells apart (the same geometry: equal scores
+    without colour, object 1 first), one instance of object 2 in each frame."""
+    import trimesh
+
     from patchvote.bop.io import load_models_info, save_models_info
 
-    root = tmp_path_factory.mktemp("twins") / "twins"
-    generate_dataset(part_models, root, SynthConfig(scenes=1, images=2, distractors=3, distance_mm=(500.0, 800.0), seed=5))
-    models = root / "models"
-    shutil.copy(models / "obj_000001.ply", models / "obj_000002.ply")
-    info = load_models_info(models / "models_info.json")
-    save_models_info(models / "models_info.json", {1: info[1], 2: info[1]})
+    models = tmp_path_factory.mktemp("twin-models")
+    info = load_models_info(part_models / "models_info.json")[1]
+    for obj_id, colour in ((1, (200, 30, 30, 255)), (2, (30, 60, 200, 255))):
+        part = trimesh.load(part_models / "obj_000001.ply")
+        part.visual.vertex_colors = np.tile(colour, (len(part.vertices), 1))
+        part.export(models / f"obj_{obj_id:06d}.ply")
+    save_models_info(models / "models_info.json", {1: info, 2: info})
+    root = generate_dataset(models, tmp_path_factory.mktemp("twins") / "twins",
+                            SynthConfig(scenes=1, images=2, objects=(2,), distractors=3, distance_mm=(500.0, 800.0), seed=5))
+    shutil.copy(models / "obj_000001.ply", root / "models" / "obj_000001.ply")  # a model of the dataset, not in view
+    shutil.copy(models / "models_info.json", root / "models" / "models_info.json")
     return root
 
 
@@ -114,19 +122,24 @@ def test_without_masks_both_instances_are_found_in_the_whole_scene(estimator, pa
     assert bad.returncode == 2 and "--min-score: expected a score in [0, 1], got 2" in bad.stderr
 
 
-def test_one_instance_is_not_given_to_two_objects(twins, tmp_path):
-    """Two objects of one shape, one instance in view: the whole scene gives it to one of them only."""
+@pytest.mark.parametrize("colour", [False, True])
+def test_one_instance_is_not_given_to_two_objects(twins, tmp_path, colour):
+    """Two objects of one shape, one instance in view: the whole scene gives it to one of them only, and
+    with the verification's colour factor to the one of its colour."""
+    settings = ("verify.enabled=true", "verify.colour_tolerance=20") if colour else ()
     out = tmp_path / "ppf-backend_twins-test.csv"
-    s = estimate_dataset(twins, MethodSpec("ppf-backend", str(twins / "models")), "none", out, instances=1,
-                         progress=False)
+    s = estimate_dataset(twins, MethodSpec("ppf-backend", str(twins / "models"), (1, 2), settings), "none", out,
+                         instances=1, progress=False)
     assert s.images == 2 and not s.failed
-    rows, found = read_results(out), 0
+    rows, owners = read_results(out), []
     for fr in BopDataset(twins).frames():
         d = 0.1 * 90  # mm, a tenth of the part's diameter
         there = [r for r in rows if r.im_id == fr.im_id and np.linalg.norm(r.t - fr.instances[0].T_m2c[:3, 3]) < d]
         assert len(there) <= 1, there  # the instance went to one object, not to both
-        found += len(there)
-    assert found >= 1
+        owners += [r.obj_id for r in there]
+    assert owners
+    if colour:
+        assert set(owners) == {2}, owners  # the blue part's pose is the blue object's
     assert s.estimates + len(s.skips) == 4  # each object of each frame: a pose or a skip with its reason
 
 
