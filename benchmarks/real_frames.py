@@ -1,12 +1,13 @@
 """The real frames of ../shared/data/real through the CLI (docs/REAL.md): ``patchvote estimate --masks
-plane`` on each dataset, then ``patchvote show --no-gt``; prints, per frame and mode, every pose's score
+plane`` (its components, or the whole foreground) and ``--masks none`` (the whole scene) on each dataset,
+then ``patchvote show --no-gt``; prints, per frame and mode, every pose's score
 and depth-to-model distance (SurfaceCheck) and the time, and writes the overlays as JPEG for the docs.
 With ``--segmenter`` (a Mask R-CNN of LM-O objects), also ``patchvote segment predict`` on the LM
 frame: the predicted masks drawn over it, and the poses estimated from them (``--masks SEGM.json``);
 with ``--cup-segmenter``, the masks of a cup network on the IC-BIN frames.
 
     python benchmarks/real_frames.py [--cup CKPTS] [--lm CKPTS --lm-objects 6] [--segmenter CKPT ...] [--cup-segmenter CKPT]
-        [--work DIR] [--img docs/img/REAL]
+        [--modes components,whole,none] [--set SECTION.KEY=VALUE ...] [--tag T] [--work DIR] [--img docs/img/REAL]
 """
 from __future__ import annotations
 
@@ -34,13 +35,14 @@ def run(args: list[str]) -> None:
 
 
 def one(name: str, dataset: Path, ckpts: str, objects: str, instances: int, mode: str, work: Path, img: Path,
-        models: str | None) -> list[str]:
-    tag = f"{name}-{mode}"
+        models: str | None, settings: list[str], suffix: str) -> list[str]:
+    tag = f"{name}-{mode}{suffix}"
     csv = work / tag / f"3dpvnet_{name}-test.csv"
     shutil.rmtree(csv.parent, ignore_errors=True)  # a fresh run (the CSV's companions mark images done)
     csv.parent.mkdir(parents=True)
+    masks = ["--masks", "none"] if mode == "none" else ["--masks", "plane", "--plane-targets", mode]
     run(["estimate", "--dataset", str(dataset), "--checkpoints", ckpts, "--objects", objects, "--instances",
-         str(instances), "--masks", "plane", "--plane-targets", mode, "--out", str(csv), "--quiet"])
+         str(instances), *masks, "--out", str(csv), "--quiet", *sum((["--set", x] for x in settings), [])])
     show = ["show", "--dataset", str(dataset), "--results", str(csv), "--out", str(work / tag / "show"), "--no-gt", "--quiet"]
     run(show + (["--models", models] if models else []))
     index = json.loads((work / tag / "show" / "index.json").read_text())
@@ -120,16 +122,21 @@ def main() -> None:
     p.add_argument("--cup-segmenter", help="a Mask R-CNN checkpoint of the IC-BIN cup: its masks of the bin frames")
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_real"))
     p.add_argument("--img", type=Path, default=Path("docs/img/REAL"))
+    p.add_argument("--modes", default="components,whole,none",
+                   help="targets: plane components, the plane's whole foreground, the whole scene (--masks none)")
+    p.add_argument("--set", action="append", default=[], help="a setting of the estimator (repeatable)")
+    p.add_argument("--tag", default="", help="appended to the overlays' names")
     a = p.parse_args()
+    modes = a.modes.split(",")
     if not REAL.is_dir():
         sys.exit(f"needs the real frames at {REAL}")
     rows = ["| frame | targets | poses | depth-to-model < 3 mm | score / depth-to-model mm, per pose | s | overlay |",
             "|---|---|---|---|---|---|---|"]
-    for mode in ("components", "whole") if a.cup else ():
-        rows += one("icbin", REAL / "icbin-cups", a.cup, "1", 12, mode, a.work, a.img, None)
+    for mode in modes if a.cup else ():
+        rows += one("icbin", REAL / "icbin-cups", a.cup, "1", 12, mode, a.work, a.img, None, a.set, a.tag)
     lm6 = with_models(REAL / "lm-scene6", REAL.parent / "lmo" / "models", a.work) if a.lm or a.segmenter else None
-    if a.lm:
-        rows += one("lm6", lm6, a.lm, a.lm_objects, 1, "components", a.work, a.img, None)
+    for mode in [m for m in modes if m != "whole"] if a.lm else ():
+        rows += one("lm6", lm6, a.lm, a.lm_objects, 1, mode, a.work, a.img, None, a.set, a.tag)
     if a.cup_segmenter:
         rows += predicted("icbin", REAL / "icbin-cups", a.cup_segmenter, None, "1", a.work, a.img, None)
     for i, segmenter in enumerate(a.segmenter):

@@ -16,8 +16,9 @@ difference g = observed - z and tol = ``tolerance`` x D, each model cell inside 
 
 With V model cells in the image, U unseen, A agreeing, X violated, O occluded and S = V - U:
 ``agree = A / S``, ``violation = X / S``, ``occluded = O / S`` (they sum to 1), ``explained =
-A / (V - O)``: the share of the model surface the camera should see (not occluded) that it sees where
-the model says, missing depth counting as not seen. The score (the settings in ``VerifyConfig``)::
+A / (V - O) x F``: the share of the model surface the camera should see (not occluded) that it sees
+where the model says, missing depth counting as not seen, F the share of the model's camera-facing
+samples that fall inside the image (a pose mostly beyond the image's border has little to show for it). The score (the settings in ``VerifyConfig``)::
 
     score = explained * (1 - violation) ** violation_power * min(1, agree / min_agree) [* colour]
 
@@ -192,7 +193,9 @@ def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarr
         u = fx * x / z + cx
         v = fy * y / z + cy
     img_h, img_w = depth.shape
-    keep = np.flatnonzero(facing & (z > 1e-3) & (u > -0.5) & (u < img_w - 0.5) & (v > -0.5) & (v < img_h - 0.5))
+    front = facing & (z > 1e-3)
+    keep = np.flatnonzero(front & (u > -0.5) & (u < img_w - 0.5) & (v > -0.5) & (v < img_h - 0.5))
+    in_view = np.bincount(keep // len(model.points), minlength=H) / np.maximum(front.sum(axis=1), 1)
     h, n = np.divmod(keep, len(model.points))
     z, u, v = z.ravel()[keep], u.ravel()[keep], v.ravel()[keep]
     scale = np.float32(1 / config.cell_px)
@@ -218,7 +221,7 @@ def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarr
     count = lambda m: np.bincount(h[m], minlength=H).astype(np.float64)  # noqa: E731
     share = lambda a, b: np.divide(a, b, out=np.zeros(H), where=b > 0)  # noqa: E731
     V, S, A, X, O = count(slice(None)), count(has), count(agree), count(violated), count(occluded)
-    terms = dict(agree=share(A, S), violation=share(X, S), occluded=share(O, S), explained=share(A, V - O))
+    terms = dict(agree=share(A, S), violation=share(X, S), occluded=share(O, S), explained=share(A, V - O) * in_view)
     score = (terms["explained"] * (1 - terms["violation"]) ** config.violation_power
              * np.minimum(1.0, terms["agree"] / config.min_agree))
     colour = None
