@@ -173,10 +173,22 @@ def test_the_colour_factor(part):
     recoloured = np.where((r.visible == 0)[..., None], shaded[..., ::-1], shaded)  # the part's blue turned red
     res = verify(model, T[None], r.depth, LM_K, recoloured, config)
     assert res.colour[0] < 0.1 and res.score[0] < 0.1
-    # off by default, and without model colours
-    assert verify(model, T[None], r.depth, LM_K, shaded).colour is None
+    # off with no tolerance, and without model colours
+    assert verify(model, T[None], r.depth, LM_K, shaded, VerifyConfig(colour_tolerance=0)).colour is None
     grey = VerifyModel(model.points, model.normals, D)
     assert verify(grey, T[None], r.depth, LM_K, shaded, config).colour is None
+
+
+def test_a_pose_half_beyond_the_border_explains_half(part):
+    """The same right pose in the image cut at the part's centre column: half the surface to show for it."""
+    _, D, model, _, T = part
+    r = _frame(part)
+    full = verify(model, T[None], r.depth, LM_K)
+    centre = int(round(LM_K[0, 0] * T[0, 3] / T[2, 3] + LM_K[0, 2]))
+    cut = verify(model, T[None], np.ascontiguousarray(r.depth[:, :centre]), LM_K)
+    assert full.explained[0] > 0.8 and full.agree[0] > 0.9
+    assert cut.agree[0] > 0.9  # what is inside still agrees...
+    assert 0.25 * full.explained[0] < cut.explained[0] < 0.75 * full.explained[0]  # ...but shows half of it
 
 
 def test_bad_input_is_refused_clearly(part):

@@ -506,8 +506,8 @@ def _add_estimate_frame(sub) -> None:
                    help="plane: masks from the scene itself; none: the whole scene; for the objects of --obj")
     p.add_argument("--obj", type=_int_list, help="with --masks plane or none: the object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--checkpoints", required=True)
-    p.add_argument("--rgb", help="RGB image, registered to the depth (for the verification's colour factor, "
-                                 "--set verify.colour_tolerance=DEG)")
+    p.add_argument("--rgb", help="RGB image, registered to the depth: the verification's colour factor "
+                                 "(verify.colour_tolerance) compares it with the model's colours")
     p.add_argument("--instances", type=int, default=1, help="instances to look for per mask, at least 1 "
                                                             "(--masks plane, none: per object)")
     p.add_argument("--out", help="also write the poses to this JSON file")
@@ -546,8 +546,6 @@ def _run_estimate_frame(args) -> int:
         rgb = io.load_rgb(args.rgb)
         if rgb.shape[:2] != depth.shape:
             raise ConfigError(f"--rgb {args.rgb}: size {rgb.shape[1]}x{rgb.shape[0]} differs from the depth image's")
-    elif config.verify.enabled and config.verify.colour_tolerance > 0:
-        raise ConfigError("--set verify.colour_tolerance: the colour factor needs the colour image: give --rgb")
     if not 0 <= args.min_score <= 1:
         raise ConfigError(f"--min-score: expected a score in [0, 1], got {args.min_score}")
     if args.masks:

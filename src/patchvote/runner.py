@@ -130,9 +130,6 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
     start = time.perf_counter()
     frame = load_frame(dataset, scene_id, im_id, load_rgb=masks.name == "maskrcnn" or estimator.uses_colour,
                        load_masks=masks.name == "gt")
-    if estimator.uses_colour and frame.rgb is None:
-        raise BopFormatError(dataset.scene_dir(scene_id) / "rgb" / f"{im_id:06d}.png",
-                             "colour image not found (the verification's colour factor, verify.colour_tolerance, needs it)")
     found, skips, times = estimate_in_frame(frame, masks, estimator, wanted, min_score)
     seconds = time.perf_counter() - start
     rows = [ResultRow(scene_id, im_id, e.obj_id, e.score, e.R, e.t, seconds) for e in found]

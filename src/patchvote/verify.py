@@ -51,12 +51,12 @@ class VerifyConfig:
     (an occluded right pose keeps its score above it); colour_tolerance: degrees between the model's and
     the observed RGB vectors of an agreeing cell (0: no colour factor)."""
 
-    enabled: bool = False
+    enabled: bool = True
     cell_px: int = 4
     tolerance: float = 0.05
     violation_power: float = 2.0
     min_agree: float = 0.3
-    colour_tolerance: float = 0.0
+    colour_tolerance: float = 15.0
 
     def __post_init__(self):
         validate(self)

@@ -126,7 +126,7 @@ def test_without_masks_both_instances_are_found_in_the_whole_scene(estimator, pa
 def test_one_instance_is_not_given_to_two_objects(twins, tmp_path, colour):
     """Two objects of one shape, one instance in view: the whole scene gives it to one of them only, and
     with the verification's colour factor to the one of its colour."""
-    settings = ("verify.enabled=true", "verify.colour_tolerance=20") if colour else ()
+    settings = () if colour else ("verify.colour_tolerance=0",)
     out = tmp_path / "ppf-backend_twins-test.csv"
     s = estimate_dataset(twins, MethodSpec("ppf-backend", str(twins / "models"), (1, 2), settings), "none", out,
                          instances=1, progress=False)
