@@ -198,6 +198,44 @@ def _run_train(args) -> int:
     return 2 if any(r.error for r in runs) else 0
 
 
+@command
+def _add_objectness(sub) -> None:
+    p = sub.add_parser("objectness", help="train each checkpoint's objectness head (whole scenes: --masks none)",
+                       description="Train a small head on each trained network's patch features that tells the "
+                                   "object's patches from clutter's, on rendered scenes of the object among random "
+                                   "shapes before a plane; the network stays as it is. Writes "
+                                   "CKPTS/obj_XXXXXX/objectness.safetensors; estimation then weights each patch's votes "
+                                   "by it (votes.objectness).")
+    p.add_argument("--checkpoints", required=True, help="checkpoints root folder (obj_XXXXXX/ from patchvote train)")
+    p.add_argument("--obj-id", type=_int_list, help="object ids (default: every checkpoint of the folder)")
+    p.add_argument("--minutes", type=float, default=3.0, help="wall-clock budget per object (default 3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_objectness)
+
+
+def _run_objectness(args) -> int:
+    from pathlib import Path
+
+    from patchvote.errors import CheckpointError
+    from patchvote.objectness import train_objectness
+    from patchvote.train.checkpoint import checkpoint_dir
+
+    root = Path(args.checkpoints)
+    if args.obj_id:
+        folders = [checkpoint_dir(root, o) for o in args.obj_id]
+    else:
+        folders = sorted(p for p in root.glob("obj_*") if (p / "config.json").is_file()) if root.is_dir() else []
+        if not folders:
+            raise CheckpointError(f"{root}: no checkpoint folders obj_XXXXXX/ with a config.json")
+    with _lock(args, root):
+        for folder in folders:
+            r = train_objectness(folder, args.minutes, args.seed, progress=not args.quiet)
+            print(f"{folder}: objectness head, {r['steps']} scenes in {r['seconds']:.0f} s; AUROC on held-out "
+                  f"scenes {r['auroc']:.3f}")
+    return 0
+
+
 def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models", required=True, help="BOP models folder (obj_XXXXXX.ply, models_info.json)")
     p.add_argument("--out", required=True, help="dataset folder to create")

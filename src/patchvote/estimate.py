@@ -22,6 +22,7 @@ from patchvote.geometry.camera import check_K
 from patchvote.geometry.mesh import Mesh, load_mesh
 from patchvote.geometry.se3 import make_T
 from patchvote.model.net import PatchVoteNet
+from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
 from patchvote.pipeline import (Backend, BackendConfig, CoarseConfig, FrameContext, Hypothesis, PoseModel, RankConfig,
                                 RefineConfig, SearchConfig, Segment, SymmetryConfig, Trace)
@@ -203,11 +204,13 @@ class VoteConfig:
     ``patch.patches``) times the surface it shows over one typical view of the object, at most this
     many times m per expected instance (the K-means seeds and check points grow with it);
     scene_patch_factor: the same bound for a whole scene (``Target.whole_scene``), which shows many
-    objects' surface."""
+    objects' surface; objectness: each patch's votes weighted by its objectness, the probability that it
+    lies on the object (``patchvote.objectness``; checkpoints without the head: weight 1)."""
 
     per_patch: int = 0
     max_patch_factor: float = 2.0
     scene_patch_factor: float = 12.0
+    objectness: bool = True
 
     def __post_init__(self):
         validate(self)
@@ -243,9 +246,9 @@ class EstimatorConfig:
 @dataclass
 class TrainedObject:
     """Everything the estimator holds for one object: the trained network and its configuration, the
-    checkpoint's record, the CAD model, the back-end's view of it (``model``), and the surface one view
+    checkpoint's record, the CAD model, the back-end's view of it (``model``), the surface one view
     of it typically shows (``view_voxels``: occupied voxels of size ``VOXEL`` x r, half those of the
-    whole model)."""
+    whole model) and its objectness head (None when the checkpoint has none)."""
 
     net: PatchVoteNet
     cfg: Config
@@ -253,6 +256,7 @@ class TrainedObject:
     mesh: Mesh
     model: PoseModel
     view_voxels: float
+    objectness: ObjectnessHead | None = None
 
 
 class PatchVoteEstimator(PoseEstimator):
@@ -285,7 +289,8 @@ class PatchVoteEstimator(PoseEstimator):
             mesh = load_mesh(folder / "model.ply")
             model = PoseModel(info.obj_id, mesh, info.diameter, np.asarray(info.symmetries, dtype=np.float64), config.seed)
             voxel = VOXEL * cfg.patch.radius * info.diameter
-            objects[info.obj_id] = TrainedObject(net, cfg, info, mesh, model, occupied_voxels(model.cloud.points, voxel) / 2)
+            objects[info.obj_id] = TrainedObject(net, cfg, info, mesh, model, occupied_voxels(model.cloud.points, voxel) / 2,
+                                                 load_objectness(folder, net))
         return cls(objects, config, trace)
 
     def check_models(self, dataset) -> None:
@@ -318,7 +323,7 @@ class PatchVoteEstimator(PoseEstimator):
         max_instances: instances the segment may hold (sizes the patch count); timings: if given,
         receives the seconds of 'patches' and 'network'; whole_scene: the cloud is a whole scene.
         Returns: the patches, their votes P (V, 4, 4) T_m2c (``votes.per_patch`` or M per patch, patch
-        by patch) and the votes' weights (V,), summing to 1 per patch."""
+        by patch) and the votes' weights (V,), summing per patch to its objectness (1 without a head)."""
         o = self.objects[obj_id]
         t0 = time.perf_counter()
         m = self.patch_count(o, cloud, max_instances, whole_scene)
@@ -328,14 +333,17 @@ class PatchVoteEstimator(PoseEstimator):
             return patches, np.zeros((0, 4, 4)), np.zeros(0)
         f = torch.from_numpy
         with torch.inference_mode():
-            raw = o.net(f(patches.inputs), torch.arange(len(patches)), f(patches.neighbours), f(patches.omega), f(patches.geometry))
-            R, t, logits = o.net.decode(raw)
+            fused = o.net.fused(f(patches.inputs), torch.arange(len(patches)), f(patches.neighbours), f(patches.omega),
+                                f(patches.geometry))
+            R, t, logits = o.net.decode(o.net.pv(fused))
+            on_object = torch.sigmoid(o.objectness(fused)).double().numpy() \
+                if o.objectness is not None and self.config.votes.objectness else np.ones(len(patches))
         M = R.shape[1]
         h = min(self.config.votes.per_patch or M, M)
         order = torch.argsort(logits, dim=1, descending=True)[:, :h]
         R = torch.take_along_dim(R, order[..., None, None], dim=1).double().numpy()
         t = torch.take_along_dim(t, order[..., None], dim=1).double().numpy()
-        weights = torch.softmax(torch.take_along_dim(logits, order, dim=1).double(), dim=1).numpy()
+        weights = torch.softmax(torch.take_along_dim(logits, order, dim=1).double(), dim=1).numpy() * on_object[:, None]
         T_l2o = make_T(R.reshape(-1, 3, 3), t.reshape(-1, 3) * o.cfg.patch.radius * o.info.diameter)
         P = votes(np.repeat(patches.T_g2l, h, axis=0), T_l2o)
         if timings is not None:

@@ -105,7 +105,7 @@ def test_gt_info_counts_the_truncated_part():
 
 def test_placements_rest_on_the_table_without_overlap(models):
     bodies = {o: scenes.RestingBody(io.load_model(models / f"obj_{o:06d}.ply")) for o in (1, 2, 3, 4)}
-    distractors = {("d", i): scenes.RestingBody(m) for i, m in enumerate(scenes._distractor_shapes(np.random.default_rng(0)).values())}
+    distractors = {("d", i): scenes.RestingBody(m) for i, m in enumerate(scenes.distractor_shapes(np.random.default_rng(0)).values())}
     placed = scenes.random_layout(bodies, [1, 2, 3, 4], 3, distractors, 5, np.random.default_rng(1))
     assert len(placed) == 17 and [p.gt for p in placed] == [True] * 12 + [False] * 5
     discs = []
@@ -122,7 +122,7 @@ def test_placements_rest_on_the_table_without_overlap(models):
 def body_vertices(key, models):
     if isinstance(key, int):
         return io.load_model(models / f"obj_{key:06d}.ply").vertices
-    return list(scenes._distractor_shapes(np.random.default_rng(0)).values())[key[1]].vertices
+    return list(scenes.distractor_shapes(np.random.default_rng(0)).values())[key[1]].vertices
 
 
 def test_deterministic_and_scene_k_independent_of_the_count(models, small_camera, tmp_path):

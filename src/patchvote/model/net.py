@@ -38,9 +38,14 @@ class PatchVoteNet(nn.Module):
         self.register_buffer("centre_geometry", torch.tensor(CENTRE_GEOMETRY), persistent=False)
 
     def forward(self, points, centres, neighbours, omega, geometry):
+        return self.pv(self.fused(points, centres, neighbours, omega, geometry))
+
+    def fused(self, points, centres, neighbours, omega, geometry) -> torch.Tensor:
+        """The features PV regresses from (B, F): each neighbourhood's centre patch fused with its k
+        neighbours (the arguments as ``forward``'s)."""
         features = self.backbone(points)
         if self.cfg.fusion == "none" or self.k == 0:
-            return self.pv(features[centres])
+            return features[centres]
         idx = torch.cat([centres[:, None], neighbours], dim=1)  # (B, k+1)
         group = features[idx]  # (B, k+1, F)
         if self.geometry is not None:
@@ -48,8 +53,8 @@ class PatchVoteNet(nn.Module):
             group = self.geometry(group, torch.cat([centre, geometry], dim=1))
         if self.wnff is not None:
             weights = torch.cat([torch.ones_like(omega[:, :1]), omega], dim=1)
-            return self.pv(self.wnff(group, weights))
-        return self.pv(group.flatten(1))
+            return self.wnff(group, weights)
+        return group.flatten(1)
 
     def decode(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.pv.decode(raw)

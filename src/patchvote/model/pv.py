@@ -27,6 +27,7 @@ class PV(nn.Module):
 
     def __init__(self, in_dim: int, hidden: tuple[int, ...], rotation: str, hypotheses: int = 1):
         super().__init__()
+        self.in_dim = in_dim
         layers, c = [], in_dim
         for w in hidden:
             layers += [nn.Linear(c, w), nn.ReLU(inplace=True)]

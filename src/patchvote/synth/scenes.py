@@ -37,7 +37,7 @@ from patchvote.synth.noise import DepthNoise, apply_depth_noise, preset_paramete
 from patchvote.synth.objects import compute_model_info
 from patchvote.synth.render import Renderer
 
-__all__ = ["SynthConfig", "generate_dataset", "render_views", "ExactView", "LM_CAMERA", "Placement", "RestingBody",
+__all__ = ["SynthConfig", "generate_dataset", "distractor_shapes", "render_views", "ExactView", "LM_CAMERA", "Placement", "RestingBody",
            "random_layout", "look_at", "visib_mask", "gt_info"]
 
 # LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
@@ -222,7 +222,7 @@ def _table_frame(gts: list[io.GtPose], meshes: dict[int, Mesh]) -> np.ndarray:
     return make_T(R_w2c, origin)
 
 
-def _distractor_shapes(rng: np.random.Generator) -> dict[object, Mesh]:
+def distractor_shapes(rng: np.random.Generator) -> dict[object, Mesh]:
     """Random boxes and cylinders (mm) with one random colour each."""
     out = {}
     for i in range(_N_DISTRACTOR_SHAPES):
@@ -297,7 +297,7 @@ class _Generator:
         for o in set(self.obj_ids) - set(known):  # sizes from the meshes themselves
             io.check_model_diameter(self.infos[o].diameter, models_dir / f"obj_{o:06d}.ply", "diameter")
         self.bodies = {o: RestingBody(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
-        shapes = _distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
+        shapes = distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
         self.distractor_bodies = {k: RestingBody(m) for k, m in shapes.items()}
         self.renderer = Renderer({**self.meshes, **shapes})
         self.noise = DepthNoise.preset(cfg.noise)

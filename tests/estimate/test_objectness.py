@@ -1,0 +1,98 @@
+"""The objectness head: trained on rendered scenes of the object among clutter, it tells the object's
+patches from the clutter's; saved beside the network, refused when the network changed."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from safetensors.torch import load_file, save_file
+
+from patchvote.errors import CheckpointError
+from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, VoteConfig
+from patchvote.geometry.camera import LM_K, depth_to_cloud
+from patchvote.geometry.mesh import Mesh
+from patchvote.geometry.se3 import make_T
+from patchvote.objectness import FILE
+from patchvote.patches import cut_patches
+from patchvote.synth.render import Renderer
+from patchvote.train.data import IMAGE_SIZE
+
+
+@pytest.fixture(scope="module")
+def with_head(part_checkpoints, tmp_path_factory):
+    """A copy of the part's checkpoint with an objectness head trained for 40 s, through the CLI."""
+    root = tmp_path_factory.mktemp("objectness")
+    shutil.copytree(part_checkpoints / "obj_000001", root / "obj_000001")
+    res = subprocess.run([sys.executable, "-m", "patchvote", "objectness", "--checkpoints", str(root), "--minutes",
+                          "0.67", "--quiet"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert "AUROC on held-out scenes" in res.stdout and (root / "obj_000001" / FILE).is_file()
+    return root
+
+
+def _box(extents) -> Mesh:
+    tm = trimesh.creation.box(extents)
+    return Mesh(np.array(tm.vertices), np.array(tm.faces, dtype=np.int64), np.array(tm.vertex_normals))
+
+
+def test_the_objects_patches_score_higher_than_the_boxes_around_it(with_head):
+    estimator = PatchVoteEstimator.load(with_head)
+    o = estimator.objects[1]
+    assert o.objectness is not None
+    d = o.info.diameter
+    renderer = Renderer({"part": o.mesh, "box": _box((70, 50, 90)), "slab": _box((120, 80, 20))})
+    rng = np.random.default_rng(3)
+    scores = {"part": [], "box": [], "slab": []}
+    for i in range(4):  # the part between a box and a slab, at 600-800 mm
+        c = np.array([rng.uniform(-40, 40), rng.uniform(-30, 30), rng.uniform(600, 800)])
+        turn = lambda: trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3]  # noqa: E731
+        instances = [("part", make_T(turn(), c)), ("box", make_T(turn(), c + (1.1 * d, 0, 0))),
+                     ("slab", make_T(turn(), c + (-1.1 * d, 0.2 * d, 0)))]
+        rend = renderer.render(LM_K, *IMAGE_SIZE, instances)
+        points, pixels = depth_to_cloud(rend.depth, LM_K)
+        seen = rend.visible[pixels[:, 1], pixels[:, 0]]
+        p = cut_patches(points, d, o.cfg.patch, rng, patches=160)
+        f = torch.from_numpy
+        with torch.inference_mode():
+            fused = o.net.fused(f(p.inputs), torch.arange(len(p)), f(p.neighbours), f(p.omega), f(p.geometry))
+            prob = torch.sigmoid(o.objectness(fused)).numpy()
+        owner = seen[np.argmin(np.linalg.norm(points[None] - p.centres[:, None], axis=-1), axis=1)]
+        for k, name in enumerate(("part", "box", "slab")):
+            scores[name] += prob[owner == k].tolist()
+    part, clutter = np.mean(scores["part"]), np.mean(scores["box"] + scores["slab"])
+    assert part > clutter + 0.15, (part, clutter)
+
+
+def test_votes_carry_the_objectness_and_it_can_be_switched_off(with_head, part_scenes):
+    from patchvote.bop.dataset import BopDataset
+    from patchvote.segment.masks import target_cloud
+
+    fr = next(BopDataset(part_scenes).frames())
+    on = PatchVoteEstimator.load(with_head)
+    off = PatchVoteEstimator.load(with_head, config=EstimatorConfig(votes=VoteConfig(objectness=False)))
+    cloud = target_cloud(fr.depth, fr.K, fr.instances[0].mask_visib, on.diameters[1])
+    p_on, _, w_on = on.vote(1, cloud)
+    p_off, _, w_off = off.vote(1, cloud)
+    M = len(w_on) // len(p_on)
+    per_patch_on, per_patch_off = w_on.reshape(-1, M).sum(1), w_off.reshape(-1, M).sum(1)
+    assert np.allclose(per_patch_off, 1.0)  # without it, each patch has one vote's worth
+    assert (per_patch_on < 1).all() and (per_patch_on > 0).all() and per_patch_on.std() > 0.01
+
+
+def test_a_head_of_other_network_weights_is_refused(with_head, tmp_path):
+    shutil.copytree(with_head / "obj_000001", tmp_path / "obj_000001")
+    weights = tmp_path / "obj_000001" / "weights.safetensors"
+    state = load_file(str(weights))
+    key = next(iter(state))
+    state[key] = state[key] + 1e-3  # as a retrained network's: other weights, the head not retrained
+    save_file(state, str(weights), metadata={"format_version": "1"})
+    with pytest.raises(CheckpointError, match="trained on other network weights"):
+        PatchVoteEstimator.load(tmp_path)
+    (tmp_path / "obj_000001" / FILE).write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match="unreadable objectness head"):
+        PatchVoteEstimator.load(tmp_path)
