@@ -204,8 +204,9 @@ class VoteConfig:
     ``patch.patches``) times the surface it shows over one typical view of the object, at most this
     many times m per expected instance (the K-means seeds and check points grow with it);
     scene_patch_factor: the same bound for a whole scene (``Target.whole_scene``), which shows many
-    objects' surface; objectness: each patch's votes weighted by its objectness, the probability that it
-    lies on the object (``patchvote.objectness``; checkpoints without the head: weight 1)."""
+    objects' surface; objectness: in a whole scene, each patch's votes weighted by its objectness, the
+    probability that it lies on the object (``patchvote.objectness``; checkpoints without the head, and
+    segments: weight 1)."""
 
     per_patch: int = 0
     max_patch_factor: float = 2.0
@@ -323,7 +324,7 @@ class PatchVoteEstimator(PoseEstimator):
         max_instances: instances the segment may hold (sizes the patch count); timings: if given,
         receives the seconds of 'patches' and 'network'; whole_scene: the cloud is a whole scene.
         Returns: the patches, their votes P (V, 4, 4) T_m2c (``votes.per_patch`` or M per patch, patch
-        by patch) and the votes' weights (V,), summing per patch to its objectness (1 without a head)."""
+        by patch) and the votes' weights (V,), summing per patch to 1, or in a whole scene to its objectness."""
         o = self.objects[obj_id]
         t0 = time.perf_counter()
         m = self.patch_count(o, cloud, max_instances, whole_scene)
@@ -337,7 +338,7 @@ class PatchVoteEstimator(PoseEstimator):
                                 f(patches.geometry))
             R, t, logits = o.net.decode(o.net.pv(fused))
             on_object = torch.sigmoid(o.objectness(fused)).double().numpy() \
-                if o.objectness is not None and self.config.votes.objectness else np.ones(len(patches))
+                if o.objectness is not None and self.config.votes.objectness and whole_scene else np.ones(len(patches))
         M = R.shape[1]
         h = min(self.config.votes.per_patch or M, M)
         order = torch.argsort(logits, dim=1, descending=True)[:, :h]

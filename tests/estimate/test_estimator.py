@@ -152,8 +152,8 @@ def test_a_pose_upside_down_is_turned_back_by_the_near_symmetries(estimator, par
     for n in (0, len(near)):
         est = PatchVoteEstimator(estimator.objects, EstimatorConfig(symmetries=SymmetryConfig(enabled=n > 0)))
 
-        def vote(obj_id, cloud, max_instances=1, timings=None, est=est):
-            patches, P, w = PatchVoteEstimator.vote(est, obj_id, cloud, max_instances, timings)
+        def vote(obj_id, cloud, max_instances=1, timings=None, whole_scene=False, est=est):
+            patches, P, w = PatchVoteEstimator.vote(est, obj_id, cloud, max_instances, timings, whole_scene)
             return patches, np.repeat(wrong[None], len(P), axis=0), w
 
         monkeypatch.setattr(est, "vote", vote)

@@ -68,7 +68,7 @@ def test_the_objects_patches_score_higher_than_the_boxes_around_it(with_head):
     assert part > clutter + 0.15, (part, clutter)
 
 
-def test_votes_carry_the_objectness_and_it_can_be_switched_off(with_head, part_scenes):
+def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_head, part_scenes):
     from patchvote.bop.dataset import BopDataset
     from patchvote.segment.masks import target_cloud
 
@@ -76,11 +76,13 @@ def test_votes_carry_the_objectness_and_it_can_be_switched_off(with_head, part_s
     on = PatchVoteEstimator.load(with_head)
     off = PatchVoteEstimator.load(with_head, config=EstimatorConfig(votes=VoteConfig(objectness=False)))
     cloud = target_cloud(fr.depth, fr.K, fr.instances[0].mask_visib, on.diameters[1])
-    p_on, _, w_on = on.vote(1, cloud)
-    p_off, _, w_off = off.vote(1, cloud)
+    p_on, _, w_on = on.vote(1, cloud, whole_scene=True)
+    p_off, _, w_off = off.vote(1, cloud, whole_scene=True)
+    p_segment, _, w_segment = on.vote(1, cloud)
     M = len(w_on) // len(p_on)
     per_patch_on, per_patch_off = w_on.reshape(-1, M).sum(1), w_off.reshape(-1, M).sum(1)
     assert np.allclose(per_patch_off, 1.0)  # without it, each patch has one vote's worth
+    assert np.allclose(w_segment.reshape(-1, M).sum(1), 1.0)  # and in a segment too
     assert (per_patch_on < 1).all() and (per_patch_on > 0).all() and per_patch_on.std() > 0.01
 
 
