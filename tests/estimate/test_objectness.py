@@ -73,8 +73,8 @@ def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_
     from patchvote.segment.masks import target_cloud
 
     fr = next(BopDataset(part_scenes).frames())
-    on = PatchVoteEstimator.load(with_head)
-    off = PatchVoteEstimator.load(with_head, config=EstimatorConfig(votes=VoteConfig(objectness=False)))
+    on = PatchVoteEstimator.load(with_head, config=EstimatorConfig(votes=VoteConfig(objectness=True)))
+    off = PatchVoteEstimator.load(with_head)  # off by default
     cloud = target_cloud(fr.depth, fr.K, fr.instances[0].mask_visib, on.diameters[1])
     p_on, _, w_on = on.vote(1, cloud, whole_scene=True)
     p_off, _, w_off = off.vote(1, cloud, whole_scene=True)
