@@ -324,7 +324,8 @@ class PatchVoteEstimator(PoseEstimator):
         max_instances: instances the segment may hold (sizes the patch count); timings: if given,
         receives the seconds of 'patches' and 'network'; whole_scene: the cloud is a whole scene.
         Returns: the patches, their votes P (V, 4, 4) T_m2c (``votes.per_patch`` or M per patch, patch
-        by patch) and the votes' weights (V,), summing per patch to 1, or in a whole scene to its objectness."""
+        by patch) and the votes' weights (V,), summing per patch to 1, or in a whole scene to its objectness
+        over the highest."""
         o = self.objects[obj_id]
         t0 = time.perf_counter()
         m = self.patch_count(o, cloud, max_instances, whole_scene)
@@ -339,6 +340,7 @@ class PatchVoteEstimator(PoseEstimator):
             R, t, logits = o.net.decode(o.net.pv(fused))
             on_object = torch.sigmoid(o.objectness(fused)).double().numpy() \
                 if o.objectness is not None and self.config.votes.objectness and whole_scene else np.ones(len(patches))
+        on_object = on_object / on_object.max()  # the most object-like patch keeps a whole vote (cluster.min_votes)
         M = R.shape[1]
         h = min(self.config.votes.per_patch or M, M)
         order = torch.argsort(logits, dim=1, descending=True)[:, :h]
