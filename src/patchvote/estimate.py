@@ -325,7 +325,7 @@ class PatchVoteEstimator(PoseEstimator):
         receives the seconds of 'patches' and 'network'; whole_scene: the cloud is a whole scene.
         Returns: the patches, their votes P (V, 4, 4) T_m2c (``votes.per_patch`` or M per patch, patch
         by patch) and the votes' weights (V,), summing per patch to 1, or in a whole scene to its objectness
-        over the highest."""
+        over that of the m most object-like patches (at most 1)."""
         o = self.objects[obj_id]
         t0 = time.perf_counter()
         m = self.patch_count(o, cloud, max_instances, whole_scene)
@@ -340,7 +340,8 @@ class PatchVoteEstimator(PoseEstimator):
             R, t, logits = o.net.decode(o.net.pv(fused))
             on_object = torch.sigmoid(o.objectness(fused)).double().numpy() \
                 if o.objectness is not None and self.config.votes.objectness and whole_scene else np.ones(len(patches))
-        on_object = on_object / on_object.max()  # the most object-like patch keeps a whole vote (cluster.min_votes)
+        # Relative to the m most object-like patches' mean (one view's worth): they keep whole votes (cluster.min_votes).
+        on_object = np.minimum(on_object / np.sort(on_object)[-o.cfg.patch.patches:].mean(), 1.0)
         M = R.shape[1]
         h = min(self.config.votes.per_patch or M, M)
         order = torch.argsort(logits, dim=1, descending=True)[:, :h]
