@@ -7,7 +7,8 @@ import pytest
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
 from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator, Target, VoteConfig
-from patchvote.pipeline import STAGES, Hypothesis, Segment, SymmetryConfig
+from patchvote.pipeline import STAGES, Backend, Hypothesis, Segment, SymmetryConfig
+from patchvote.verify import VerifyConfig
 from patchvote.pose_error import add_or_adi
 from patchvote.voting import ClusterConfig
 
@@ -188,6 +189,9 @@ def _view(o, truth, rng):
 
 
 FAR_OCCLUDER = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # in front of all
+# Against FAR_OCCLUDER the depth consistency is neutral (1: everything occluded), so a back-end scoring with
+# it shows the segment's soft fit alone (the verification would reject every pose: nothing seen agrees).
+SEGMENT_ONLY = Backend(EstimatorConfig(verify=VerifyConfig(enabled=False)).backend)
 
 
 def test_the_soft_fit_prefers_the_pose_closest_to_the_segment(estimator):
@@ -201,7 +205,7 @@ def test_the_soft_fit_prefers_the_pose_closest_to_the_segment(estimator):
     segment = Segment(_view(o, truth, np.random.default_rng(0)), 1, FAR_OCCLUDER, d)
     shifted = truth @ make_T(np.eye(3), np.array([0.0, 0.0, 0.015 * d]))
     for tolerance, prefers_truth in ((0.0, False), (0.025, True)):
-        s_truth, s_shifted = estimator.backend.score(o.model, np.array([truth, shifted]), np.ones(2), segment, tolerance)
+        s_truth, s_shifted = SEGMENT_ONLY.score(o.model, np.array([truth, shifted]), np.ones(2), segment, tolerance)
         assert (s_truth > s_shifted + 0.05) if prefers_truth else (s_truth == s_shifted == 1.0), (tolerance, s_truth, s_shifted)
 
 
@@ -268,7 +272,7 @@ def test_the_search_recovers_a_pose_icp_alone_does_not(estimator):
     truth = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
     segment = Segment(_view(o, truth, np.random.default_rng(0)), 1, FAR_OCCLUDER, d)
     centre = segment.cloud.mean(axis=0)
-    backend = estimator.backend
+    backend = SEGMENT_ONLY
 
     def error(T):
         return add_or_adi(T[:3, :3], T[:3, 3], truth[:3, :3], truth[:3, 3], o.model.points, False) / d
