@@ -11,7 +11,7 @@ import pytest
 
 from patchvote.bop.dataset import BopDataset
 from patchvote.bop.results import read_results
-from patchvote.estimate import FrameContext, PatchVoteEstimator, Target
+from patchvote.estimate import FrameContext, PatchVoteEstimator
 from patchvote.pipeline import CROP, Backend, Hypothesis, Segment
 from patchvote.pose_error import add_or_adi
 from patchvote.runner import MethodSpec, estimate_dataset, estimate_in_frame
@@ -164,3 +164,39 @@ def test_an_object_whose_segments_went_to_others_gets_a_skip(twins):
     assert "went to other objects, whose poses there scored higher" in skip.reason
     low, low_skips, _ = estimate_in_frame(fr, _OneSegmentForAll(), estimator, {1: 1, 2: 1}, min_score=1.0)
     assert low == [] and any("below --min-score 1" in s.reason for s in low_skips)
+
+@pytest.fixture(scope="module")
+def two_parts(part_models, tmp_path_factory):
+    """Frames of two different parts (the L-block, 1; a T-shaped bracket, 2) among distractors."""
+    import trimesh
+
+    from patchvote.bop.io import load_models_info, save_models_info
+    from patchvote.geometry.mesh import load_mesh
+    from patchvote.synth.objects import compute_model_info
+
+    models = tmp_path_factory.mktemp("two-models")
+    shutil.copy(part_models / "obj_000001.ply", models / "obj_000001.ply")
+    stem = trimesh.creation.box(extents=(20, 20, 80))
+    bar = trimesh.creation.box(extents=(70, 20, 15))
+    bar.apply_translation((10, 0, 47))
+    bracket = trimesh.util.concatenate([stem, bar])
+    bracket.apply_translation(-bracket.bounds.mean(axis=0))
+    bracket.export(models / "obj_000002.ply")
+    info = load_models_info(part_models / "models_info.json")
+    save_models_info(models / "models_info.json", {1: info[1], 2: compute_model_info(load_mesh(models / "obj_000002.ply"))})
+    return generate_dataset(models, tmp_path_factory.mktemp("two") / "two",
+                            SynthConfig(scenes=1, images=3, distractors=2, distance_mm=(500.0, 700.0), seed=7))
+
+
+def test_without_masks_two_objects_are_found_in_one_frame(two_parts, tmp_path):
+    out = tmp_path / "ppf-backend_two-test.csv"
+    s = estimate_dataset(two_parts, MethodSpec("ppf-backend", str(two_parts / "models")), "none", out, progress=False)
+    assert s.images == 3 and not s.failed
+    ds, rows = BopDataset(two_parts), read_results(out)
+    both = 0
+    for fr in ds.frames():
+        right = {r.obj_id for r in rows if r.im_id == fr.im_id for i in fr.instances if i.obj_id == r.obj_id
+                 and add_or_adi(r.R, r.t, i.T_m2c[:3, :3], i.T_m2c[:3, 3], ds.model(r.obj_id).vertices, False)
+                 < 0.1 * ds.models_info[r.obj_id].diameter}
+        both += right == {1, 2}
+    assert both >= 1  # in at least one frame, each object's pose is right, from the depth alone
