@@ -149,7 +149,7 @@ class _Stub(PoseEstimator):
     def __init__(self):
         super().__init__({1: 138.6, 2: 138.6}, None)
 
-    def estimate_object(self, obj_id, cloud, max_instances, frame):
+    def estimate_object(self, obj_id, cloud, max_instances, frame, whole_scene=False):
         left = float(np.mean(cloud[:, 0] < 0))
         score = left if obj_id == 1 else 1 - left
         return [PoseEstimate(obj_id, make_T(np.eye(3), cloud.mean(0)), score)]
@@ -209,16 +209,25 @@ def test_cli_estimate_frame_plane_without_a_plane_says_why(tmp_path, tiny_checkp
 
 def test_cli_plane_options_and_instances_without_targets(demo_models, tmp_path):
     from patchvote.bop.dataset import BopDataset
-    from patchvote.cli import _plane_spec, build_parser
+    from patchvote.cli import _masks_spec, build_parser
     from patchvote.runner import image_targets
+    from patchvote.segment.sources import WholeScene
 
-    args = build_parser().parse_args(["estimate", "--dataset", "D", "--out", "o.csv", "--masks", "plane",
-                                      "--plane-cluster-tol", "0.05", "--plane-min-pixels", "300",
-                                      "--plane-targets", "components", "--instances", "12"])
-    spec = _plane_spec(args)
+    argv = ["estimate", "--dataset", "D", "--out", "o.csv", "--plane-cluster-tol", "0.05", "--plane-min-pixels", "300"]
+    args = build_parser().parse_args(argv + ["--masks", "plane", "--plane-targets", "components", "--instances", "12"])
+    spec = _masks_spec(args)
     assert spec == "plane:cluster_tolerance=0.05,min_pixels=300,whole=0"
     src = open_mask_source(spec, diameters={1: 90.0})
     assert src.whole is False and src.params == PlaneParams(cluster_tolerance=0.05, min_pixels=300)
+    # The same options decide what the whole scene leaves out as the support plane.
+    spec = _masks_spec(build_parser().parse_args(argv + ["--masks", "none"]))
+    assert spec == "none:cluster_tolerance=0.05,min_pixels=300"
+    src = open_mask_source(spec, diameters={1: 90.0})
+    assert isinstance(src, WholeScene) and src.params == PlaneParams(cluster_tolerance=0.05, min_pixels=300)
+    with pytest.raises(ConfigError, match="--plane-targets: an option of --masks plane"):
+        _masks_spec(build_parser().parse_args(argv + ["--masks", "none", "--plane-targets", "whole"]))
+    with pytest.raises(ConfigError, match="whole= is an option of plane masks, not of none"):
+        open_mask_source("none:whole=1", diameters={1: 90.0})
     # --instances: every image of a dataset without targets or ground truth, that many of each object.
     from patchvote.synth.scenes import generate_dataset
 

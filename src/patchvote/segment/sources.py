@@ -69,6 +69,18 @@ def _frame_shape(frame: Frame) -> tuple[int, int]:
     raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: neither depth nor rgb")
 
 
+def _depth_source_objects(frame: Frame, obj_ids, diameters: dict[int, float], what: str) -> list[int]:
+    """The requested objects, sorted, for a source working on the depth image at the objects' scale.
+    Raises ConfigError for an object of unknown diameter, EstimationError for a frame without depth."""
+    wanted = sorted(set(obj_ids))
+    unknown = [o for o in wanted if o not in diameters]
+    if unknown:
+        raise ConfigError(f"{what}: no diameter known for object(s) {unknown} (models_info.json); known: {sorted(diameters)}")
+    if wanted and frame.depth is None:
+        raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for {what}")
+    return wanted
+
+
 def _ranked(dets: list[Detection]) -> list[Detection]:
     return sorted(dets, key=lambda d: -d.score)
 
@@ -177,15 +189,9 @@ class PlaneMasks(MaskSource):
         self.last = None  # the PlaneSegmentation of the last frame, for looking at it
 
     def masks(self, frame: Frame, obj_ids, counts: dict[int, int] | None = None) -> list[Detection]:
-        wanted = sorted(set(obj_ids))
-        unknown = [o for o in wanted if o not in self.diameters]
-        if unknown:
-            raise ConfigError(f"plane masks: no diameter known for object(s) {unknown} (models_info.json); "
-                              f"known: {sorted(self.diameters)}")
+        wanted = _depth_source_objects(frame, obj_ids, self.diameters, "plane masks")
         if not wanted:
             return []
-        if frame.depth is None:
-            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for plane masks")
         d = min(self.diameters[o] for o in wanted)
         seg = segment_plane(frame.depth, frame.K, d, self.params)
         self.last = seg
@@ -221,15 +227,9 @@ class WholeScene(MaskSource):
         self.params = params.check()
 
     def masks(self, frame: Frame, obj_ids, counts=None) -> list[Detection]:
-        wanted = sorted(set(obj_ids))
-        unknown = [o for o in wanted if o not in self.diameters]
-        if unknown:
-            raise ConfigError(f"--masks none: no diameter known for object(s) {unknown} (models_info.json); "
-                              f"known: {sorted(self.diameters)}")
+        wanted = _depth_source_objects(frame, obj_ids, self.diameters, "--masks none")
         if not wanted:
             return []
-        if frame.depth is None:
-            raise EstimationError(f"scene {frame.scene_id} image {frame.im_id}: no depth image for --masks none")
         try:
             scene = segment_plane(frame.depth, frame.K, max(self.diameters[o] for o in wanted), self.params).foreground
         except NoPlaneError:
