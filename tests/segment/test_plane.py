@@ -13,6 +13,7 @@ from patchvote.bop.dataset import Frame
 from patchvote.errors import ConfigError
 from patchvote.estimate import PoseEstimate, PoseEstimator
 from patchvote.geometry.mesh import Mesh
+from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import make_T
 from patchvote.runner import estimate_depth, estimate_in_frame
 from patchvote.segment.plane import NoPlaneError, PlaneParams, segment_plane
@@ -77,6 +78,28 @@ def test_plane_and_components_match_the_known_scene(views):
             assert (seg.components[j] & others).sum() < 0.02 * seg.components[j].sum()
     # Measured: 0.68-0.98, median 0.89 (the parts' lowest 0.06 d and their ragged silhouettes are lost)
     assert np.median(ious) > 0.85 and min(ious) > 0.6, ious
+
+
+def test_ransac_finds_the_plane_the_same_in_every_process(tmp_path):
+    """A plane among outliers: found within its tolerance, and bit for bit the same in two processes
+    (the fit is seeded numpy, not a multi-threaded library's)."""
+    import subprocess
+    import sys
+
+    from patchvote.segment.plane import ransac_plane
+
+    rng = np.random.default_rng(4)
+    tilt = axis_angle_to_matrix(np.array([0.4, -0.2, 0.1]))
+    on = np.c_[rng.uniform(-500, 500, (6000, 2)), rng.normal(0, 1.0, 6000)] @ tilt.T + (10.0, -20.0, 900.0)
+    points = np.r_[on, rng.uniform(-600, 600, (4000, 3)) + (0, 0, 900.0)]
+    np.save(tmp_path / "p.npy", points)
+    plane, count = ransac_plane(points, 4.0, 500, np.random.default_rng(0))
+    assert np.abs(on @ plane[:3] + plane[3]).max() < 6.0 and count >= 0.98 * len(on)
+    code = ("import numpy as np; from patchvote.segment.plane import ransac_plane; "
+            f"p, n = ransac_plane(np.load({str(tmp_path / 'p.npy')!r}), 4.0, 500, np.random.default_rng(0)); "
+            "print(p.tobytes().hex(), n)")
+    runs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout for _ in range(2)}
+    assert runs == {plane.tobytes().hex() + f" {count}\n"}
 
 
 def test_touching_bodies_at_different_depths_separate():

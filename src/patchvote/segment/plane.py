@@ -1,7 +1,7 @@
 """Masks from the scene itself, for any object: the dominant support plane (a table, a bin's floor) and
 the connected groups of points standing on it.
 
-1. The valid depth pixels are back-projected (mm, camera frame); Open3D RANSAC (``segment_plane``) fits
+1. The valid depth pixels are back-projected (mm, camera frame); RANSAC (``ransac_plane``, seeded numpy) fits
    the dominant plane to a subsample of them, inlier distance ``plane_distance`` · d. It counts as a
    support when it holds at least ``min_plane_fraction`` of the points; otherwise the frame has no plane
    (:class:`NoPlaneError`, which the runner reports as a skip). Its normal is turned toward the camera.
@@ -29,7 +29,6 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
-import open3d as o3d
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -158,10 +157,8 @@ def segment_plane(depth: np.ndarray, K: np.ndarray, diameter: float, params: Pla
     rng = np.random.default_rng(seed)
     sub = pts[rng.choice(len(pts), params.sample, replace=False)] if len(pts) > params.sample else pts
     tol = params.plane_distance * diameter
-    o3d.utility.random.seed(seed)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
-    model, inliers = cloud.segment_plane(tol, 3, params.iterations)
-    fraction = len(inliers) / len(sub)
+    model, inliers = ransac_plane(sub, tol, params.iterations, rng)
+    fraction = inliers / len(sub)
     if fraction < params.min_plane_fraction:
         raise NoPlaneError(f"no support plane: the dominant plane holds {100 * fraction:.0f} % of the valid points, "
                            f"at least {100 * params.min_plane_fraction:.0f} % needed (plane_distance "
@@ -188,6 +185,27 @@ def segment_plane(depth: np.ndarray, K: np.ndarray, diameter: float, params: Pla
     foreground &= ~walls
     components = _components(points, foreground, diameter, params, plane, fpx)
     return PlaneSegmentation(plane, height, support, foreground, components, float(fraction), walls)
+
+
+def ransac_plane(points: np.ndarray, tolerance: float, iterations: int, rng: np.random.Generator,
+                 chunk: int = 64) -> tuple[np.ndarray, int]:
+    """RANSAC: of ``iterations`` planes through 3 random points of ``points`` (N, 3) mm, the one with most
+    points within ``tolerance`` mm (the first such, in draw order). Returns: (4,) unit normal n and
+    offset c (n · p + c = 0), and its inlier count. The same ``rng`` state gives the same plane, on any
+    number of threads."""
+    a, b, c = (points[i] for i in rng.integers(0, len(points), (3, iterations)))
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    keep = norm > 1e-9
+    n = n[keep] / norm[keep, None]
+    off = -np.einsum("ij,ij->i", n, a[keep])
+    best, count = np.array([0.0, 0.0, 1.0, 0.0]), -1
+    for s in range(0, len(n), chunk):
+        inside = (np.abs(points @ n[s: s + chunk].T + off[s: s + chunk]) < tolerance).sum(axis=0)
+        k = int(np.argmax(inside))
+        if inside[k] > count:
+            best, count = np.r_[n[s + k], off[s + k]], int(inside[k])
+    return best, max(count, 0)
 
 
 def _clusters(p: np.ndarray, tol: float, fpx: float) -> np.ndarray:
@@ -235,11 +253,9 @@ def _walls(points: np.ndarray, foreground: np.ndarray, support: np.ndarray, diam
         if len(v) < params.min_pixels:
             break
         p = points[v, u].astype(np.float64)
-        # Open3D's RANSAC costs ~0.2 us per point and iteration: walls are big, a smaller sample finds them.
+        # Walls are big: a smaller sample and fewer iterations find them.
         sub = rng.choice(len(p), min(len(p), params.sample // 4), replace=False)
-        o3d.utility.random.seed(seed + 1 + k)
-        model, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p[sub])).segment_plane(
-            tol, 3, max(params.iterations // 3, 1))
+        model, _ = ransac_plane(p[sub], tol, max(params.iterations // 3, 1), rng)
         n = np.asarray(model[:3]) / np.linalg.norm(model[:3])
         on = np.abs(p @ n + model[3] / np.linalg.norm(model[:3])) < tol
         if on.sum() < params.min_pixels:
