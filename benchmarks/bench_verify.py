@@ -2,7 +2,7 @@
 
 1. Cost: ``verify`` for 1, 10, 100 and 500 hypotheses of an LM-O model on a 640 x 480 frame (the median
    of repeated calls), beside the estimator's current score on the same hypotheses (the soft fit on the
-   GT segment times the depth consistency, ``PatchVoteEstimator.soft_fit`` and ``depth_consistency``).
+   GT segment times the depth consistency, ``PoseModel.soft_fit`` and ``depth_consistency``).
 2. Separation: synthetic frames with the real poses of LM-O test scene 2 (``synth --layout lmo-gt``,
    three distractors, the structured-light sensor model). For each target (visible fraction >= 0.1),
    hypotheses of four kinds: ``near`` (the truth turned by up to 5 deg and moved by up to 0.03 D),
@@ -22,19 +22,17 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.stats import rankdata
 
 from patchvote.bop import io
 from patchvote.errors import EstimationError
-from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator
+from patchvote.pipeline import FrameContext, PoseModel, RefineConfig
 from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import transform_points
 from patchvote.pose_error import add_or_adi
-from patchvote.refine import ModelCloud, refine_icp, scene_cloud
+from patchvote.refine import refine_icp, scene_cloud
 from patchvote.segment.masks import object_cloud
 from patchvote.synth.noise import DepthNoise, apply_depth_noise
 from patchvote.synth.render import Renderer
@@ -81,11 +79,10 @@ def precision_threshold(score: np.ndarray, right: np.ndarray, precision: float =
 class Object:
     """One model prepared for both scores: verify's model and the estimator's (points, normals, tree)."""
 
-    def __init__(self, mesh, info, seed: int):
+    def __init__(self, obj_id: int, mesh, info, seed: int):
         self.verify = VerifyModel.from_mesh(mesh, info.diameter, SAMPLES, np.random.default_rng([seed, 1]))
-        pts, nrm = self.verify.points.astype(np.float64), self.verify.normals.astype(np.float64)
-        self.cloud = ModelCloud(pts, nrm, info.diameter)
-        self.estimator = SimpleNamespace(cloud=self.cloud, normals=nrm, info=info, tree=cKDTree(pts))
+        self.model = PoseModel(obj_id, mesh, info.diameter, info.symmetry_transforms(), seed, SAMPLES)
+        self.cloud = self.model.cloud
         pick = np.random.default_rng(seed).choice(len(mesh.vertices), min(1000, len(mesh.vertices)), replace=False)
         self.points = mesh.vertices[pick]  # for the pose errors
         self.info = info
@@ -100,15 +97,14 @@ class Object:
         return np.array(add_s) / self.info.diameter, sym / self.info.diameter
 
 
-def current_score(est: PatchVoteEstimator, o: Object, T: np.ndarray, segment: np.ndarray,
-                  frame: FrameContext) -> tuple[np.ndarray, np.ndarray]:
-    """The estimator's score of fully refined poses, the soft fit on the segment times the depth
-    consistency, and the soft fit alone. Returns: both (H,)."""
-    fit = est.soft_fit(o.estimator, segment, T, est.config.fit_tolerance)
-    return fit * est.depth_consistency(o.estimator, T, frame), fit
+def current_score(o: Object, T: np.ndarray, segment: np.ndarray, frame: FrameContext) -> tuple[np.ndarray, np.ndarray]:
+    """The former score of fully refined poses (``verify.enabled=false``), the soft fit on the segment
+    times the depth consistency, and the soft fit alone. Returns: both (H,)."""
+    fit = o.model.soft_fit(segment, T, RefineConfig().fit_tolerance)
+    return fit * o.model.depth_consistency(T, frame), fit
 
 
-def timing(objects: dict[int, Object], view, depth: np.ndarray, est: PatchVoteEstimator, rng: np.random.Generator) -> None:
+def timing(objects: dict[int, Object], view, depth: np.ndarray, rng: np.random.Generator) -> None:
     i = next(i for i, p in enumerate(view.placements) if p.gt)
     p = view.placements[i]
     o = objects[p.key]
@@ -121,7 +117,7 @@ def timing(objects: dict[int, Object], view, depth: np.ndarray, est: PatchVoteEs
     for H in (1, 10, 100, 500):
         Ts = perturb(T, rng, 30, 0.1 * o.info.diameter, H)
         row = []
-        for fn in (lambda: verify(o.verify, Ts, depth, view.K), lambda: current_score(est, o, Ts, segment, frame)):
+        for fn in (lambda: verify(o.verify, Ts, depth, view.K), lambda: current_score(o, Ts, segment, frame)):
             fn()
             runs = []
             while sum(runs) < 1.0 or len(runs) < 3:
@@ -159,9 +155,8 @@ def main() -> None:
     infos = io.load_models_info(args.models / "models_info.json")
     gt_ids = sorted({g.obj_id for lst in io.load_scene_gt(scene_gt).values() for g in lst} & set(infos))
     meshes = {o: io.load_model(args.models / f"obj_{o:06d}.ply") for o in gt_ids}
-    objects = {o: Object(meshes[o], infos[o], args.seed) for o in gt_ids}
+    objects = {o: Object(o, meshes[o], infos[o], args.seed) for o in gt_ids}
     renderer = Renderer(meshes)
-    est = PatchVoteEstimator({}, EstimatorConfig())
     cfg = SynthConfig(scenes=1, images=args.frames, objects=tuple(gt_ids), layout="lmo-gt", layout_file=str(scene_gt),
                       distractors=3, seed=args.seed)
     rng = np.random.default_rng(args.seed)
@@ -173,7 +168,7 @@ def main() -> None:
     for k, view in enumerate(render_views(args.models, cfg)):
         depth = apply_depth_noise(view.depth, view.normals, view.K, DepthNoise(), np.random.default_rng([args.seed, k]))
         if k == 0:
-            timing(objects, view, depth, est, rng)
+            timing(objects, view, depth, rng)
         frame = FrameContext(depth, view.K)
         segments = {}
         for i in range(len(view.placements)):
@@ -210,7 +205,7 @@ def main() -> None:
                 res = verify(o.verify, Ts, depth, view.K)
                 v = res.score
                 vc = verify(o.verify, Ts, depth, view.K, view.rgb, colour).score
-                c, fit = current_score(est, o, Ts, seg, frame)
+                c, fit = current_score(o, Ts, seg, frame)
                 rows[p.key] += list(zip([kind] * len(Ts), add_s < 0.1, add_sym < 0.1, v, vc, c, v * fit,
                                         res.explained, res.violation, res.agree))
         print(f"frame {k + 1}/{args.frames} done ({time.perf_counter() - t_start:.0f} s)", flush=True)
