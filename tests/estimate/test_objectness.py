@@ -83,7 +83,9 @@ def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_
     per_patch_on, per_patch_off = w_on.reshape(-1, M).sum(1), w_off.reshape(-1, M).sum(1)
     assert np.allclose(per_patch_off, 1.0)  # without it, each patch has one vote's worth
     assert np.allclose(w_segment.reshape(-1, M).sum(1), 1.0)  # and in a segment too
-    assert (per_patch_on < 1).all() and (per_patch_on > 0).all() and per_patch_on.std() > 0.01
+    # with it, its objectness over that of the m most object-like patches: at most 1, and varying
+    assert (per_patch_on <= 1 + 1e-9).all() and (per_patch_on > 0).all() and per_patch_on.std() > 0.01
+    assert (per_patch_on > 1 - 1e-9).any() and (per_patch_on < 0.5).any()
 
 
 def test_a_head_of_other_network_weights_is_refused(with_head, tmp_path):
