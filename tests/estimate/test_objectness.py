@@ -72,10 +72,14 @@ def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_
     from patchvote.bop.dataset import BopDataset
     from patchvote.segment.masks import target_cloud
 
-    fr = next(BopDataset(part_scenes).frames())
+    from patchvote.segment.sources import open_mask_source
+
+    ds = BopDataset(part_scenes)
+    fr = next(ds.frames())
     on = PatchVoteEstimator.load(with_head, config=EstimatorConfig(votes=VoteConfig(objectness=True)))
     off = PatchVoteEstimator.load(with_head)  # off by default
-    cloud = target_cloud(fr.depth, fr.K, fr.instances[0].mask_visib, on.diameters[1])
+    (scene,) = open_mask_source("none", ds).masks(fr, [1])  # the part's two instances among distractors
+    cloud = target_cloud(fr.depth, fr.K, scene.mask, None)
     p_on, _, w_on = on.vote(1, cloud, whole_scene=True)
     p_off, _, w_off = off.vote(1, cloud, whole_scene=True)
     p_segment, _, w_segment = on.vote(1, cloud)
@@ -85,7 +89,7 @@ def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_
     assert np.allclose(w_segment.reshape(-1, M).sum(1), 1.0)  # and in a segment too
     # with it, its objectness over that of the m most object-like patches: at most 1, and varying
     assert (per_patch_on <= 1 + 1e-9).all() and (per_patch_on > 0).all() and per_patch_on.std() > 0.01
-    assert (per_patch_on > 1 - 1e-9).any() and (per_patch_on < 0.5).any()
+    assert (per_patch_on > 1 - 1e-9).any() and (per_patch_on < 0.5).any()  # the distractors' patches
 
 
 def test_a_head_of_other_network_weights_is_refused(with_head, tmp_path):
