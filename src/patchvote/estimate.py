@@ -24,11 +24,9 @@ from patchvote.geometry.se3 import make_T
 from patchvote.model.net import PatchVoteNet
 from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
-from patchvote.pipeline import (Backend, BackendConfig, CoarseConfig, FrameContext, Hypothesis, PoseModel, RankConfig,
-                                RefineConfig, SearchConfig, Segment, SymmetryConfig, Trace)
+from patchvote.pipeline import Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace
 from patchvote.segment.masks import target_cloud
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
-from patchvote.verify import VerifyConfig
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
 __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "VoteConfig", "EstimatorConfig",
@@ -221,27 +219,17 @@ class VoteConfig:
 
 
 @dataclass(frozen=True)
-class EstimatorConfig:
-    """3DPVNet's settings, a section a stage: the generator's (votes, cluster) and the back-end's
-    (``patchvote.pipeline``: rank, coarse, symmetries, refine, search, and the score's verify); seed:
-    of the patch sampling and of each segment's draws (estimates are deterministic)."""
+class EstimatorConfig(BackendConfig):
+    """3DPVNet's settings, a section a stage: the back-end's (``BackendConfig``: rank, coarse,
+    symmetries, refine, search, and the score's verify) and the generator's (votes, cluster); seed: of
+    the patch sampling and of each segment's draws (estimates are deterministic)."""
 
     votes: VoteConfig = field(default_factory=VoteConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
-    rank: RankConfig = field(default_factory=RankConfig)
-    coarse: CoarseConfig = field(default_factory=CoarseConfig)
-    symmetries: SymmetryConfig = field(default_factory=SymmetryConfig)
-    refine: RefineConfig = field(default_factory=RefineConfig)
-    search: SearchConfig = field(default_factory=SearchConfig)
-    verify: VerifyConfig = field(default_factory=VerifyConfig)
     seed: int = 0
 
     def __post_init__(self):
         validate(self)
-
-    @property
-    def backend(self) -> BackendConfig:
-        return BackendConfig(self.rank, self.coarse, self.symmetries, self.refine, self.search, self.verify)
 
 
 @dataclass
@@ -270,7 +258,7 @@ class PatchVoteEstimator(PoseEstimator):
                  trace: Trace | None = None):
         super().__init__({i: o.info.diameter for i, o in objects.items()}, config)
         self.objects = objects
-        self.backend = Backend(config.backend, trace)
+        self.backend = Backend(config, trace)
         self.min_points = min((o.cfg.patch.min_points * 4 for o in objects.values()), default=50)
 
     @classmethod
@@ -338,16 +326,19 @@ class PatchVoteEstimator(PoseEstimator):
             fused = o.net.fused(f(patches.inputs), torch.arange(len(patches)), f(patches.neighbours), f(patches.omega),
                                 f(patches.geometry))
             R, t, logits = o.net.decode(o.net.pv(fused))
-            on_object = torch.sigmoid(o.objectness(fused)).double().numpy() \
-                if o.objectness is not None and self.config.votes.objectness and whole_scene else np.ones(len(patches))
-        # Relative to the m most object-like patches' mean (one view's worth): they keep whole votes (cluster.min_votes).
-        on_object = np.minimum(on_object / np.sort(on_object)[-o.cfg.patch.patches:].mean(), 1.0)
+            on_object = None
+            if o.objectness is not None and self.config.votes.objectness and whole_scene:
+                p = torch.sigmoid(o.objectness(fused)).double().numpy()
+                # Relative to the m most object-like patches' mean (one view's worth): they keep whole votes.
+                on_object = np.minimum(p / np.sort(p)[-o.cfg.patch.patches:].mean(), 1.0)
         M = R.shape[1]
         h = min(self.config.votes.per_patch or M, M)
         order = torch.argsort(logits, dim=1, descending=True)[:, :h]
         R = torch.take_along_dim(R, order[..., None, None], dim=1).double().numpy()
         t = torch.take_along_dim(t, order[..., None], dim=1).double().numpy()
-        weights = torch.softmax(torch.take_along_dim(logits, order, dim=1).double(), dim=1).numpy() * on_object[:, None]
+        weights = torch.softmax(torch.take_along_dim(logits, order, dim=1).double(), dim=1).numpy()
+        if on_object is not None:
+            weights = weights * on_object[:, None]
         T_l2o = make_T(R.reshape(-1, 3, 3), t.reshape(-1, 3) * o.cfg.patch.radius * o.info.diameter)
         P = votes(np.repeat(patches.T_g2l, h, axis=0), T_l2o)
         if timings is not None:

@@ -191,7 +191,7 @@ def _view(o, truth, rng):
 FAR_OCCLUDER = FrameContext(np.ones((480, 640)), np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]))  # in front of all
 # Against FAR_OCCLUDER the depth consistency is neutral (1: everything occluded), so a back-end scoring with
 # it shows the segment's soft fit alone (the verification would reject every pose: nothing seen agrees).
-SEGMENT_ONLY = Backend(EstimatorConfig(verify=VerifyConfig(enabled=False)).backend)
+SEGMENT_ONLY = Backend(EstimatorConfig(verify=VerifyConfig(enabled=False)))
 
 
 def test_the_soft_fit_prefers_the_pose_closest_to_the_segment(estimator):
@@ -256,7 +256,7 @@ def test_the_search_starts_are_random_moves_about_the_points_each_pose_explains(
     rms_shift = np.sqrt(np.mean(np.sum((transform_points(moves, pivot[None])[:, 0] - pivot) ** 2, axis=-1))) / d
     assert 0.75 * cfg.angle < rms_angle < 1.25 * cfg.angle, rms_angle
     assert 0.6 * cfg.shift < rms_shift < 1.4 * cfg.shift, rms_shift
-    off = Backend(dataclasses.replace(estimator.config, search=dataclasses.replace(cfg, starts=0)).backend)
+    off = Backend(dataclasses.replace(estimator.config, search=dataclasses.replace(cfg, starts=0)))
     assert off.search_starts(m, [Hypothesis(pose, 0.6, 7)], mine, np.random.default_rng(0)) == []
 
 
