@@ -1,6 +1,7 @@
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -149,6 +150,47 @@ def test_randomised_appearance_changes_colours_only(models, small_camera, tmp_pa
     shift = [b.rgb[m].mean(0) / np.maximum(a.rgb[m].mean(0), 1) for m in masks if m.sum() > 50]
     assert len(shift) >= 2 and all(np.abs(s - 1).max() > 0.03 for s in shift)
     assert np.abs(shift[0] - shift[1]).max() > 0.03
+
+
+def _laplacian_variance(rgb: np.ndarray, where: np.ndarray) -> float:
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    return float(cv2.Laplacian(grey, cv2.CV_64F)[where].var())
+
+
+def test_desk_clutter_changes_the_look_not_the_objects(models, small_camera, tmp_path):
+    cfg = SynthConfig(scenes=1, images=1, instances=2, distractors=0, noise="none", camera=small_camera, seed=5)
+    plain = BopDataset(generate_dataset(models, tmp_path / "plain", cfg))
+    desk = BopDataset(generate_dataset(models, tmp_path / "desk", SynthConfig(**{**cfg.__dict__, "clutter": "desk"})))
+    a, b = next(plain.frames()), next(desk.frames())
+    np.testing.assert_array_equal(a.depth, b.depth)
+    assert len(a.instances) == len(b.instances) > 2
+    assert all(np.array_equal(i.mask_visib, j.mask_visib) for i, j in zip(a.instances, b.instances))
+    # the room behind the table is as busy as a real one: sharp edges everywhere, not soft colour fields
+    room = a.depth == 0
+    assert room.mean() > 0.05 and _laplacian_variance(b.rgb, room) > 5 * _laplacian_variance(a.rgb, room)
+
+
+def test_desk_distractors_are_varied_and_patterned(models, small_camera, tmp_path):
+    shapes = scenes.distractor_shapes(np.random.default_rng(0), desk=True)
+    sizes = np.array([np.ptp(m.vertices, axis=0) for m in shapes.values()])
+    assert len(shapes) == 48 and sizes.max() <= 150 + 1e-6 and sizes.max(1).min() >= 10
+    flat = sizes.min(1) / sizes.max(1)
+    assert (flat < 0.2).any() and (flat > 0.9).any()  # plates and books beside balls and blobs
+
+    def edges(clutter):  # per visible distractor, the image's edge strength inside it (its border left out)
+        cfg = SynthConfig(scenes=1, images=2, distractors=20, noise="none", camera=small_camera, seed=2, clutter=clutter)
+        out = []
+        for v in scenes.render_views(models, cfg):
+            lap = np.abs(cv2.Laplacian(cv2.cvtColor(v.rgb, cv2.COLOR_RGB2GRAY), cv2.CV_64F))
+            for i, p in enumerate(v.placements):
+                inside = cv2.erode((v.visible == i).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+                if not p.gt and inside.sum() > 40:
+                    out.append(lap[inside].mean())
+        assert len(out) >= 8
+        return np.array(out)
+
+    desk, plain = edges("desk"), edges("plain")
+    assert np.median(desk) > 1.5 * np.median(plain) and np.mean(desk > np.percentile(plain, 95)) > 0.5
 
 
 def test_a_record_without_a_newer_field_means_its_default(models, tmp_path):

@@ -1,14 +1,16 @@
 """The RGB image of a synthetic frame: procedural textures, Lambertian shading, sensor-like jitter.
 
 Good enough for a segmentation network to learn object silhouettes against a textured table and a
-cluttered background; no shadows, no specular highlights.
+cluttered background; no shadows, no specular highlights. ``dead_leaves`` paints the busy, sharp-edged
+clutter of a real desk: overlapping shapes whose sizes follow the r^-3 law of natural images (the
+"dead leaves" model), flat-coloured or patterned (stripes, checkers, fine noise).
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-__all__ = ["smooth_noise", "table_texture", "background_image", "shade", "finish_rgb"]
+__all__ = ["smooth_noise", "dead_leaves", "table_texture", "background_image", "shade", "finish_rgb"]
 
 
 def smooth_noise(shape: tuple[int, int], cells: int, rng: np.random.Generator) -> np.ndarray:
@@ -18,6 +20,59 @@ def smooth_noise(shape: tuple[int, int], cells: int, rng: np.random.Generator) -
     gh, gw = max(2, round(cells * h / max(h, w))), max(2, round(cells * w / max(h, w)))
     grid = rng.random((gh, gw)).astype(np.float32)
     return np.clip(cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC), 0.0, 1.0)
+
+
+def _patterns(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """(4, H, W) float32 in [0, 1]: stripes, a checkerboard (random angles and periods), fine noise,
+    and 1 (flat)."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    out = np.ones((4, h, w), np.float32)
+    a, b = rng.uniform(0, np.pi, 2)
+    out[0] = np.sin((np.cos(a) * u + np.sin(a) * v) * np.float32(2 * np.pi / rng.uniform(3, 20))) > 0
+    period = rng.uniform(6, 40)
+    cu, cv = (np.cos(b) * u + np.sin(b) * v) / period, (-np.sin(b) * u + np.cos(b) * v) / period
+    out[1] = (np.floor(cu) + np.floor(cv)) % 2
+    out[2] = rng.random((h, w), dtype=np.float32)
+    return out
+
+
+def dead_leaves(base: np.ndarray, rng: np.random.Generator, count: int, radius_px: tuple[float, float],
+                cover: float = 1.0) -> np.ndarray:
+    """``base`` (H, W, 3) float in [0, 1] with ``count`` discs, ellipses and rotated rectangles painted
+    over it back to front, radii drawn with density r^-3 in ``radius_px``, muted colours, each flat or,
+    one in two, patterned (see ``_patterns``); ``cover``: the share of shapes painted (< 1 leaves more
+    of the base). Returns: (H, W, 3) float32."""
+    h, w = base.shape[:2]
+    ids = np.full((h, w), -1, np.int32)
+    r0, r1 = (float(r) ** -2 for r in radius_px)
+    radii = (r0 - rng.random(count) * (r0 - r1)) ** -0.5
+    for i, r in enumerate(radii):
+        if rng.random() > cover:
+            continue
+        c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        kind, angle = rng.integers(3), rng.uniform(0, 180)
+        axes = (max(1, int(r)), max(1, int(r * rng.uniform(0.3, 1.0))))
+        if kind == 0:
+            cv2.circle(ids, c, axes[0], i, -1)
+        elif kind == 1:
+            cv2.ellipse(ids, c, axes, angle, 0, 360, i, -1)
+        else:
+            box = cv2.boxPoints(((c[0], c[1]), (2 * axes[0], 2 * axes[1]), angle))
+            cv2.fillPoly(ids, [np.round(box).astype(np.int32)], i)
+    colours = rng.uniform(0.03, 0.97, (count, 3)).astype(np.float32)
+    mean = colours.mean(1, keepdims=True)  # many muted colours and greys: papers, plastics, metals
+    colours = mean + (colours - mean) * (rng.random((count, 1)) ** 2).astype(np.float32)
+    pattern = np.where(rng.random(count) < 0.5, rng.integers(0, 3, count), 3)
+    strength = rng.uniform(0.3, 1.0, count).astype(np.float32)
+    fields = _patterns((h, w), rng)
+    painted = ids >= 0
+    i = ids[painted]
+    k = strength[i]
+    texture = fields[pattern[i], *np.nonzero(painted)]
+    out = np.array(base, dtype=np.float32)
+    out[painted] = colours[i] * (1 - k + k * texture)[:, None]
+    return out
 
 
 def table_texture(size_px: int, rng: np.random.Generator) -> np.ndarray:

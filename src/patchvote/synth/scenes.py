@@ -61,6 +61,9 @@ class SynthConfig:
     randomise_appearance: besides the light direction, ambient level, camera gain and textures every
     image draws, give each instance its own colour cast (per-channel gain 0.6-1.4), the light its own
     colour (0.7-1.3 per channel) and the ambient level a wider range (0.15-0.7 instead of 0.3-0.5).
+    clutter: "plain" (a wooden table, soft backgrounds, one-coloured boxes and cylinders) or "desk"
+    (papers and mats on the table, a room's dense clutter behind it, and distractors of eight kinds,
+    20-150 mm, seven in ten patterned: see ``appearance.dead_leaves``).
     """
 
     scenes: int = 1
@@ -78,6 +81,7 @@ class SynthConfig:
     depth_scale: float = 0.1
     table_mm: tuple[float, float] = (450.0, 800.0)
     randomise_appearance: bool = False
+    clutter: str = "plain"
     overwrite: bool = False
 
     def check(self) -> None:
@@ -87,6 +91,8 @@ class SynthConfig:
                 raise ConfigError(f"synth: --{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if self.distractors < 0:
             raise ConfigError(f"synth: --distractors must be >= 0, got {self.distractors}")
+        if self.clutter not in ("plain", "desk"):
+            raise ConfigError(f"synth: --clutter must be 'plain' or 'desk', got '{self.clutter}'")
         if self.layout not in ("random", "lmo-gt"):
             raise ConfigError(f"synth: --layout must be 'random' or 'lmo-gt', got '{self.layout}'")
         if self.layout == "lmo-gt" and not self.layout_file:
@@ -222,11 +228,39 @@ def _table_frame(gts: list[io.GtPose], meshes: dict[int, Mesh]) -> np.ndarray:
     return make_T(R_w2c, origin)
 
 
-def distractor_shapes(rng: np.random.Generator) -> dict[object, Mesh]:
-    """Random boxes and cylinders (mm) with one random colour each."""
+def _desk_shape(kind: int, rng: np.random.Generator) -> trimesh.Trimesh:
+    """One of eight kinds of desk clutter, 20-150 mm long: box, cylinder, sphere, cone, capsule,
+    torus, flat book or plate, and a blob (the convex hull of random points)."""
+    size = rng.uniform(20, 150)
+    thin = size * rng.uniform(0.1, 0.5)
+    if kind == 0:
+        return trimesh.creation.box(size * rng.uniform([1.0, 0.3, 0.3], 1.0))
+    if kind == 1:
+        return trimesh.creation.cylinder(radius=min(thin, size / 2), height=size, sections=32)
+    if kind == 2:
+        return trimesh.creation.icosphere(2, radius=size / 2)
+    if kind == 3:
+        return trimesh.creation.cone(radius=min(thin, size / 2), height=size, sections=32)
+    if kind == 4:
+        r = thin / 2
+        return trimesh.creation.capsule(height=size - 2 * r, radius=r, count=[16, 16])
+    if kind == 5:
+        r = thin / 4
+        return trimesh.creation.torus(size / 2 - r, r, major_sections=32, minor_sections=12)
+    if kind == 6:
+        return trimesh.creation.box([size, size * rng.uniform(0.5, 1.0), size * rng.uniform(0.03, 0.15)])
+    points = rng.normal(0, 1, (30, 3)) * rng.uniform(0.4, 1.0, 3)
+    return trimesh.convex.convex_hull(points * (size / np.ptp(points, axis=0).max()))
+
+
+def distractor_shapes(rng: np.random.Generator, desk: bool = False) -> dict[object, Mesh]:
+    """Distractors (mm) with one random colour each: boxes and cylinders, or with ``desk`` twice as
+    many shapes of the eight kinds of ``_desk_shape``."""
     out = {}
-    for i in range(_N_DISTRACTOR_SHAPES):
-        if i % 2 == 0:
+    for i in range(_N_DISTRACTOR_SHAPES * (2 if desk else 1)):
+        if desk:
+            tm = _desk_shape(i % 8, rng)
+        elif i % 2 == 0:
             tm = trimesh.creation.box(rng.uniform([20, 20, 20], [140, 120, 180]))
         else:
             tm = trimesh.creation.cylinder(radius=rng.uniform(12, 50), height=rng.uniform(30, 200), sections=40)
@@ -297,7 +331,7 @@ class _Generator:
         for o in set(self.obj_ids) - set(known):  # sizes from the meshes themselves
             io.check_model_diameter(self.infos[o].diameter, models_dir / f"obj_{o:06d}.ply", "diameter")
         self.bodies = {o: RestingBody(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
-        shapes = distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]))
+        shapes = distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]), cfg.clutter == "desk")
         self.distractor_bodies = {k: RestingBody(m) for k, m in shapes.items()}
         self.renderer = Renderer({**self.meshes, **shapes})
         self.noise = DepthNoise.preset(cfg.noise)
@@ -387,6 +421,10 @@ class _Generator:
         normals, albedo = r.normals, r.colors  # the Rendering's own buffers, updated in place
         np.copyto(normals, t_normal.astype(np.float32), where=on_table[..., None])
         np.copyto(albedo, t_colour, where=on_table[..., None])
+        if self.cfg.clutter == "desk":  # patterned distractors: a texture in image space
+            patterned = np.array([not p.gt and rng.random() < 0.7 for p in placements] + [False])
+            seen = obj & ~on_table & patterned[r.visible]
+            albedo[seen] = appearance.dead_leaves(albedo, rng, 1500, (3.0, 80.0))[seen]
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
         if self.cfg.randomise_appearance:
@@ -407,6 +445,9 @@ class _Generator:
         texture = appearance.table_texture(512, scene_rng)
         half = scene_rng.uniform(*self.cfg.table_mm, 2)
         background = appearance.background_image((self.camera.height, self.camera.width), scene_rng)
+        if self.cfg.clutter == "desk":  # papers, books and mats on the table; a room's clutter behind it
+            texture = appearance.dead_leaves(texture, scene_rng, 40, (32.0, 128.0), cover=scene_rng.uniform(0.2, 0.8))
+            background = appearance.dead_leaves(background, scene_rng, 1500, (4.0, 200.0))
         return half, texture, background
 
     def write_scene(self, scene_dir: Path, scene_id: int, progress) -> list[dict[str, int]]:
