@@ -396,6 +396,7 @@ def _segment(sub) -> None:
     e.add_argument("--models", help="BOP models folder for the rendered GT masks (default: DATASET/models)")
     e.add_argument("--split", default="test")
     e.add_argument("--min-visib", type=float, default=0.1, help="ground truths less visible are ignore regions (default 0.1)")
+    e.add_argument("--images", help="FIRST-LAST: score only the images whose im_id lies in this range (default: all)")
     e.add_argument("--out", help="report JSON to write")
     e.add_argument("--plot", help="PNG of precision and recall against the score threshold")
     e.set_defaults(run=_segment_evaluate)
@@ -454,9 +455,15 @@ def _segment_evaluate(args) -> int:
 
     if not 0 <= args.min_visib <= 1:
         raise ConfigError(f"--min-visib: expected a value in [0, 1], got {args.min_visib}")
+    images = None
+    if args.images is not None:
+        first, _, last = args.images.partition("-")
+        if not (first.isdigit() and last.isdigit() and int(first) <= int(last)):
+            raise ConfigError(f"--images: expected FIRST-LAST, two image ids (e.g. 0-539), got {args.images!r}")
+        images = (int(first), int(last))
     dataset = BopDataset(args.dataset, args.split, **({"models_dir": str(Path(args.models).resolve())} if args.models else {}))
     report = evaluation.evaluate_segmentations(dataset, read_segmentations(args.detections), args.min_visib,
-                                               source=args.detections)
+                                               source=args.detections, images=images)
     print(evaluation.format_table(report))
     if args.out:
         io.save_json(args.out, {**report, "objects": {str(o): r for o, r in report["objects"].items()}})

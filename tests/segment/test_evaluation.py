@@ -170,6 +170,21 @@ def test_top1_and_default_threshold(hand_made):
     assert report["mean"]["ap50"] == pytest.approx(1.0) and report["mean"]["n_det"] == 4
 
 
+def test_a_range_of_images_scores_those_alone(hand_made, tmp_path, capsys):
+    root, sil = hand_made
+    report = ev.evaluate_segmentations(BopDataset(root), _detections(sil, 0.95), images=(1, 2))
+    # Image 0's right detection and its positive left out: the FP 0.95, then the TP 0.6 -> precision
+    # 0, 1/2 at recall 0, 1 -> AP 1/2; image 1's best detection is wrong.
+    row = report["objects"][1]
+    assert row["n_gt"] == 1 and row["n_det"] == 3 and row["ap50"] == pytest.approx(0.5) and row["top1_recall"] == 0.0
+    assert report["settings"]["images"] == 2 and report["settings"]["im_ids"] == [1, 2]
+    dets = tmp_path / "dets.json"
+    write_segmentations(dets, _detections(sil, 0.95))
+    for bad, message in (("2-1", "expected FIRST-LAST"), ("x", "expected FIRST-LAST"), ("5-9", "no image of")):
+        assert main(["segment", "evaluate", "--dataset", str(root), "--detections", str(dets), "--images", bad]) == 2
+        assert message in capsys.readouterr().err, bad
+
+
 def test_bad_detection_files(hand_made, tmp_path, capsys):
     root, sil = hand_made
     good = _detections(sil, 0.5)[0].to_json()

@@ -38,7 +38,7 @@ import numpy as np
 
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
-from patchvote.errors import BopFormatError
+from patchvote.errors import BopFormatError, ConfigError
 from patchvote.segment.coco import Segmentation
 from patchvote.synth.render import Renderer
 
@@ -178,15 +178,23 @@ def _check(path: Path, segs: list[Segmentation], truths: dict, obj_ids: set[int]
 
 
 def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_visib: float = 0.1,
-                           min_precision: float = 0.9, source: str | Path = "detections") -> dict:
+                           min_precision: float = 0.9, source: str | Path = "detections",
+                           images: tuple[int, int] | None = None) -> dict:
     """Score ``segs`` against ``dataset`` (its camera.json, scene files and models). Args: source: the
-    results file, named in errors. Returns: {"settings", "objects": {obj_id: {n_gt, n_det, ap50, ap,
-    top1_recall, mask_iou, n_matched}}, "mean", "curve" (threshold_curve), "default_threshold"}.
-    Raises BopFormatError for a detection of an unknown image or object or of the wrong size."""
+    results file, named in errors; images: (first, last) im_id, inclusive: score these images alone
+    (e.g. one half of a sequence to choose settings on, the other to report on). Returns: {"settings",
+    "objects": {obj_id: {n_gt, n_det, ap50, ap, top1_recall, mask_iou, n_matched}}, "mean", "curve"
+    (threshold_curve), "default_threshold"}. Raises BopFormatError for a detection of an unknown image
+    or object or of the wrong size, ConfigError when no image is in ``images``."""
     truths = load_truths(dataset, min_visib)
     cam = dataset.camera
     obj_ids = set(dataset.models_info)
     _check(Path(source), segs, truths, obj_ids, (cam.height, cam.width))
+    if images is not None:
+        truths = {k: t for k, t in truths.items() if images[0] <= k[1] <= images[1]}
+        if not truths:
+            raise ConfigError(f"--images {images[0]}-{images[1]}: no image of {dataset.root} in that range")
+        segs = [s for s in segs if (s.scene_id, s.image_id) in truths]
     by_image: dict[tuple[int, int], list[Segmentation]] = {}
     for s in segs:
         by_image.setdefault((s.scene_id, s.image_id), []).append(s)
@@ -238,7 +246,7 @@ def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_vi
                             np.concatenate(pooled_t) if pooled_t else np.zeros(0, bool), n_pos)
     return {"settings": {"dataset": str(dataset.root), "split": dataset.split, "detections": str(source),
                          "min_visib": min_visib, "min_precision": min_precision, "iou": "box vs bbox_visib",
-                         "images": len(truths)},
+                         "images": len(truths), "im_ids": None if images is None else list(images)},
             "objects": objects, "mean": mean, "curve": curve,
             "default_threshold": default_threshold(curve, min_precision)}
 
