@@ -4,7 +4,8 @@ then ``patchvote show --no-gt``; prints, per frame and mode, every pose's score
 and depth-to-model distance (SurfaceCheck) and the time, and writes the overlays as JPEG for the docs.
 With ``--segmenter`` (a Mask R-CNN of LM-O objects), also ``patchvote segment predict`` on the LM
 frame: the predicted masks drawn over it, and the poses estimated from them (``--masks SEGM.json``);
-with ``--cup-segmenter``, the masks of a cup network on the IC-BIN frames.
+with ``--cup-segmenter``, the masks of a cup network on the IC-BIN frames (and, given ``--cup``, the poses
+from them).
 
     python benchmarks/real_frames.py [--cup CKPTS] [--lm CKPTS --lm-objects 6] [--segmenter CKPT ...] [--cup-segmenter CKPT]
         [--modes components,whole,none] [--set SECTION.KEY=VALUE ...] [--tag T] [--work DIR] [--img docs/img/REAL]
@@ -63,8 +64,8 @@ def one(name: str, dataset: Path, ckpts: str, objects: str, instances: int, mode
     return rows
 
 
-def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objects: str, work: Path, img: Path,
-              models: str | None) -> list[str]:
+def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objects: str, instances: int, work: Path,
+              img: Path, models: str | None) -> list[str]:
     """The segmenter's masks of every frame drawn over it; with checkpoints, the poses from those masks."""
     tag = f"{name}-{Path(segmenter).name}"
     shutil.rmtree(work / tag, ignore_errors=True)
@@ -84,7 +85,7 @@ def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objec
         print(f"{name} {frame.scene_id}/{frame.im_id}: {len(mine)} masks: {found or 'none'} -> {jpg}")
     if ckpts:
         csv = work / tag / f"3dpvnet_{name}-test.csv"
-        run(["estimate", "--dataset", str(dataset), "--checkpoints", ckpts, "--objects", objects, "--instances", "1", "--masks", str(segm),
+        run(["estimate", "--dataset", str(dataset), "--checkpoints", ckpts, "--objects", objects, "--instances", str(instances), "--masks", str(segm),
              "--out", str(csv), "--quiet"])
         show = ["show", "--dataset", str(dataset), "--results", str(csv), "--out", str(work / tag / "show"), "--no-gt", "--quiet"]
         run(show + (["--models", models] if models else []))
@@ -127,7 +128,7 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], help="a setting of the estimator (repeatable)")
     p.add_argument("--tag", default="", help="appended to the overlays' names")
     a = p.parse_args()
-    modes = a.modes.split(",")
+    modes = [m for m in a.modes.split(",") if m]  # "": only the segmenters
     if not REAL.is_dir():
         sys.exit(f"needs the real frames at {REAL}")
     rows = ["| frame | targets | poses | depth-to-model < 3 mm | score / depth-to-model mm, per pose | s | overlay |",
@@ -138,9 +139,9 @@ def main() -> None:
     for mode in [m for m in modes if m != "whole"] if a.lm else ():
         rows += one("lm6", lm6, a.lm, a.lm_objects, 1, mode, a.work, a.img, None, a.set, a.tag)
     if a.cup_segmenter:
-        rows += predicted("icbin", REAL / "icbin-cups", a.cup_segmenter, None, "1", a.work, a.img, None)
+        rows += predicted("icbin", REAL / "icbin-cups", a.cup_segmenter, a.cup, "1", 12, a.work, a.img, None)
     for i, segmenter in enumerate(a.segmenter):
-        rows += predicted("lm6", lm6, segmenter, a.lm if i == 0 else None, a.segmenter_objects, a.work, a.img, None)
+        rows += predicted("lm6", lm6, segmenter, a.lm if i == 0 else None, a.segmenter_objects, 1, a.work, a.img, None)
     print("\n".join(rows))
 
 
