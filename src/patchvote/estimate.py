@@ -25,7 +25,7 @@ from patchvote.model.net import PatchVoteNet
 from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
 from patchvote.pipeline import Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace
-from patchvote.segment.masks import target_cloud
+from patchvote.segment.masks import UNITS_HINT, scale_mismatch, target_cloud
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
@@ -127,7 +127,9 @@ class PoseEstimator(abc.ABC):
         could not are recorded in ``self.skips`` (cleared at each call) and logged. Whole-scene targets
         share the scene: going down all their candidate poses by score, a pose is kept unless its object
         has its ``max_instances`` or another object's kept pose lies at the same place (origins closer
-        than SAME_PLACE x the two diameters' mean).
+        than SAME_PLACE x the two diameters' mean). A mask whose cloud no instance of its object can
+        fill (``scale_mismatch``) is skipped as a mask of something else when another mask of the frame
+        fits its object; when none does, the depth's units are wrong: raises ConfigError.
         """
         self.skips = []
         depth = np.asarray(depth, dtype=np.float32)
@@ -146,28 +148,31 @@ class PoseEstimator(abc.ABC):
                 self._skip(t.obj_id, f"rgb: expected an (H, W, 3) image like the depth {depth.shape}, got {np.shape(rgb)}")
             return []
         frame = FrameContext(depth, K, rgb)
-        out: list[PoseEstimate] = []
-        scene: list[tuple[PoseEstimate, Target]] = []
+        cut, misfits = [], []
         for t in targets:
             try:
-                if t.obj_id not in self.obj_ids:
-                    raise EstimationError(f"unknown object id {t.obj_id}; this estimator knows {sorted(self.obj_ids)}")
                 start = time.perf_counter()
-                if t.cloud is not None:
-                    cloud = np.asarray(t.cloud, dtype=np.float64)
-                    cloud = cloud[np.all(np.isfinite(cloud), axis=1)] if cloud.ndim == 2 and cloud.shape[1:] == (3,) else None
-                    if cloud is None or len(cloud) < self.min_points:
-                        raise EstimationError(f"object cloud needs at least {self.min_points} finite (N, 3) points")
-                elif t.mask is not None:  # a whole scene has no size to check
-                    cloud = target_cloud(depth, K, np.asarray(t.mask, dtype=bool),
-                                         None if t.whole_scene else self.diameters[t.obj_id], self.min_points,
-                                         t.max_instances)
+                cloud = self._cloud(t, depth, K)
+                why = None if t.whole_scene or t.cloud is not None else \
+                    scale_mismatch(cloud, self.diameters[t.obj_id], t.max_instances)
+                if why:
+                    misfits.append((t, why))
                 else:
-                    raise EstimationError("target has neither a mask nor a cloud")
-                cut = time.perf_counter() - start
+                    cut.append((t, cloud, time.perf_counter() - start))
+            except EstimationError as e:
+                self._skip(t.obj_id, str(e))
+        if misfits:  # one depth unit for the whole frame: wrong units make every mask misfit
+            if not any(t.mask is not None and not t.whole_scene for t, _, _ in cut):
+                raise ConfigError(f"{misfits[0][1]}. {UNITS_HINT}")
+            for t, why in misfits:
+                self._skip(t.obj_id, f"{why}; the frame's other masks fit their objects: a mask of something else")
+        out: list[PoseEstimate] = []
+        scene: list[tuple[PoseEstimate, Target]] = []
+        for t, cloud, seconds in cut:
+            try:
                 found = self.estimate_object(t.obj_id, cloud, t.max_instances, frame, t.whole_scene)
                 for e in found:
-                    e.timings["cloud"] = cut
+                    e.timings["cloud"] = seconds
                 if t.whole_scene:
                     scene += [(e, t) for e in found]
                 else:
@@ -175,6 +180,20 @@ class PoseEstimator(abc.ABC):
             except EstimationError as e:
                 self._skip(t.obj_id, str(e))
         return out + self._share(scene)
+
+    def _cloud(self, t: Target, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """A target's cloud (N, 3) mm: its own, or cut under its mask. Raises EstimationError."""
+        if t.obj_id not in self.obj_ids:
+            raise EstimationError(f"unknown object id {t.obj_id}; this estimator knows {sorted(self.obj_ids)}")
+        if t.cloud is not None:
+            cloud = np.asarray(t.cloud, dtype=np.float64)
+            cloud = cloud[np.all(np.isfinite(cloud), axis=1)] if cloud.ndim == 2 and cloud.shape[1:] == (3,) else None
+            if cloud is None or len(cloud) < self.min_points:
+                raise EstimationError(f"object cloud needs at least {self.min_points} finite (N, 3) points")
+            return cloud
+        if t.mask is None:
+            raise EstimationError("target has neither a mask nor a cloud")
+        return target_cloud(depth, K, np.asarray(t.mask, dtype=bool), None, self.min_points)
 
     def _share(self, candidates: list[tuple[PoseEstimate, Target]]) -> list[PoseEstimate]:
         """The whole-scene targets' poses kept (see ``estimate``), grouped by target, best first."""

@@ -90,6 +90,21 @@ def test_bad_input_is_skipped_with_a_reason(estimator, part_scenes):
     assert len(out) == 1 and len(estimator.skips) == 1
 
 
+def test_a_mask_of_something_larger_is_skipped_unless_no_mask_fits(estimator, part_scenes):
+    fr = next(BopDataset(part_scenes).frames())
+    mask = fr.instances[0].mask_visib
+    everything = fr.depth > 0  # the table and the room: several times the part's size
+    out = estimator.estimate(fr.depth, fr.K, [Target(1, mask=everything), Target(1, mask=mask)])
+    assert len(out) == 1 and len(estimator.skips) == 1
+    reason = estimator.skips[0].reason
+    assert "too far for its model" in reason and "a mask of something else" in reason and "depth_scale" not in reason
+    # alone, the misfit is taken for depth in other units than the model's: the frame is refused
+    with pytest.raises(ConfigError, match=r"too far for its model\. Is depth_scale right"):
+        estimator.estimate(fr.depth, fr.K, [Target(1, mask=everything)])
+    with pytest.raises(ConfigError, match="too near"):
+        estimator.estimate(fr.depth * 0.01, fr.K, [Target(1, mask=mask), Target(1, mask=mask)])
+
+
 def test_patch_count_follows_the_segment_surface(estimator, part_scenes):
     from patchvote.estimate import VOXEL
     from patchvote.patches import occupied_voxels

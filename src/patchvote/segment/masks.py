@@ -16,7 +16,8 @@ import numpy as np
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.geometry.camera import depth_to_cloud
 
-__all__ = ["ERODE_PX", "DEPTH_JUMP_MM", "SCALE_LIMITS", "depth_discontinuities", "erode_mask", "object_cloud", "check_scale", "target_cloud"]
+__all__ = ["ERODE_PX", "DEPTH_JUMP_MM", "SCALE_LIMITS", "depth_discontinuities", "erode_mask", "object_cloud", "UNITS_HINT", "scale_mismatch",
+           "check_scale", "target_cloud"]
 
 ERODE_PX = 2
 DEPTH_JUMP_MM = 20.0
@@ -75,20 +76,29 @@ def object_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, min_points:
     return points
 
 
-def check_scale(cloud: np.ndarray, diameter: float, instances: int = 1) -> None:
-    """Refuse an object cloud whose size no object of ``diameter`` mm can have: its robust extent
-    (the diagonal of the box holding the middle 90 % of the points on each axis) below
-    ``SCALE_LIMITS[0]`` x D, or above ``SCALE_LIMITS[1]`` x D x ``instances``: a depth in other
-    units than the CAD model's (mm). Raises ConfigError saying by how much."""
+UNITS_HINT = "Is depth_scale right (depth PNG value x depth_scale = mm) and is the CAD model in mm?"
+
+
+def scale_mismatch(cloud: np.ndarray, diameter: float, instances: int = 1) -> str | None:
+    """Why no object of ``diameter`` mm can have this cloud's size, or None when one can: its robust
+    extent (the diagonal of the box holding the middle 90 % of the points on each axis) below
+    ``SCALE_LIMITS[0]`` x D, or above ``SCALE_LIMITS[1]`` x D x ``instances``."""
     lo, hi = np.percentile(np.asarray(cloud, dtype=np.float64), [5, 95], axis=0)
     extent = float(np.linalg.norm(hi - lo))
     small, large = SCALE_LIMITS[0] * diameter, SCALE_LIMITS[1] * diameter * max(1, instances)
     if small <= extent <= large:
-        return
+        return None
     ratio, where = (extent / diameter, "far") if extent > large else (diameter / max(extent, 1e-9), "near")
-    raise ConfigError(f"the object's depth points span {extent:.3g} mm but its CAD model's diameter is {diameter:.3g} mm: "
-                      f"the object would be about {ratio:.0f}x too {where} for its model. Is depth_scale right "
-                      f"(depth PNG value x depth_scale = mm) and is the CAD model in mm?")
+    return (f"the object's depth points span {extent:.3g} mm but its CAD model's diameter is {diameter:.3g} mm: "
+            f"the object would be about {ratio:.0f}x too {where} for its model")
+
+
+def check_scale(cloud: np.ndarray, diameter: float, instances: int = 1) -> None:
+    """Refuse a cloud no object of ``diameter`` mm can have (``scale_mismatch``): a depth in other
+    units than the CAD model's (mm). Raises ConfigError saying by how much."""
+    why = scale_mismatch(cloud, diameter, instances)
+    if why:
+        raise ConfigError(f"{why}. {UNITS_HINT}")
 
 
 def target_cloud(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, diameter: float | None, min_points: int = 1,
