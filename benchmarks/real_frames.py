@@ -50,7 +50,7 @@ def one(name: str, dataset: Path, ckpts: str, objects: str, instances: int, mode
     times = {}
     for line in csv.with_name(csv.name + ".timings.jsonl").read_text().splitlines():
         d = json.loads(line)
-        times[(d["scene_id"], d["im_id"])] = sum(t["seconds"] for t in d["targets"])
+        times[(d["scene_id"], d["im_id"])] = sum(t["seconds"] or 0.0 for t in d["targets"])
     rows = []
     img.mkdir(parents=True, exist_ok=True)
     for e in index["images"]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import abc
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -60,13 +60,15 @@ class Target:
 class PoseEstimate:
     """One estimated instance. T_m2c (4, 4) float64 mm; score in [0, 1], higher is better; votes:
     supporting votes (0 for methods without votes); timings: seconds per stage (the generator's, then
-    the back-end's ``pipeline.STAGES``, and 'cloud')."""
+    the back-end's ``pipeline.STAGES``, and 'cloud'); target: the index of its target in the
+    ``PoseEstimator.estimate`` call."""
 
     obj_id: int
     T_m2c: np.ndarray
     score: float
     votes: int = 0
     timings: dict[str, float] = field(default_factory=dict)
+    target: int = -1
 
     @property
     def R(self) -> np.ndarray:
@@ -149,7 +151,7 @@ class PoseEstimator(abc.ABC):
             return []
         frame = FrameContext(depth, K, rgb)
         cut, misfits = [], []
-        for t in targets:
+        for i, t in enumerate(targets):
             try:
                 start = time.perf_counter()
                 cloud = self._cloud(t, depth, K)
@@ -158,21 +160,20 @@ class PoseEstimator(abc.ABC):
                 if why:
                     misfits.append((t, why))
                 else:
-                    cut.append((t, cloud, time.perf_counter() - start))
+                    cut.append((i, t, cloud, time.perf_counter() - start))
             except EstimationError as e:
                 self._skip(t.obj_id, str(e))
         if misfits:  # one depth unit for the whole frame: wrong units make every mask misfit
-            if not any(t.mask is not None and not t.whole_scene for t, _, _ in cut):
+            if not any(t.mask is not None and not t.whole_scene for _, t, _, _ in cut):
                 raise ConfigError(f"{misfits[0][1]}. {UNITS_HINT}")
             for t, why in misfits:
                 self._skip(t.obj_id, f"{why}; the frame's other masks fit their objects: a mask of something else")
         out: list[PoseEstimate] = []
         scene: list[tuple[PoseEstimate, Target]] = []
-        for t, cloud, seconds in cut:
+        for i, t, cloud, seconds in cut:
             try:
-                found = self.estimate_object(t.obj_id, cloud, t.max_instances, frame, t.whole_scene)
-                for e in found:
-                    e.timings["cloud"] = seconds
+                found = [replace(e, target=i, timings={**e.timings, "cloud": seconds})
+                         for e in self.estimate_object(t.obj_id, cloud, t.max_instances, frame, t.whole_scene)]
                 if t.whole_scene:
                     scene += [(e, t) for e in found]
                 else:

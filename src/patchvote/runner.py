@@ -3,9 +3,9 @@ and the results CSV. Resumable (images already in the CSV are skipped) and paral
 worker processes or on a Ray cluster.
 
 Beside RESULTS.csv, ``RESULTS.csv.timings.jsonl`` gets one JSON line per image, written before the
-image's rows: ``{"scene_id", "im_id", "targets": [{"obj_id", "seconds", "estimates", "stages"}]}``, the
-wall time of each target (cloud cut and estimation, seconds; the whole-scene targets of an image, estimated
-together: the sum of its stage timings) and its first estimate's stage timings.
+image's rows: ``{"scene_id", "im_id", "targets": [{"obj_id", "seconds", "estimates", "stages"}]}``, each
+target's first estimate's stage timings and their sum, seconds (the cloud's cut included; 0 for a target
+without a pose).
 A line may repeat for an image that was re-run after a kill; :func:`read_timings` keeps the last."""
 from __future__ import annotations
 
@@ -124,7 +124,7 @@ def estimate_frame(dataset: BopDataset, masks, estimator: PoseEstimator, scene_i
                    wanted: dict[int, int], min_score: float = 0.0) -> tuple[list[ResultRow], list[Skip], list[dict]]:
     """Find the wanted objects in one image. Returns: its result rows (one shared time, seconds, for
     the whole image: masks and estimation), the targets skipped, with reasons, and each target's
-    timing ``{"obj_id", "seconds", "estimates", "stages"}`` (targets estimated one at a time).
+    timing ``{"obj_id", "seconds", "estimates", "stages"}``.
     Raises PatchvoteError when the image's input cannot be used (unreadable files, wrong K or depth
     scale): the image is then not done, and a re-run after fixing the input estimates it."""
     start = time.perf_counter()
@@ -170,23 +170,20 @@ def estimate_in_frame(frame: Frame, masks, estimator: PoseEstimator, wanted: dic
             chosen = [(d, each, None) for d in dets[: max(count * 2, 1)]]
         targets += [(Target(obj_id, mask=d.mask, max_instances=each, whole_scene=d.whole_scene), segment)
                     for d, each, segment in chosen]
-    estimates, times = [], []
-    scene = [t for t, _ in targets if t.whole_scene]  # estimated together: they share the scene's places
-    calls = [([t], segment) for t, segment in targets if not t.whole_scene] + ([(scene, None)] if scene else [])
-    for call, segment in calls:
-        t0 = time.perf_counter()
-        found = estimator.estimate(frame.depth, frame.K, call, frame.rgb if estimator.uses_colour else None)
-        seconds = time.perf_counter() - t0
-        for target in call:
-            mine = [e for e in found if e.obj_id == target.obj_id]
-            times.append({"obj_id": target.obj_id, "estimates": len(mine), "stages": dict(mine[0].timings) if mine else {},
-                          "seconds": seconds if len(call) == 1 else sum(mine[0].timings.values()) if mine else 0.0})
-            if not mine and not any(s.obj_id == target.obj_id for s in estimator.skips):
-                skips.append(Skip(target.obj_id, "no pose in the whole scene (none found, or each where another object's "
-                                                 "pose scored higher)" if target.whole_scene else
-                                  f"no pose found in a segment of {int(target.mask.sum())} pixels"))
-        estimates += [(e, segment) for e in found]
-        skips += estimator.skips
+    # One call: the objects of a whole scene share its places, and a mask that no instance of its object
+    # can fill is told from depth in other units by the frame's other masks.
+    found = estimator.estimate(frame.depth, frame.K, [t for t, _ in targets], frame.rgb if estimator.uses_colour else None)
+    times = []
+    for i, (target, _) in enumerate(targets):
+        mine = [e for e in found if e.target == i]
+        times.append({"obj_id": target.obj_id, "estimates": len(mine), "stages": dict(mine[0].timings) if mine else {},
+                      "seconds": sum(mine[0].timings.values()) if mine else None})
+        if not mine and not any(s.obj_id == target.obj_id for s in estimator.skips):
+            skips.append(Skip(target.obj_id, "no pose in the whole scene (none found, or each where another object's "
+                                             "pose scored higher)" if target.whole_scene else
+                              f"no pose found in a segment of {int(target.mask.sum())} pixels"))
+    estimates = [(e, targets[e.target][1]) for e in found]
+    skips += estimator.skips
     # A segment offered to several objects: the object whose best pose there scores highest keeps it.
     owner: dict[int, tuple[float, int]] = {}
     for e, segment in estimates:

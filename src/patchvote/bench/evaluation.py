@@ -60,7 +60,8 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     wanted = set(obj_ids)
     result["torch_threads"] = torch.get_num_threads() if workers == 1 else None  # worker processes use 1
     result["code"] = s.run.get("code")
-    result["times"] = {str(o): [t["seconds"] for ts in timings.values() for t in ts if t["obj_id"] == o] for o in sorted(wanted)}
+    result["times"] = {str(o): [t["seconds"] for ts in timings.values() for t in ts if t["obj_id"] == o and t["seconds"] is not None]
+                       for o in sorted(wanted)}
     return result
 
 
