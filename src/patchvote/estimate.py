@@ -25,7 +25,7 @@ from patchvote.model.net import PatchVoteNet
 from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
 from patchvote.pipeline import Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace
-from patchvote.segment.masks import UNITS_HINT, scale_mismatch, target_cloud
+from patchvote.segment.masks import UNITS_HINT, object_cloud, scale_mismatch
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
@@ -150,21 +150,22 @@ class PoseEstimator(abc.ABC):
                 self._skip(t.obj_id, f"rgb: expected an (H, W, 3) image like the depth {depth.shape}, got {np.shape(rgb)}")
             return []
         frame = FrameContext(depth, K, rgb)
-        cut, misfits = [], []
+        cut, misfits, fits = [], [], 0
         for i, t in enumerate(targets):
             try:
                 start = time.perf_counter()
                 cloud = self._cloud(t, depth, K)
-                why = None if t.whole_scene or t.cloud is not None else \
-                    scale_mismatch(cloud, self.diameters[t.obj_id], t.max_instances)
+                sized = t.cloud is None and not t.whole_scene  # a given cloud or a whole scene: no size to check
+                why = scale_mismatch(cloud, self.diameters[t.obj_id], t.max_instances) if sized else None
                 if why:
                     misfits.append((t, why))
                 else:
+                    fits += sized
                     cut.append((i, t, cloud, time.perf_counter() - start))
             except EstimationError as e:
                 self._skip(t.obj_id, str(e))
         if misfits:  # one depth unit for the whole frame: wrong units make every mask misfit
-            if not any(t.mask is not None and not t.whole_scene for _, t, _, _ in cut):
+            if not fits:
                 raise ConfigError(f"{misfits[0][1]}. {UNITS_HINT}")
             for t, why in misfits:
                 self._skip(t.obj_id, f"{why}; the frame's other masks fit their objects: a mask of something else")
@@ -194,7 +195,7 @@ class PoseEstimator(abc.ABC):
             return cloud
         if t.mask is None:
             raise EstimationError("target has neither a mask nor a cloud")
-        return target_cloud(depth, K, np.asarray(t.mask, dtype=bool), None, self.min_points)
+        return object_cloud(depth, K, np.asarray(t.mask, dtype=bool), self.min_points)
 
     def _share(self, candidates: list[tuple[PoseEstimate, Target]]) -> list[PoseEstimate]:
         """The whole-scene targets' poses kept (see ``estimate``), grouped by target, best first."""

@@ -4,8 +4,8 @@ worker processes or on a Ray cluster.
 
 Beside RESULTS.csv, ``RESULTS.csv.timings.jsonl`` gets one JSON line per image, written before the
 image's rows: ``{"scene_id", "im_id", "targets": [{"obj_id", "seconds", "estimates", "stages"}]}``, each
-target's first estimate's stage timings and their sum, seconds (the cloud's cut included; 0 for a target
-without a pose).
+target's first estimate's stage timings and their sum, seconds (the cloud's cut included; null for a
+target without a pose).
 A line may repeat for an image that was re-run after a kill; :func:`read_timings` keeps the last."""
 from __future__ import annotations
 
