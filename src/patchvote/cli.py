@@ -250,6 +250,9 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clutter", default="plain", choices=["plain", "desk"],
                    help="'desk': papers on the table, a busy room behind it, patterned distractors of eight kinds "
                         "(for training a segmenter for real images; default 'plain')")
+    p.add_argument("--lighting", default="lambert", choices=["lambert", "shadows"],
+                   help="'shadows': a lamp above the table casting soft shadows, and specular highlights "
+                        "(default 'lambert': a distant light, no shadows)")
     p.add_argument("--layout", nargs="+", default=["random"], metavar=("random|lmo-gt", "FILE"),
                    help="'random', or 'lmo-gt FILE' to take the poses of a BOP scene_gt.json")
     p.add_argument("--seed", type=int, default=0)
@@ -266,7 +269,7 @@ def _run_synth(args) -> int:
         raise ConfigError(f"synth: --layout expects 'random' or 'lmo-gt FILE', got {' '.join(args.layout)!r}")
     cfg = SynthConfig(scenes=args.scenes, images=args.images, objects=tuple(args.objects) if args.objects else None,
                       instances=args.instances, distractors=args.distractors, noise=args.noise, layout=layout,
-                      randomise_appearance=args.randomise_appearance, clutter=args.clutter,
+                      randomise_appearance=args.randomise_appearance, clutter=args.clutter, lighting=args.lighting,
                       layout_file=rest[0] if rest else None, camera=args.camera, seed=args.seed, overwrite=args.overwrite)
     print(generate_dataset(args.models, args.out, cfg))
     return 0

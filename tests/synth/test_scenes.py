@@ -3,6 +3,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import open3d as o3d
 import pytest
 
 from patchvote import cli
@@ -168,6 +169,44 @@ def test_desk_clutter_changes_the_look_not_the_objects(models, small_camera, tmp
     # the room behind the table is as busy as a real one: sharp edges everywhere, not soft colour fields
     room = a.depth == 0
     assert room.mean() > 0.05 and _laplacian_variance(b.rgb, room) > 5 * _laplacian_variance(a.rgb, room)
+
+
+def test_lighting_changes_the_look_not_the_objects(models, small_camera, tmp_path):
+    cfg = SynthConfig(scenes=1, images=1, instances=2, distractors=3, noise="none", camera=small_camera, seed=4)
+    lambert = next(BopDataset(generate_dataset(models, tmp_path / "lambert", cfg)).frames())
+    lamp = next(BopDataset(generate_dataset(models, tmp_path / "lamp", SynthConfig(**{**cfg.__dict__, "lighting": "shadows"}))).frames())
+    np.testing.assert_array_equal(lambert.depth, lamp.depth)
+    assert all(np.array_equal(i.mask_visib, j.mask_visib) for i, j in zip(lambert.instances, lamp.instances))
+    assert np.abs(lambert.rgb.astype(int) - lamp.rgb).mean() > 3
+
+
+def test_the_lamps_shadows_are_those_of_exact_shadow_rays(models, small_camera):
+    """The shadow map against rays cast from every table pixel to the lamp through the placed meshes."""
+    cfg = SynthConfig(distractors=6, noise="none", camera=small_camera, seed=1, lighting="shadows")
+    gen = scenes._Generator(Path(models), cfg)
+    _, T_w2c, placements, rng = next(gen._views(0))
+    half, texture, _ = gen.scene_look(0)
+    cam = gen.camera
+    r = gen.renderer.render(cam.K, cam.width, cam.height, [(p.key, T_w2c @ p.T_m2w) for p in placements])
+    t_depth, _, t_normal = gen._table(T_w2c, half, texture)
+    table = (t_depth > 0) & ((r.depth == 0) | (t_depth < r.depth))
+    depth = np.where(table, t_depth, r.depth)
+    normals = np.where(table[..., None], t_normal.astype(np.float32), r.normals)
+    lamp_w = np.array([700.0, 400.0, 1100.0])
+    _, lit, _ = gen.lamp(T_w2c, placements, lamp_w, depth, normals, np.where(table, -1, r.visible), 0.0, rng)
+
+    world = o3d.t.geometry.RaycastingScene()
+    for p in placements:
+        world.add_triangles(o3d.core.Tensor(transform_points(p.T_m2w, gen.shapes[p.key].vertices).astype(np.float32)),
+                            o3d.core.Tensor(gen.shapes[p.key].faces.astype(np.uint32)))
+    rays_c = depth[table][:, None] * scenes.pixel_rays(cam.K, cam.width, cam.height)[table]
+    points = transform_points(np.linalg.inv(T_w2c), rays_c)
+    to_lamp = lamp_w - points
+    rays = np.hstack([points, to_lamp / np.linalg.norm(to_lamp, axis=1, keepdims=True)]).astype(np.float32)
+    exact = world.test_occlusions(o3d.core.Tensor(rays), tnear=2.0).numpy()
+    assert 0.02 < exact.mean() < 0.5  # the objects cast shadows on the table
+    mapped = lit[table] < 0.5
+    assert (mapped & exact).sum() / (mapped | exact).sum() > 0.9  # IoU of the shadows
 
 
 def test_desk_distractors_are_varied_and_patterned(models, small_camera, tmp_path):

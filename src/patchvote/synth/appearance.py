@@ -1,7 +1,8 @@
 """The RGB image of a synthetic frame: procedural textures, Lambertian shading, sensor-like jitter.
 
 Good enough for a segmentation network to learn object silhouettes against a textured table and a
-cluttered background; no shadows, no specular highlights. ``dead_leaves`` paints the busy, sharp-edged
+cluttered background; cast shadows (computed by the scene generator) and specular highlights
+(``blinn_phong``) when asked for. ``dead_leaves`` paints the busy, sharp-edged
 clutter of a real desk: overlapping shapes whose sizes follow the r^-3 law of natural images (the
 "dead leaves" model), flat-coloured or patterned (stripes, checkers, fine noise).
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["smooth_noise", "dead_leaves", "table_texture", "background_image", "shade", "finish_rgb"]
+__all__ = ["smooth_noise", "dead_leaves", "table_texture", "background_image", "shade", "blinn_phong", "finish_rgb"]
 
 
 def smooth_noise(shape: tuple[int, int], cells: int, rng: np.random.Generator) -> np.ndarray:
@@ -102,12 +103,31 @@ def background_image(shape: tuple[int, int], rng: np.random.Generator) -> np.nda
     return img.astype(np.float32)
 
 
-def shade(albedo: np.ndarray, normals: np.ndarray, light: np.ndarray, ambient: float) -> np.ndarray:
+def shade(albedo: np.ndarray, normals: np.ndarray, light: np.ndarray, ambient: float,
+          lit: np.ndarray | None = None, highlight: np.ndarray | None = None) -> np.ndarray:
     """Lambertian shading. Args: albedo (H, W, 3) in [0, 1]; normals (H, W, 3) unit, camera frame,
-    facing the camera; light (3,) unit direction toward the light, camera frame; ambient in [0, 1].
+    facing the camera; light (3,) or per pixel (H, W, 3) unit direction toward the light, camera
+    frame; ambient in [0, 1]; lit (H, W) in [0, 1]: the share of the light each pixel sees (None:
+    all of it); highlight (H, W): specular light added where lit (None: none).
     Returns: (H, W, 3) float32 in [0, 1]."""
-    lambert = np.clip(normals @ np.asarray(light, dtype=np.float32), 0.0, 1.0)
-    return np.clip(albedo * (ambient + (1 - ambient) * lambert)[..., None], 0.0, 1.0).astype(np.float32)
+    light = np.asarray(light, dtype=np.float32)
+    lambert = np.clip(normals @ light if light.ndim == 1 else (normals * light).sum(-1), 0.0, 1.0)
+    direct = lambert if lit is None else lambert * lit
+    out = albedo * (ambient + (1 - ambient) * direct)[..., None]
+    if highlight is not None:
+        out = out + (highlight if lit is None else highlight * lit)[..., None]
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def blinn_phong(normals: np.ndarray, light: np.ndarray, view: np.ndarray, strength: np.ndarray,
+                shininess: np.ndarray) -> np.ndarray:
+    """Specular highlights (Blinn-Phong). Args: normals, light, view (H, W, 3) unit, camera frame
+    (light and view toward the light and the camera); strength, shininess (H, W) per pixel.
+    Returns: (H, W) float32 >= 0."""
+    half = light + view
+    half /= np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-6)
+    cos = np.clip((normals * half).sum(-1), 0.0, 1.0)
+    return (strength * cos ** shininess * (cos > 0)).astype(np.float32)
 
 
 def finish_rgb(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -42,6 +42,7 @@ __all__ = ["SynthConfig", "generate_dataset", "distractor_shapes", "render_views
 
 # LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
 LM_CAMERA = io.Camera(LM_K, *LM_SIZE)
+SHADOW_MAP_PX = 512  # the lamp's depth map (lighting "shadows"): about 1.5 mm per pixel on the table
 VISIB_DELTA_MM = 15.0  # bop_toolkit's tolerance for the visible-mask test
 TARGET_MIN_VISIB = 0.1  # BOP19 targets: instances at least this visible
 _N_DISTRACTOR_SHAPES = 24
@@ -63,7 +64,9 @@ class SynthConfig:
     colour (0.7-1.3 per channel) and the ambient level a wider range (0.15-0.7 instead of 0.3-0.5).
     clutter: "plain" (a wooden table, soft backgrounds, one-coloured boxes and cylinders) or "desk"
     (papers and mats on the table, a room's dense clutter behind it, and distractors of eight kinds,
-    20-150 mm, seven in ten patterned: see ``appearance.dead_leaves``).
+    20-150 mm, seven in ten patterned: see ``appearance.dead_leaves``). lighting: "lambert" (a distant
+    light, no shadows) or "shadows" (a lamp 1-2.5 m above the table: cast soft shadows, see
+    ``_Generator.lamp``, and specular highlights of random strength per instance).
     """
 
     scenes: int = 1
@@ -82,6 +85,7 @@ class SynthConfig:
     table_mm: tuple[float, float] = (450.0, 800.0)
     randomise_appearance: bool = False
     clutter: str = "plain"
+    lighting: str = "lambert"
     overwrite: bool = False
 
     def check(self) -> None:
@@ -93,6 +97,8 @@ class SynthConfig:
             raise ConfigError(f"synth: --distractors must be >= 0, got {self.distractors}")
         if self.clutter not in ("plain", "desk"):
             raise ConfigError(f"synth: --clutter must be 'plain' or 'desk', got '{self.clutter}'")
+        if self.lighting not in ("lambert", "shadows"):
+            raise ConfigError(f"synth: --lighting must be 'lambert' or 'shadows', got '{self.lighting}'")
         if self.layout not in ("random", "lmo-gt"):
             raise ConfigError(f"synth: --layout must be 'random' or 'lmo-gt', got '{self.layout}'")
         if self.layout == "lmo-gt" and not self.layout_file:
@@ -333,7 +339,9 @@ class _Generator:
         self.bodies = {o: RestingBody(m) for o, m in self.meshes.items()} if cfg.layout == "random" else {}
         shapes = distractor_shapes(np.random.default_rng([cfg.seed, 2**32 - 1]), cfg.clutter == "desk")
         self.distractor_bodies = {k: RestingBody(m) for k, m in shapes.items()}
-        self.renderer = Renderer({**self.meshes, **shapes})
+        self.shapes = {**self.meshes, **shapes}  # every mesh a placement can be, by key
+        self.renderer = Renderer(self.shapes)
+        self.radius = {k: float(np.linalg.norm(m.vertices, axis=1).max()) for k, m in self.shapes.items()}
         self.noise = DepthNoise.preset(cfg.noise)
         self.layout_gt = None
         if cfg.layout == "lmo-gt":
@@ -427,17 +435,60 @@ class _Generator:
             albedo[seen] = appearance.dead_leaves(albedo, rng, 1500, (3.0, 80.0))[seen]
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
+        lit = highlight = None
+        if self.cfg.lighting == "shadows":
+            lamp_w = light_w / np.linalg.norm(light_w) * rng.uniform(1000.0, 2500.0)
+            light, lit, highlight = self.lamp(T_w2c, placements, lamp_w, depth, normals, np.where(on_table, -1, r.visible),
+                                              rng.uniform(1.0, 4.0), rng)
         if self.cfg.randomise_appearance:
             cast = rng.uniform(0.6, 1.4, (len(insts), 3)).astype(np.float32)
             seen = obj & ~on_table
             albedo[seen] = np.clip(albedo[seen] * cast[r.visible[seen]], 0.0, 1.0)
-            rgb = appearance.shade(albedo, normals, light, rng.uniform(0.15, 0.7))
+            rgb = appearance.shade(albedo, normals, light, rng.uniform(0.15, 0.7), lit, highlight)
             rgb = np.clip(rgb * rng.uniform(0.7, 1.3, 3).astype(np.float32), 0.0, 1.0)
         else:
-            rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5))
+            rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5), lit, highlight)
         np.copyto(rgb, background, where=(depth == 0)[..., None])
         rgb = appearance.finish_rgb(rgb, rng)
         return rgb, depth.astype(np.float32), r
+
+    def lamp(self, T_w2c: np.ndarray, placements: list[Placement], lamp_w: np.ndarray, depth: np.ndarray,
+             normals: np.ndarray, surface: np.ndarray, penumbra_px: float, rng: np.random.Generator):
+        """A point light at ``lamp_w`` (3,) world mm. Shadows by shadow mapping: the placements' depth seen
+        from the lamp (SHADOW_MAP_PX square, its view just holding them), against each pixel's distance
+        to it, softened by a blur of ``penumbra_px`` (a lamp is not a point). Highlights: Blinn-Phong, strength
+        0-0.5 and shininess 8-64 per instance, 0-0.3 on the table. Args: depth (H, W) mm (0: nothing);
+        normals (H, W, 3) camera frame; surface (H, W): the instance index seen, -1 the table.
+        Returns: light directions (H, W, 3) toward the lamp, lit (H, W) in [0, 1], highlight (H, W)."""
+        cam = self.camera
+        T_w2l = look_at(lamp_w, np.zeros(3), 0.0)
+        centres = np.array([transform_points(T_w2l, p.T_m2w[:3, 3][None])[0] for p in placements])
+        radii = np.array([self.radius[p.key] for p in placements])
+        half_angle = np.max(np.arctan2(np.linalg.norm(centres[:, :2], axis=1), centres[:, 2])
+                            + np.arcsin(np.clip(radii / np.linalg.norm(centres, axis=1), 0, 1)))
+        f = SHADOW_MAP_PX / 2 / np.tan(min(half_angle, np.deg2rad(80)))
+        K_l = np.array([[f, 0, SHADOW_MAP_PX / 2], [0, f, SHADOW_MAP_PX / 2], [0, 0, 1]])
+        seen = self.renderer.render(K_l, SHADOW_MAP_PX, SHADOW_MAP_PX, [(p.key, compose(T_w2l, p.T_m2w)) for p in placements])
+        points = depth[..., None] * pixel_rays(cam.K, cam.width, cam.height)  # camera frame
+        T_c2l = compose(T_w2l, invert(T_w2c))
+        p_l = points @ T_c2l[:3, :3].T.astype(np.float32) + T_c2l[:3, 3].astype(np.float32)
+        z = np.maximum(p_l[..., 2], 1.0)
+        u = np.round(p_l[..., 0] / z * f + SHADOW_MAP_PX / 2).astype(np.int64)
+        v = np.round(p_l[..., 1] / z * f + SHADOW_MAP_PX / 2).astype(np.int64)
+        inside = (depth > 0) & (u >= 0) & (u < SHADOW_MAP_PX) & (v >= 0) & (v < SHADOW_MAP_PX)
+        occluder = np.zeros_like(z)
+        occluder[inside] = seen.depth[v[inside], u[inside]]
+        to_lamp = (T_w2c[:3, :3] @ lamp_w + T_w2c[:3, 3]).astype(np.float32) - points
+        to_lamp /= np.maximum(np.linalg.norm(to_lamp, axis=-1, keepdims=True), 1e-6)
+        facing = np.clip((normals * to_lamp).sum(-1), 0.2, 1.0)
+        bias = 1.0 + 2.0 * z / f / facing  # two light pixels' depth change on a slanted surface
+        shadow = (inside & (occluder > 0) & (occluder < z - bias)).astype(np.float32)
+        lit = 1.0 - (cv2.GaussianBlur(shadow, (0, 0), penumbra_px) if penumbra_px > 0 else shadow)
+        strength = np.r_[rng.uniform(0.0, 0.5, len(placements)), rng.uniform(0.0, 0.3)].astype(np.float32)
+        shininess = rng.uniform(8.0, 64.0, len(placements) + 1).astype(np.float32)
+        view = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-6)
+        highlight = appearance.blinn_phong(normals, to_lamp, view, strength[surface], shininess[surface])
+        return to_lamp, lit, np.where(depth > 0, highlight, 0.0)
 
     def scene_look(self, scene_id: int):
         """The scene's table (half-extents (2,) mm, texture) and background image, from its own seed."""
