@@ -10,6 +10,7 @@ from patchvote import cli
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
+from patchvote.geometry.camera import pixel_rays
 from patchvote.geometry.se3 import transform_points
 from patchvote.synth import scenes
 from patchvote.synth.noise import DepthNoise
@@ -186,20 +187,16 @@ def test_the_lamps_shadows_are_those_of_exact_shadow_rays(models, small_camera):
     gen = scenes._Generator(Path(models), cfg)
     _, T_w2c, placements, rng = next(gen._views(0))
     half, texture, _ = gen.scene_look(0)
-    cam = gen.camera
-    r = gen.renderer.render(cam.K, cam.width, cam.height, [(p.key, T_w2c @ p.T_m2w) for p in placements])
-    t_depth, _, t_normal = gen._table(T_w2c, half, texture)
-    table = (t_depth > 0) & ((r.depth == 0) | (t_depth < r.depth))
-    depth = np.where(table, t_depth, r.depth)
-    normals = np.where(table[..., None], t_normal.astype(np.float32), r.normals)
+    r, depth, table = gen._surfaces(T_w2c, placements, (half, texture))
     lamp_w = np.array([700.0, 400.0, 1100.0])
-    _, lit, _ = gen.lamp(T_w2c, placements, lamp_w, depth, normals, np.where(table, -1, r.visible), 0.0, rng)
+    _, lit, _ = gen.lamp(T_w2c, placements, lamp_w, depth, r.normals, np.where(table, -1, r.visible), 0.0, rng)
 
     world = o3d.t.geometry.RaycastingScene()
     for p in placements:
         world.add_triangles(o3d.core.Tensor(transform_points(p.T_m2w, gen.shapes[p.key].vertices).astype(np.float32)),
                             o3d.core.Tensor(gen.shapes[p.key].faces.astype(np.uint32)))
-    rays_c = depth[table][:, None] * scenes.pixel_rays(cam.K, cam.width, cam.height)[table]
+    cam = gen.camera
+    rays_c = depth[table][:, None] * pixel_rays(cam.K, cam.width, cam.height)[table]
     points = transform_points(np.linalg.inv(T_w2c), rays_c)
     to_lamp = lamp_w - points
     rays = np.hstack([points, to_lamp / np.linalg.norm(to_lamp, axis=1, keepdims=True)]).astype(np.float32)

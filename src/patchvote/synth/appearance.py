@@ -127,7 +127,7 @@ def blinn_phong(normals: np.ndarray, light: np.ndarray, view: np.ndarray, streng
     half = light + view
     half /= np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-6)
     cos = np.clip((normals * half).sum(-1), 0.0, 1.0)
-    return (strength * cos ** shininess * (cos > 0)).astype(np.float32)
+    return (strength * cos ** shininess).astype(np.float32)
 
 
 def finish_rgb(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -416,32 +416,38 @@ class _Generator:
         written = q.astype(np.uint16).astype(np.float32) * np.float32(self.cfg.depth_scale)
         return rgb, written, r
 
+    def _surfaces(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple):
+        """The placements and the table as the camera sees them. Returns: the Rendering, whose normals
+        and colours then include the table (its own buffers, updated in place); depth (H, W) float32 mm;
+        on_table (H, W) bool, where the table is seen."""
+        cam = self.camera
+        r = self.renderer.render(cam.K, cam.width, cam.height, [(p.key, compose(T_w2c, p.T_m2w)) for p in placements])
+        t_depth, t_colour, t_normal = self._table(T_w2c, *table)
+        on_table = (t_depth > 0) & ((r.depth == 0) | (t_depth < r.depth))
+        np.copyto(r.normals, t_normal.astype(np.float32), where=on_table[..., None])
+        np.copyto(r.colors, t_colour, where=on_table[..., None])
+        return r, np.where(on_table, t_depth, r.depth), on_table
+
     def render_exact(self, T_w2c: np.ndarray, placements: list[Placement], table: tuple, background: np.ndarray,
                      rng: np.random.Generator):
         """As render_image, before the sensor: the depth (H, W) float32 mm is exact."""
-        cam = self.camera
-        insts = [(p.key, compose(T_w2c, p.T_m2w)) for p in placements]
-        r = self.renderer.render(cam.K, cam.width, cam.height, insts)
-        t_depth, t_colour, t_normal = self._table(T_w2c, *table)
+        r, depth, on_table = self._surfaces(T_w2c, placements, table)
         obj = r.depth > 0
-        on_table = (t_depth > 0) & (~obj | (t_depth < r.depth))
-        depth = np.where(on_table, t_depth, r.depth)
-        normals, albedo = r.normals, r.colors  # the Rendering's own buffers, updated in place
-        np.copyto(normals, t_normal.astype(np.float32), where=on_table[..., None])
-        np.copyto(albedo, t_colour, where=on_table[..., None])
+        normals, albedo = r.normals, r.colors
         if self.cfg.clutter == "desk":  # patterned distractors: a texture in image space
             patterned = np.array([not p.gt and rng.random() < 0.7 for p in placements] + [False])
             seen = obj & ~on_table & patterned[r.visible]
             albedo[seen] = appearance.dead_leaves(albedo, rng, 1500, (3.0, 80.0))[seen]
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
-        light = T_w2c[:3, :3] @ (light_w / np.linalg.norm(light_w))
+        light_w /= np.linalg.norm(light_w)
+        light = T_w2c[:3, :3] @ light_w
         lit = highlight = None
         if self.cfg.lighting == "shadows":
-            lamp_w = light_w / np.linalg.norm(light_w) * rng.uniform(1000.0, 2500.0)
+            lamp_w = light_w * rng.uniform(1000.0, 2500.0)
             light, lit, highlight = self.lamp(T_w2c, placements, lamp_w, depth, normals, np.where(on_table, -1, r.visible),
                                               rng.uniform(1.0, 4.0), rng)
         if self.cfg.randomise_appearance:
-            cast = rng.uniform(0.6, 1.4, (len(insts), 3)).astype(np.float32)
+            cast = rng.uniform(0.6, 1.4, (len(placements), 3)).astype(np.float32)
             seen = obj & ~on_table
             albedo[seen] = np.clip(albedo[seen] * cast[r.visible[seen]], 0.0, 1.0)
             rgb = appearance.shade(albedo, normals, light, rng.uniform(0.15, 0.7), lit, highlight)
@@ -462,7 +468,7 @@ class _Generator:
         Returns: light directions (H, W, 3) toward the lamp, lit (H, W) in [0, 1], highlight (H, W)."""
         cam = self.camera
         T_w2l = look_at(lamp_w, np.zeros(3), 0.0)
-        centres = np.array([transform_points(T_w2l, p.T_m2w[:3, 3][None])[0] for p in placements])
+        centres = transform_points(T_w2l, np.array([p.T_m2w[:3, 3] for p in placements]))
         radii = np.array([self.radius[p.key] for p in placements])
         half_angle = np.max(np.arctan2(np.linalg.norm(centres[:, :2], axis=1), centres[:, 2])
                             + np.arcsin(np.clip(radii / np.linalg.norm(centres, axis=1), 0, 1)))
@@ -488,7 +494,7 @@ class _Generator:
         shininess = rng.uniform(8.0, 64.0, len(placements) + 1).astype(np.float32)
         view = -points / np.maximum(np.linalg.norm(points, axis=-1, keepdims=True), 1e-6)
         highlight = appearance.blinn_phong(normals, to_lamp, view, strength[surface], shininess[surface])
-        return to_lamp, lit, np.where(depth > 0, highlight, 0.0)
+        return to_lamp, lit, highlight
 
     def scene_look(self, scene_id: int):
         """The scene's table (half-extents (2,) mm, texture) and background image, from its own seed."""
