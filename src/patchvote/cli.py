@@ -253,6 +253,15 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lighting", default="lambert", choices=["lambert", "shadows"],
                    help="'shadows': a lamp above the table casting soft shadows, and specular highlights "
                         "(default 'lambert': a distant light, no shadows)")
+    p.add_argument("--elevation", type=float, nargs=2, default=(30.0, 85.0), metavar=("MIN", "MAX"),
+                   help="camera elevation above the table, degrees, drawn uniformly (random layout; default 30 85)")
+    p.add_argument("--packing", type=float, default=None,
+                   help="pack the objects first, this tightly (the square they stand in over their footprints' "
+                        "size; 0.5: into mutual occlusion), then the distractors around them (default: all "
+                        "dropped together, with room between them)")
+    p.add_argument("--upright", type=float, default=0.0,
+                   help="share of the objects standing as their model frame has them, z up, instead of in a "
+                        "stable pose (LineMOD's models stand so; default 0)")
     p.add_argument("--layout", nargs="+", default=["random"], metavar=("random|lmo-gt", "FILE"),
                    help="'random', or 'lmo-gt FILE' to take the poses of a BOP scene_gt.json")
     p.add_argument("--seed", type=int, default=0)
@@ -270,6 +279,8 @@ def _run_synth(args) -> int:
     cfg = SynthConfig(scenes=args.scenes, images=args.images, objects=tuple(args.objects) if args.objects else None,
                       instances=args.instances, distractors=args.distractors, noise=args.noise, layout=layout,
                       randomise_appearance=args.randomise_appearance, clutter=args.clutter, lighting=args.lighting,
+                      upright=args.upright, elevation_deg=tuple(args.elevation),
+                      packing=args.packing,
                       layout_file=rest[0] if rest else None, camera=args.camera, seed=args.seed, overwrite=args.overwrite)
     print(generate_dataset(args.models, args.out, cfg))
     return 0

@@ -106,11 +106,18 @@ def test_gt_info_counts_the_truncated_part():
     assert info.bbox_obj == (4, 1, 3, 1) and info.bbox_visib == (4, 1, 1, 1) and info.visib_fract == 0.5
 
 
-def test_placements_rest_on_the_table_without_overlap(models):
+def _layout(models, packing=None, upright=0.0):
     bodies = {o: scenes.RestingBody(io.load_model(models / f"obj_{o:06d}.ply")) for o in (1, 2, 3, 4)}
     distractors = {("d", i): scenes.RestingBody(m) for i, m in enumerate(scenes.distractor_shapes(np.random.default_rng(0)).values())}
-    placed = scenes.random_layout(bodies, [1, 2, 3, 4], 3, distractors, 5, np.random.default_rng(1))
+    return scenes.random_layout(bodies, [1, 2, 3, 4], 3, distractors, 5, np.random.default_rng(1), packing, upright)
+
+
+@pytest.mark.parametrize("packing, upright", [(None, 0.0), (0.6, 1.0)])
+def test_placements_rest_on_the_table_without_overlap(models, packing, upright):
+    placed = _layout(models, packing, upright)
     assert len(placed) == 17 and [p.gt for p in placed] == [True] * 12 + [False] * 5
+    if upright == 1.0:  # standing as the model frame has them: turned about the vertical only
+        assert all(np.isclose(p.T_m2w[2, 2], 1.0) for p in placed if p.gt)
     discs = []
     for p in placed:
         mesh_pts = transform_points(p.T_m2w, body_vertices(p.key, models))
@@ -120,6 +127,19 @@ def test_placements_rest_on_the_table_without_overlap(models):
     for i in range(len(discs)):
         for j in range(i):
             assert np.linalg.norm(discs[i][0] - discs[j][0]) >= discs[i][1] + discs[j][1]
+
+
+def test_packing_crowds_the_objects_and_leaves_the_distractors_around_them(models):
+    def spread(placed):
+        c = np.array([p.T_m2w[:2, 3] for p in placed if p.gt])
+        return np.linalg.norm(c - c.mean(0), axis=1).mean(), c.mean(0)
+
+    loose, _ = spread(_layout(models))
+    packed = _layout(models, packing=0.6)
+    tight, centre = spread(packed)
+    assert tight < 0.8 * loose
+    objects = max(np.linalg.norm(p.T_m2w[:2, 3] - centre) for p in packed if p.gt)
+    assert all(np.linalg.norm(p.T_m2w[:2, 3] - centre) > 0.5 * objects for p in packed if not p.gt)
 
 
 def body_vertices(key, models):
@@ -305,6 +325,9 @@ def test_cli_errors(models, tmp_path, capsys):
         (["--models", str(models), "--scenes", "0"], "--scenes must be an integer >= 1"),
         (["--models", str(models), "--images", "-2"], "--images must be an integer >= 1"),
         (["--models", str(models), "--layout", "lmo-gt"], "--layout expects 'random' or 'lmo-gt FILE'"),
+        (["--models", str(models), "--upright", "1.5"], r"--upright must lie in \[0, 1\], got 1.5"),
+        (["--models", str(models), "--packing", "0"], "--packing must be > 0, got 0.0"),
+        (["--models", str(models), "--elevation", "60", "10"], r"elevation range must lie in \(0, 90\]"),
         (["--models", str(models), "--layout", "lmo-gt", str(tmp_path / "gt.json")], r"gt\.json.*not found"),
     ]
     broken = tmp_path / "broken"

@@ -66,7 +66,12 @@ class SynthConfig:
     (papers and mats on the table, a room's dense clutter behind it, and distractors of eight kinds,
     20-150 mm, seven in ten patterned: see ``appearance.dead_leaves``). lighting: "lambert" (a distant
     light, no shadows) or "shadows" (a lamp 1-2.5 m above the table: cast soft shadows, see
-    ``_Generator.lamp``, and specular highlights of random strength per instance).
+    ``_Generator.lamp``, and specular highlights of random strength per instance). packing: None drops a random layout's objects and distractors
+    together with room between them; a number packs the objects first (the square they are dropped in,
+    relative to their footprints' total area, see ``_place``: 0.5 packs them into mutual occlusion, as
+    LM-O's objects stand), then drops the distractors around them. upright: the share of a random
+    layout's objects standing as their model frame has them, z up (LineMOD's objects stand so), instead
+    of in one of their stable poses.
     """
 
     scenes: int = 1
@@ -86,6 +91,8 @@ class SynthConfig:
     randomise_appearance: bool = False
     clutter: str = "plain"
     lighting: str = "lambert"
+    packing: float | None = None
+    upright: float = 0.0
     overwrite: bool = False
 
     def check(self) -> None:
@@ -99,6 +106,10 @@ class SynthConfig:
             raise ConfigError(f"synth: --clutter must be 'plain' or 'desk', got '{self.clutter}'")
         if self.lighting not in ("lambert", "shadows"):
             raise ConfigError(f"synth: --lighting must be 'lambert' or 'shadows', got '{self.lighting}'")
+        if not 0.0 <= self.upright <= 1.0:
+            raise ConfigError(f"synth: --upright must lie in [0, 1], got {self.upright}")
+        if self.packing is not None and not self.packing > 0:
+            raise ConfigError(f"synth: --packing must be > 0, got {self.packing}")
         if self.layout not in ("random", "lmo-gt"):
             raise ConfigError(f"synth: --layout must be 'random' or 'lmo-gt', got '{self.layout}'")
         if self.layout == "lmo-gt" and not self.layout_file:
@@ -126,36 +137,51 @@ class Placement:
 class RestingBody:
     """A mesh's resting poses on the table. ``poses``: list of (4, 4) T_m2w resting on z = 0 with the
     footprint centred on the origin (trimesh's stable poses); ``prob``: (P,) their probabilities;
-    ``radii``: each pose's footprint radius, mm (farthest point from the vertical axis)."""
+    ``radii``: each pose's footprint radius, mm (farthest point from the vertical axis); ``upright``:
+    (T_m2w, radius) of the mesh standing as its model frame has it, z up (LineMOD's models stand so)."""
 
     def __init__(self, mesh: Mesh):
         tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
         poses, prob = trimesh.poses.compute_stable_poses(tm, n_samples=1, threshold=0.0)
         if len(poses) == 0:  # open or degenerate meshes: rest on the lowest vertex, as given
             poses, prob = np.eye(4)[None], np.ones(1)
-        self.poses, self.radii = [], []
         hull = mesh.vertices[ConvexHull(mesh.vertices).vertices]
+        self.poses, self.radii = [], []
         for T in poses:
-            p = transform_points(T, hull)
-            centre = (p.min(0) + p.max(0)) / 2
-            T = make_T(np.eye(3), [-centre[0], -centre[1], -p[:, 2].min()]) @ T
-            p = transform_points(T, hull)
+            T, r = self._on_table(T, hull)
             self.poses.append(T)
-            self.radii.append(float(np.linalg.norm(p[:, :2], axis=1).max()))
+            self.radii.append(r)
+        self.upright = self._on_table(np.eye(4), hull)
         self.prob = np.asarray(prob, dtype=np.float64) / np.sum(prob)
 
 
+    @staticmethod
+    def _on_table(T: np.ndarray, hull: np.ndarray) -> tuple[np.ndarray, float]:
+        """T (4, 4) moved to rest on z = 0 with its footprint centred on the origin, and the footprint's radius."""
+        p = transform_points(T, hull)
+        centre = (p.min(0) + p.max(0)) / 2
+        T = make_T(np.eye(3), [-centre[0], -centre[1], -p[:, 2].min()]) @ T
+        return T, float(np.linalg.norm(transform_points(T, hull)[:, :2], axis=1).max())
+
+
 def _place(bodies: list[tuple[object, RestingBody, bool]], rng: np.random.Generator,
-           taken: list[tuple[np.ndarray, float]] | None = None) -> list[Placement]:
+           taken: list[tuple[np.ndarray, float]] | None = None,
+           packing: float = 1.3, upright: float = 0.0) -> tuple[list[Placement], list[tuple[np.ndarray, float]]]:
     """Drop bodies on the table at random positions and yaws, their footprint discs apart by >= 2 mm.
-    ``taken``: discs (centre (2,), radius) already occupied. The area grows when it gets crowded."""
+    ``taken``: discs (centre (2,), radius) already occupied. ``packing``: the half-width of the square
+    they are dropped in, over the radius of a disc as large as all footprints together; it grows when
+    the square gets crowded. ``upright``: the share of GT bodies standing as their model frame has
+    them (the others, and the distractors, in their stable poses). Returns the placements and the discs taken, ``taken``'s first."""
     taken = list(taken or [])
     out = []
     total = sum(np.pi * max(b.radii) ** 2 for _, b, _ in bodies) + sum(np.pi * r**2 for _, r in taken)
-    spread = np.sqrt(total / np.pi) * 1.3 + 20.0
+    spread = np.sqrt(total / np.pi) * packing + 20.0
     for key, body, gt in bodies:
-        k = rng.choice(len(body.poses), p=body.prob)
-        r = body.radii[k]
+        if gt and upright > 0 and rng.random() < upright:
+            pose, r = body.upright
+        else:
+            k = rng.choice(len(body.poses), p=body.prob)
+            pose, r = body.poses[k], body.radii[k]
         for attempt in range(400):
             area = spread * (1 + attempt / 100)
             c = rng.uniform(-area, area, 2)
@@ -165,20 +191,27 @@ def _place(bodies: list[tuple[object, RestingBody, bool]], rng: np.random.Genera
             raise ConfigError(f"synth: found no free place on the table for {key} among {len(taken)} bodies")
         yaw = rng.uniform(0, 2 * np.pi)
         Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-        out.append(Placement(key, make_T(Rz, [c[0], c[1], 0.0]) @ body.poses[k], gt))
+        out.append(Placement(key, make_T(Rz, [c[0], c[1], 0.0]) @ pose, gt))
         taken.append((c, r))
-    return out
+    return out, taken
 
 
 def random_layout(objects: dict[int, "RestingBody"], obj_ids: list[int], instances: int,
-                  distractors: dict[object, "RestingBody"], n_distractors: int, rng: np.random.Generator) -> list[Placement]:
+                  distractors: dict[object, "RestingBody"], n_distractors: int, rng: np.random.Generator,
+                  packing: float | None = None, upright: float = 0.0) -> list[Placement]:
     """A cluttered table: each of ``obj_ids`` ``instances`` times, plus ``n_distractors`` shapes drawn
-    from ``distractors``, in random order so that distractors stand among the objects."""
+    from ``distractors``. packing None: all in random order, so that distractors stand among the
+    objects; else the objects first, packed (``_place``'s packing), then the distractors around them.
+    upright: see ``_place``."""
     bodies = [(o, objects[o], True) for o in obj_ids for _ in range(instances)]
     keys = list(distractors)
-    bodies += [(keys[i], distractors[keys[i]], False) for i in rng.integers(0, len(keys), n_distractors)]
+    extra = [(keys[i], distractors[keys[i]], False) for i in rng.integers(0, len(keys), n_distractors)]
+    if packing is not None:
+        placed, taken = _place([bodies[i] for i in rng.permutation(len(bodies))], rng, packing=packing, upright=upright)
+        return placed + _place(extra, rng, taken)[0]
+    bodies += extra
     order = rng.permutation(len(bodies))
-    placed = _place([bodies[i] for i in order], rng)
+    placed, _ = _place([bodies[i] for i in order], rng, upright=upright)
     gt = [p for p in placed if p.gt]
     # GT instances first, in placement order (gt ids), then the distractors.
     return gt + [p for p in placed if not p.gt]
@@ -359,7 +392,7 @@ class _Generator:
         placements = None
         if self.layout_gt is None:
             placements = random_layout(self.bodies, self.obj_ids, cfg.instances, self.distractor_bodies,
-                                       cfg.distractors, layout_rng)
+                                       cfg.distractors, layout_rng, cfg.packing, cfg.upright)
         frames = sorted(self.layout_gt) if self.layout_gt is not None else None
         for im_id in range(cfg.images):
             rng = np.random.default_rng([cfg.seed, scene_id, 1 + im_id])
@@ -370,14 +403,15 @@ class _Generator:
             T_w2c = _table_frame(gts, self.meshes)
             T_c2w = invert(T_w2c)
             objs = [Placement(g.obj_id, compose(T_c2w, g.T_m2c), True) for g in gts]
-            taken = []
-            for p in objs:
-                pts = transform_points(p.T_m2w, self.meshes[p.key].vertices)
-                c = (pts[:, :2].min(0) + pts[:, :2].max(0)) / 2
-                taken.append((c, float(np.linalg.norm(pts[:, :2] - c, axis=1).max())))
             keys = list(self.distractor_bodies)
             extra = [(keys[i], self.distractor_bodies[keys[i]], False) for i in rng.integers(0, len(keys), cfg.distractors)]
-            yield im_id, T_w2c, objs + _place(extra, rng, taken), rng
+            yield im_id, T_w2c, objs + _place(extra, rng, [self.footprint(p) for p in objs])[0], rng
+
+    def footprint(self, p: Placement) -> tuple[np.ndarray, float]:
+        """The disc (centre (2,), radius) mm that a placement covers on the table."""
+        pts = transform_points(p.T_m2w, self.shapes[p.key].vertices)
+        c = (pts[:, :2].min(0) + pts[:, :2].max(0)) / 2
+        return c, float(np.linalg.norm(pts[:, :2] - c, axis=1).max())
 
     def _table(self, T_w2c: np.ndarray, half: np.ndarray, texture: np.ndarray):
         """Analytic table: depth (H, W) mm (0 off the table), texture colour (H, W, 3), normal (3,)."""
