@@ -253,9 +253,6 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lighting", default="lambert", choices=["lambert", "shadows"],
                    help="'shadows': a lamp above the table casting soft shadows, and specular highlights "
                         "(default 'lambert': a distant light, no shadows)")
-    p.add_argument("--palette", default="bright", choices=["bright", "dim"],
-                   help="the scene's colours: 'dim': the room, table and clutter greyer and mostly dark, with a lower exposure, as indoor "
-                        "frames of a Kinect (default 'bright')")
     p.add_argument("--elevation", type=float, nargs=2, default=(30.0, 85.0), metavar=("MIN", "MAX"),
                    help="camera elevation above the table, degrees, drawn uniformly (random layout; default 30 85)")
     p.add_argument("--packing", type=float, default=None,
@@ -283,7 +280,7 @@ def _run_synth(args) -> int:
                       instances=args.instances, distractors=args.distractors, noise=args.noise, layout=layout,
                       randomise_appearance=args.randomise_appearance, clutter=args.clutter, lighting=args.lighting,
                       upright=args.upright, elevation_deg=tuple(args.elevation),
-                      packing=args.packing, palette=args.palette,
+                      packing=args.packing,
                       layout_file=rest[0] if rest else None, camera=args.camera, seed=args.seed, overwrite=args.overwrite)
     print(generate_dataset(args.models, args.out, cfg))
     return 0

@@ -192,17 +192,13 @@ def test_desk_clutter_changes_the_look_not_the_objects(models, small_camera, tmp
     assert room.mean() > 0.05 and _laplacian_variance(b.rgb, room) > 5 * _laplacian_variance(a.rgb, room)
 
 
-@pytest.mark.parametrize("change", [{"lighting": "shadows"}, {"palette": "dim"}])
-def test_lighting_and_palette_change_the_look_not_the_objects(models, small_camera, tmp_path, change):
-    cfg = SynthConfig(scenes=1, images=1, instances=2, distractors=3, noise="none", camera=small_camera, seed=4, clutter="desk")
-    before = next(BopDataset(generate_dataset(models, tmp_path / "before", cfg)).frames())
-    after = next(BopDataset(generate_dataset(models, tmp_path / "after", SynthConfig(**{**cfg.__dict__, **change}))).frames())
-    np.testing.assert_array_equal(before.depth, after.depth)
-    assert all(np.array_equal(i.mask_visib, j.mask_visib) for i, j in zip(before.instances, after.instances))
-    assert np.abs(before.rgb.astype(int) - after.rgb).mean() > 3
-    if "palette" in change:  # darker and greyer, as indoor frames are
-        hsv = [cv2.cvtColor(f.rgb, cv2.COLOR_RGB2HSV).reshape(-1, 3).astype(float) for f in (before, after)]
-        assert np.median(hsv[1][:, 2]) < np.median(hsv[0][:, 2]) - 25 and np.median(hsv[1][:, 1]) < np.median(hsv[0][:, 1])
+def test_lighting_changes_the_look_not_the_objects(models, small_camera, tmp_path):
+    cfg = SynthConfig(scenes=1, images=1, instances=2, distractors=3, noise="none", camera=small_camera, seed=4)
+    lambert = next(BopDataset(generate_dataset(models, tmp_path / "lambert", cfg)).frames())
+    lamp = next(BopDataset(generate_dataset(models, tmp_path / "lamp", SynthConfig(**{**cfg.__dict__, "lighting": "shadows"}))).frames())
+    np.testing.assert_array_equal(lambert.depth, lamp.depth)
+    assert all(np.array_equal(i.mask_visib, j.mask_visib) for i, j in zip(lambert.instances, lamp.instances))
+    assert np.abs(lambert.rgb.astype(int) - lamp.rgb).mean() > 3
 
 
 def test_the_lamps_shadows_are_those_of_exact_shadow_rays(models, small_camera):

@@ -39,12 +39,11 @@ def _patterns(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
 
 
 def dead_leaves(base: np.ndarray, rng: np.random.Generator, count: int, radius_px: tuple[float, float],
-                cover: float = 1.0, dim: bool = False) -> np.ndarray:
+                cover: float = 1.0) -> np.ndarray:
     """``base`` (H, W, 3) float in [0, 1] with ``count`` discs, ellipses and rotated rectangles painted
     over it back to front, radii drawn with density r^-3 in ``radius_px``, muted colours, each flat or,
     one in two, patterned (see ``_patterns``); ``cover``: the share of shapes painted (< 1 leaves more
-    of the base); ``dim``: greyer colours, most of them dark (a room as an indoor camera sees it).
-    Returns: (H, W, 3) float32."""
+    of the base). Returns: (H, W, 3) float32."""
     h, w = base.shape[:2]
     ids = np.full((h, w), -1, np.int32)
     r0, r1 = (float(r) ** -2 for r in radius_px)
@@ -64,9 +63,7 @@ def dead_leaves(base: np.ndarray, rng: np.random.Generator, count: int, radius_p
             cv2.fillPoly(ids, [np.round(box).astype(np.int32)], i)
     colours = rng.uniform(0.03, 0.97, (count, 3)).astype(np.float32)
     mean = colours.mean(1, keepdims=True)  # many muted colours and greys: papers, plastics, metals
-    colours = mean + (colours - mean) * (rng.random((count, 1)) ** (3 if dim else 2)).astype(np.float32)
-    if dim:
-        colours = colours * rng.random((count, 1)).astype(np.float32)
+    colours = mean + (colours - mean) * (rng.random((count, 1)) ** 2).astype(np.float32)
     pattern = np.where(rng.random(count) < 0.5, rng.integers(0, 3, count), 3)
     strength = rng.uniform(0.3, 1.0, count).astype(np.float32)
     fields = _patterns((h, w), rng)
@@ -79,12 +76,10 @@ def dead_leaves(base: np.ndarray, rng: np.random.Generator, count: int, radius_p
     return out
 
 
-def table_texture(size_px: int, rng: np.random.Generator, dim: bool = False) -> np.ndarray:
+def table_texture(size_px: int, rng: np.random.Generator) -> np.ndarray:
     """A square (size_px, size_px, 3) float32 texture in [0, 1] for the table top: a random base
-    colour (``dim``: greyer), wood-like stripes along a random direction, blotches and a tile grid."""
+    colour, wood-like stripes along a random direction, blotches and a tile grid."""
     base = rng.uniform(0.25, 0.85, 3)
-    if dim:
-        base = base.mean() + (base - base.mean()) * 0.4
     u, v = np.meshgrid(np.linspace(0, 1, size_px), np.linspace(0, 1, size_px))
     a = rng.uniform(0, np.pi)
     warp = smooth_noise((size_px, size_px), 6, rng)
@@ -97,18 +92,14 @@ def table_texture(size_px: int, rng: np.random.Generator, dim: bool = False) -> 
     return np.clip(shade[..., None] * base, 0.0, 1.0).astype(np.float32)
 
 
-def background_image(shape: tuple[int, int], rng: np.random.Generator, dim: bool = False) -> np.ndarray:
-    """(H, W, 3) float32 in [0, 1]: smooth colour fields and random rectangles (walls, shelves, ...);
-    ``dim``: greyer and darker."""
+def background_image(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) float32 in [0, 1]: smooth colour fields and random rectangles (walls, shelves, ...)."""
     h, w = shape
     img = np.stack([smooth_noise(shape, 4, rng) for _ in range(3)], axis=-1) * 0.6 + 0.2
     for _ in range(rng.integers(3, 10)):
         x0, y0 = rng.integers(0, w), rng.integers(0, h)
         x1, y1 = x0 + rng.integers(20, w // 2), y0 + rng.integers(20, h // 2)
         img[y0:y1, x0:x1] = rng.uniform(0.1, 0.9, 3)
-    if dim:
-        grey = img.mean(-1, keepdims=True)
-        img = (grey + (img - grey) * 0.3) * 0.7
     return img.astype(np.float32)
 
 
@@ -139,10 +130,10 @@ def blinn_phong(normals: np.ndarray, light: np.ndarray, view: np.ndarray, streng
     return (strength * cos ** shininess).astype(np.float32)
 
 
-def finish_rgb(img: np.ndarray, rng: np.random.Generator, exposure: tuple[float, float] = (0.8, 1.2)) -> np.ndarray:
-    """Camera-like finish: per-channel gain, brightness (a gain drawn in ``exposure``), a slight blur
-    and uniform pixel noise. Args: img (H, W, 3) float in [0, 1]. Returns: (H, W, 3) uint8."""
-    gain = rng.uniform(0.9, 1.1, 3) * rng.uniform(*exposure)
+def finish_rgb(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Camera-like finish: per-channel gain, brightness, a slight blur and uniform pixel noise.
+    Args: img (H, W, 3) float in [0, 1]. Returns: (H, W, 3) uint8."""
+    gain = rng.uniform(0.9, 1.1, 3) * rng.uniform(0.8, 1.2)
     out = cv2.GaussianBlur((img * gain.astype(np.float32)).astype(np.float32), (0, 0), rng.uniform(0.3, 0.8))
     # Zero-mean uniform pixel noise of standard deviation 1-4 grey levels (cheaper than Gaussian).
     spread = np.float32(rng.uniform(1.0, 4.0) * np.sqrt(12.0))

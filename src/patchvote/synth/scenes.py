@@ -43,7 +43,6 @@ __all__ = ["SynthConfig", "generate_dataset", "distractor_shapes", "render_views
 # LineMOD's Kinect: fx, fy, cx, cy, 640 x 480.
 LM_CAMERA = io.Camera(LM_K, *LM_SIZE)
 SHADOW_MAP_PX = 512  # the lamp's depth map (lighting "shadows"): about 1.5 mm per pixel on the table
-DIM_EXPOSURE = (0.6, 1.1)  # palette "dim": the camera's gain range
 VISIB_DELTA_MM = 15.0  # bop_toolkit's tolerance for the visible-mask test
 TARGET_MIN_VISIB = 0.1  # BOP19 targets: instances at least this visible
 _N_DISTRACTOR_SHAPES = 24
@@ -72,9 +71,7 @@ class SynthConfig:
     relative to their footprints' total area, see ``_place``: 0.5 packs them into mutual occlusion, as
     LM-O's objects stand), then drops the distractors around them. upright: the share of a random
     layout's objects standing as their model frame has them, z up (LineMOD's objects stand so), instead
-    of in one of their stable poses. palette: "bright" or "dim" (the room, the table, the papers and the
-    distractors' patterns greyer and mostly dark, and a lower exposure, DIM_EXPOSURE: indoor frames as
-    a Kinect takes them).
+    of in one of their stable poses.
     """
 
     scenes: int = 1
@@ -96,7 +93,6 @@ class SynthConfig:
     lighting: str = "lambert"
     packing: float | None = None
     upright: float = 0.0
-    palette: str = "bright"
     overwrite: bool = False
 
     def check(self) -> None:
@@ -108,8 +104,6 @@ class SynthConfig:
             raise ConfigError(f"synth: --distractors must be >= 0, got {self.distractors}")
         if self.clutter not in ("plain", "desk"):
             raise ConfigError(f"synth: --clutter must be 'plain' or 'desk', got '{self.clutter}'")
-        if self.palette not in ("bright", "dim"):
-            raise ConfigError(f"synth: --palette must be 'bright' or 'dim', got '{self.palette}'")
         if self.lighting not in ("lambert", "shadows"):
             raise ConfigError(f"synth: --lighting must be 'lambert' or 'shadows', got '{self.lighting}'")
         if not 0.0 <= self.upright <= 1.0:
@@ -477,7 +471,7 @@ class _Generator:
         if self.cfg.clutter == "desk":  # patterned distractors: a texture in image space
             patterned = np.array([not p.gt and rng.random() < 0.7 for p in placements] + [False])
             seen = obj & ~on_table & patterned[r.visible]
-            albedo[seen] = appearance.dead_leaves(albedo, rng, 1500, (3.0, 80.0), dim=self.cfg.palette == "dim")[seen]
+            albedo[seen] = appearance.dead_leaves(albedo, rng, 1500, (3.0, 80.0))[seen]
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light_w /= np.linalg.norm(light_w)
         light = T_w2c[:3, :3] @ light_w
@@ -495,7 +489,7 @@ class _Generator:
         else:
             rgb = appearance.shade(albedo, normals, light, rng.uniform(0.3, 0.5), lit, highlight)
         np.copyto(rgb, background, where=(depth == 0)[..., None])
-        rgb = appearance.finish_rgb(rgb, rng, DIM_EXPOSURE if self.cfg.palette == "dim" else (0.8, 1.2))
+        rgb = appearance.finish_rgb(rgb, rng)
         return rgb, depth.astype(np.float32), r
 
     def lamp(self, T_w2c: np.ndarray, placements: list[Placement], lamp_w: np.ndarray, depth: np.ndarray,
@@ -539,13 +533,12 @@ class _Generator:
     def scene_look(self, scene_id: int):
         """The scene's table (half-extents (2,) mm, texture) and background image, from its own seed."""
         scene_rng = np.random.default_rng([self.cfg.seed, scene_id, 0])
-        dim = self.cfg.palette == "dim"
-        texture = appearance.table_texture(512, scene_rng, dim)
+        texture = appearance.table_texture(512, scene_rng)
         half = scene_rng.uniform(*self.cfg.table_mm, 2)
-        background = appearance.background_image((self.camera.height, self.camera.width), scene_rng, dim)
+        background = appearance.background_image((self.camera.height, self.camera.width), scene_rng)
         if self.cfg.clutter == "desk":  # papers, books and mats on the table; a room's clutter behind it
-            texture = appearance.dead_leaves(texture, scene_rng, 40, (32.0, 128.0), cover=scene_rng.uniform(0.2, 0.8), dim=dim)
-            background = appearance.dead_leaves(background, scene_rng, 1500, (4.0, 200.0), dim=dim)
+            texture = appearance.dead_leaves(texture, scene_rng, 40, (32.0, 128.0), cover=scene_rng.uniform(0.2, 0.8))
+            background = appearance.dead_leaves(background, scene_rng, 1500, (4.0, 200.0))
         return half, texture, background
 
     def write_scene(self, scene_dir: Path, scene_id: int, progress) -> list[dict[str, int]]:
