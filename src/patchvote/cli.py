@@ -256,9 +256,9 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--elevation", type=float, nargs=2, default=(30.0, 85.0), metavar=("MIN", "MAX"),
                    help="camera elevation above the table, degrees, drawn uniformly (random layout; default 30 85)")
     p.add_argument("--packing", type=float, default=None,
-                   help="pack the objects first, this tightly (the square they stand in over their footprints' "
-                        "size; 0.5: into mutual occlusion), then the distractors around them (default: all "
-                        "dropped together, with room between them)")
+                   help="drop the objects first, closer together the smaller it is (the square they stand in "
+                        "over their footprints' size; 0.6: as LM-O's crowded board), then the distractors around "
+                        "them (default: all dropped together, with room between them)")
     p.add_argument("--upright", type=float, default=0.0,
                    help="share of the objects standing as their model frame has them, z up, instead of in a "
                         "stable pose (LineMOD's models stand so; default 0)")
@@ -279,8 +279,7 @@ def _run_synth(args) -> int:
     cfg = SynthConfig(scenes=args.scenes, images=args.images, objects=tuple(args.objects) if args.objects else None,
                       instances=args.instances, distractors=args.distractors, noise=args.noise, layout=layout,
                       randomise_appearance=args.randomise_appearance, clutter=args.clutter, lighting=args.lighting,
-                      upright=args.upright, elevation_deg=tuple(args.elevation),
-                      packing=args.packing,
+                      elevation_deg=tuple(args.elevation), packing=args.packing, upright=args.upright,
                       layout_file=rest[0] if rest else None, camera=args.camera, seed=args.seed, overwrite=args.overwrite)
     print(generate_dataset(args.models, args.out, cfg))
     return 0

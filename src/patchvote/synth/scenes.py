@@ -66,12 +66,11 @@ class SynthConfig:
     (papers and mats on the table, a room's dense clutter behind it, and distractors of eight kinds,
     20-150 mm, seven in ten patterned: see ``appearance.dead_leaves``). lighting: "lambert" (a distant
     light, no shadows) or "shadows" (a lamp 1-2.5 m above the table: cast soft shadows, see
-    ``_Generator.lamp``, and specular highlights of random strength per instance). packing: None drops a random layout's objects and distractors
-    together with room between them; a number packs the objects first (the square they are dropped in,
-    relative to their footprints' total area, see ``_place``: 0.5 packs them into mutual occlusion, as
-    LM-O's objects stand), then drops the distractors around them. upright: the share of a random
-    layout's objects standing as their model frame has them, z up (LineMOD's objects stand so), instead
-    of in one of their stable poses.
+    ``_Generator.lamp``, and specular highlights of random strength per instance). packing: None drops
+    a random layout's objects and distractors together, with room between them; a number drops the
+    objects first, closer together the smaller it is (see ``_place``), then the distractors around
+    them, as LM-O's objects crowd its board. upright: the share of a random layout's objects standing
+    as their model frame has them, z up (LineMOD's objects stand so), instead of in a stable pose.
     """
 
     scenes: int = 1
@@ -154,7 +153,6 @@ class RestingBody:
         self.upright = self._on_table(np.eye(4), hull)
         self.prob = np.asarray(prob, dtype=np.float64) / np.sum(prob)
 
-
     @staticmethod
     def _on_table(T: np.ndarray, hull: np.ndarray) -> tuple[np.ndarray, float]:
         """T (4, 4) moved to rest on z = 0 with its footprint centred on the origin, and the footprint's radius."""
@@ -171,7 +169,8 @@ def _place(bodies: list[tuple[object, RestingBody, bool]], rng: np.random.Genera
     ``taken``: discs (centre (2,), radius) already occupied. ``packing``: the half-width of the square
     they are dropped in, over the radius of a disc as large as all footprints together; it grows when
     the square gets crowded. ``upright``: the share of GT bodies standing as their model frame has
-    them (the others, and the distractors, in their stable poses). Returns the placements and the discs taken, ``taken``'s first."""
+    them (the others, and the distractors, in their stable poses). Returns the placements and the
+    discs taken, ``taken``'s first."""
     taken = list(taken or [])
     out = []
     total = sum(np.pi * max(b.radii) ** 2 for _, b, _ in bodies) + sum(np.pi * r**2 for _, r in taken)
