@@ -2,11 +2,11 @@
 
 Targets come from ``mask_visib``: one instance per annotated object whose visible fraction is at
 least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; its box is the mask's
-tight box, its label the object's class index. Augmentation: optionally copy-paste (another frame's
-instances pasted over the frame's, ``copy_paste``), colour jitter (brightness, contrast, saturation),
-optionally camera effects (white balance, tone curve, blur or sharpening, noise, JPEG;
-``camera_effects``) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up,
-the learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
+tight box, its label the object's class index. Augmentation: optionally copy-paste (another frame's instances
+pasted over the frame's, ``copy_paste``), colour jitter (brightness, contrast, saturation), optionally
+camera effects (white balance, tone curve, blur or sharpening, noise, JPEG; ``camera_effects``) and
+horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
+learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
 (atomically) after every epoch, and when training is interrupted (Ctrl-C, SIGTERM) or reaches its time
 limit; ``resume`` continues from it, mid-epoch if need be. Every random draw of a step (augmentation,
 torchvision's box samplers) derives from (seed, step) alone, and an interruption is held back until the
@@ -113,20 +113,12 @@ def _step_uninterrupted():
         elif handler != signal.SIG_IGN:
             raise KeyboardInterrupt
 
-def _mask_boxes(masks: torch.Tensor) -> torch.Tensor:
-    """Tight boxes (N, 4) float x0, y0, x1, y1 px of non-empty masks (N, H, W)."""
-    cols, rows = masks.any(1).float(), masks.any(2).float()  # (N, W), (N, H)
-    x0, y0 = cols.argmax(1), rows.argmax(1)
-    x1, y1 = cols.shape[1] - cols.flip(1).argmax(1), rows.shape[1] - rows.flip(1).argmax(1)
-    return torch.stack([x0, y0, x1, y1], 1).float().reshape(-1, 4)
-
-
 def frame_targets(frame: Frame, class_of: dict[int, int], min_visib: float = 0.1, min_pixels: int = 32) -> dict[str, torch.Tensor]:
     """torchvision detection targets of one frame. Args: class_of: obj_id -> class index (objects not
     in it are left out). Returns: boxes (N, 4) float x0, y0, x1, y1 px; labels (N,) int64; masks
     (N, H, W) uint8."""
     h, w = frame.rgb.shape[:2]
-    labels, masks = [], []
+    boxes, labels, masks = [], [], []
     for inst in frame.instances:
         if inst.obj_id not in class_of or inst.mask_visib is None:
             continue
@@ -135,14 +127,25 @@ def frame_targets(frame: Frame, class_of: dict[int, int], min_visib: float = 0.1
         m = inst.mask_visib
         if m.sum() < min_pixels:
             continue
+        v, u = np.nonzero(m)
+        boxes.append([u.min(), v.min(), u.max() + 1, v.max() + 1])
         labels.append(class_of[inst.obj_id])
         masks.append(m)
-    masks = torch.from_numpy(np.stack(masks).astype(np.uint8)) if masks else torch.zeros((0, h, w), dtype=torch.uint8)
-    return {"boxes": _mask_boxes(masks.bool()), "labels": torch.tensor(labels, dtype=torch.int64), "masks": masks}
+    return {"boxes": torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4),
+            "labels": torch.tensor(labels, dtype=torch.int64),
+            "masks": torch.from_numpy(np.stack(masks).astype(np.uint8)) if masks else torch.zeros((0, h, w), dtype=torch.uint8)}
 
 
 def _uniform(gen: torch.Generator, lo: float, hi: float) -> float:
     return lo + (hi - lo) * torch.rand(1, generator=gen).item()
+
+
+def _mask_boxes(masks: torch.Tensor) -> torch.Tensor:
+    """Tight boxes (N, 4) float x0, y0, x1, y1 px of non-empty masks (N, H, W)."""
+    rows, cols = masks.any(2), masks.any(1)
+    first = lambda a: a.float().argmax(1)
+    last = lambda a: a.shape[1] - a.flip(1).float().argmax(1)
+    return torch.stack([first(cols), first(rows), last(cols), last(rows)], 1).float().reshape(-1, 4)
 
 
 def copy_paste(image: torch.Tensor, target: dict[str, torch.Tensor], donor: torch.Tensor, donor_target: dict[str, torch.Tensor],
