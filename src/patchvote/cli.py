@@ -380,9 +380,6 @@ def _segment(sub) -> None:
                                                   "is divided by 10 at 3/4 of them (if no --lr-steps epoch came first)")
     t.add_argument("--camera-effects", action="store_true",
                    help="augment with white balance, tone curve, blur/sharpening, noise and JPEG (real-camera looks)")
-    t.add_argument("--copy-paste", type=float, default=0.0, metavar="SHARE",
-                   help="paste another frame's objects over this share of the images (occlusion by labelled objects; "
-                        "default 0)")
     t.add_argument("--batch", type=int, default=2, help="images per step")
     t.add_argument("--lr", type=float, default=6e-4, help="AdamW learning rate")
     t.add_argument("--lr-steps", type=_int_list, default=None,
@@ -439,7 +436,7 @@ def _segment_train(args) -> int:
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes: expected a positive number, got {args.minutes}")
     opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed,
-                        camera_effects=args.camera_effects, copy_paste=args.copy_paste,
+                        camera_effects=args.camera_effects,
                         time_limit_s=None if args.minutes is None else 60 * args.minutes)
     with _lock(args, args.out):
         state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,

@@ -11,8 +11,7 @@ from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.coco import mask_bbox, read_segmentations, rle_decode
 from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, build_model, load_segmenter, load_weights_file,
                                         predict)
-from patchvote.segment import training
-from patchvote.segment.training import TrainOptions, augment, copy_paste, frame_targets, train_segmenter
+from patchvote.segment.training import TrainOptions, augment, frame_targets, train_segmenter
 
 SMALL = dict(min_size=120, max_size=160)
 
@@ -55,76 +54,6 @@ def test_camera_effects(tiny_dataset):
     assert ta is t  # ... and none of the targets
     # Without effects (and without jitter and flip) the image is left as it is.
     torch.testing.assert_close(augment(image, t, torch.Generator(), jitter=0.0, flip=False)[0], image)
-
-
-def _block(top, left, h, w, size=(40, 50)):
-    m = torch.zeros(size, dtype=torch.uint8)
-    m[top:top + h, left:left + w] = 1
-    return m
-
-
-def test_copy_paste_occludes_with_the_donors_labelled_objects(monkeypatch):
-    monkeypatch.setattr(training, "PASTE_SHIFT", 0.0)  # the donor's objects where they were
-    image, donor = torch.zeros(3, 40, 50), torch.ones(3, 40, 50)
-    target = {"boxes": torch.tensor([[5., 5, 15, 15], [20, 20, 40, 30]]), "labels": torch.tensor([1, 2]),
-              "masks": torch.stack([_block(5, 5, 10, 10), _block(20, 20, 10, 20)])}
-    donor_target = {"boxes": torch.tensor([[0., 0, 12, 40], [45, 0, 50, 2]]), "labels": torch.tensor([3, 1]),
-                    "masks": torch.stack([_block(0, 0, 40, 12), _block(0, 45, 2, 5)])}
-    out, t = copy_paste(image, target, donor, donor_target, torch.Generator(), min_visib=0.1, min_pixels=20)
-    # the donor's large object is pasted (every channel), its 10-pixel one is not
-    torch.testing.assert_close(out, donor_target["masks"][0].float().expand(3, -1, -1))
-    # object 1 keeps its 30 pixels right of the pasted one, object 2 is untouched, the pasted object 3 comes last
-    assert t["labels"].tolist() == [1, 2, 3]
-    torch.testing.assert_close(t["masks"], torch.stack([_block(5, 12, 10, 3), _block(20, 20, 10, 20), _block(0, 0, 40, 12)]))
-    assert t["boxes"].tolist() == [[12, 5, 15, 15], [20, 20, 40, 30], [0, 0, 12, 40]]
-    # less than min_visib of object 1 left (30 of 100 pixels against 0.5): dropped
-    _, t = copy_paste(image, target, donor, donor_target, torch.Generator(), min_visib=0.5, min_pixels=20)
-    assert t["labels"].tolist() == [2, 3]
-
-
-def test_copy_paste_moves_the_donors_objects_together(tiny_dataset):
-    frames = list(BopDataset(tiny_dataset).frames())
-    classes = {1: 1, 2: 2, 3: 3}
-    image, target = torch.from_numpy(frames[0].rgb).permute(2, 0, 1).float() / 255, frame_targets(frames[0], classes)
-    donor_target = frame_targets(frames[1], classes)
-    donor = torch.rand(image.shape, generator=torch.Generator().manual_seed(1))
-    a, ta = copy_paste(image, target, donor, donor_target, torch.Generator().manual_seed(3))
-    b, tb = copy_paste(image, target, donor, donor_target, torch.Generator().manual_seed(3))
-    torch.testing.assert_close(a, b)  # the generator's draws, nothing else
-    pasted = ta["masks"][len(ta["masks"]) - len(donor_target["labels"]):].bool()
-    assert ta["labels"][-len(pasted):].tolist() == donor_target["labels"].tolist()
-    cover = pasted.any(0)
-    torch.testing.assert_close(a[:, ~cover], image[:, ~cover])  # only the pasted pixels change
-    # one shift of at most a quarter of the image moves every donor object and its pixels
-    h, w = cover.shape
-    donor_cover = donor_target["masks"].bool().any(0)
-    shifts = [(dy, dx) for dy in range(-h // 4, h // 4 + 1) for dx in range(-w // 4, w // 4 + 1)
-              if torch.equal(torch.roll(donor_cover, (dy, dx), (0, 1))[max(dy, 0):h + min(dy, 0), max(dx, 0):w + min(dx, 0)],
-                             cover[max(dy, 0):h + min(dy, 0), max(dx, 0):w + min(dx, 0)])]
-    assert len(shifts) >= 1
-    dy, dx = shifts[0]
-    torch.testing.assert_close(a[:, cover], torch.roll(donor, (dy, dx), (1, 2))[:, cover])
-    # the objects underneath lose the pasted pixels; every box is its mask's tight box
-    for m in ta["masks"][:len(ta["masks"]) - len(pasted)].bool():
-        assert not (m & cover).any()
-    for box, m in zip(ta["boxes"], ta["masks"]):
-        x, y, bw, bh = mask_bbox(m.numpy().astype(bool))
-        assert box.tolist() == [x, y, x + bw, y + bh]
-    with pytest.raises(ConfigError, match="copy_paste: expected a share in"):
-        TrainOptions(copy_paste=1.5)
-
-
-def test_copy_paste_training_resumes_to_the_bit(tiny_dataset, tmp_path):
-    config = MaskRCNNConfig("mobilenet", (1, 2, 3), **SMALL)
-    opts = dict(batch=4, copy_paste=1.0)  # every image gets a donor drawn from (seed, step)
-    train_segmenter(BopDataset(tiny_dataset), tmp_path / "whole", config, TrainOptions(epochs=2, **opts), progress=False)
-    train_segmenter(BopDataset(tiny_dataset), tmp_path / "parts", config, TrainOptions(epochs=1, **opts), progress=False)
-    state = train_segmenter(BopDataset(tiny_dataset), tmp_path / "parts", None, TrainOptions(epochs=2, **opts), resume=True,
-                            progress=False)
-    assert state.step == 2
-    whole, parts = (load_file(str(tmp_path / d / "weights.safetensors")) for d in ("whole", "parts"))
-    for k in whole:
-        torch.testing.assert_close(parts[k], whole[k], rtol=0, atol=0)
 
 
 def test_checkpoint_round_trip(tiny_checkpoint, tiny_dataset):
@@ -279,8 +208,6 @@ def test_cli_train_refuses_bad_budget_and_weights(tiny_dataset, tmp_path, capsys
     base = ["segment", "train", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "ck"), "--min-size", "120"]
     assert main(base + ["--minutes", "0"]) == 2
     assert "--minutes: expected a positive number, got 0" in capsys.readouterr().err
-    assert main(base + ["--copy-paste", "2"]) == 2
-    assert "copy_paste: expected a share in [0, 1], got 2.0" in capsys.readouterr().err
     assert main(base + ["--backbone", "mobilenet", "--weights", "imagenet"]) == 2
     assert "fits the efficientnet_lite0 backbone, not mobilenet" in capsys.readouterr().err
     assert main(base + ["--backbone", "mobilenet", "--inputs", "rgbd"]) == 2

@@ -2,10 +2,9 @@
 
 Targets come from ``mask_visib``: one instance per annotated object whose visible fraction is at
 least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; its box is the mask's
-tight box, its label the object's class index. Augmentation: optionally copy-paste (another frame's instances
-pasted over the frame's, ``copy_paste``), colour jitter (brightness, contrast, saturation), optionally
-camera effects (white balance, tone curve, blur or sharpening, noise, JPEG; ``camera_effects``) and
-horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
+tight box, its label the object's class index. Augmentation: colour jitter (brightness, contrast,
+saturation), optionally camera effects (white balance, tone curve, blur or sharpening, noise, JPEG;
+``camera_effects``) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
 learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
 (atomically) after every epoch, and when training is interrupted (Ctrl-C, SIGTERM) or reaches its time
 limit; ``resume`` continues from it, mid-epoch if need be. Every random draw of a step (augmentation,
@@ -36,12 +35,11 @@ from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, frame_tensor, initialise, load_segmenter,
                                         save_segmenter)
 
-__all__ = ["TrainOptions", "frame_targets", "copy_paste", "camera_effects", "augment", "train_segmenter"]
+__all__ = ["TrainOptions", "frame_targets", "camera_effects", "augment", "train_segmenter"]
 
 log = logging.getLogger(__name__)
 
 TIME_DECAY = 0.75  # with a time limit, the fraction of it after which the rate is divided by 10
-PASTE_SHIFT = 0.25  # copy-paste moves the pasted instances by up to this fraction of the image's width and height
 
 
 @dataclass(frozen=True)
@@ -51,8 +49,7 @@ class TrainOptions:
     3/4 of the epochs when there are at least 4, see ``steps``);
     weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance filter; jitter:
     colour-jitter strength in [0, 1); camera_effects: see ``camera_effects``; flip: horizontal flips;
-    copy_paste: the share of the images that get another frame's instances pasted over them (see
-    ``copy_paste``); seed; time_limit_s: stop (with a
+    seed; time_limit_s: stop (with a
     checkpoint, resumable mid-epoch) once training has run this long; the rate is then also divided
     by 10 once ``TIME_DECAY`` of it has passed, if no epoch of ``steps`` came first, so that a budget
     shorter than the epochs still ends at the low rate."""
@@ -68,7 +65,6 @@ class TrainOptions:
     jitter: float = 0.3
     camera_effects: bool = False
     flip: bool = True
-    copy_paste: float = 0.0
     seed: int = 0
     time_limit_s: float | None = None
 
@@ -77,8 +73,6 @@ class TrainOptions:
             raise ConfigError(f"epochs, batch and lr must be positive, got {self.epochs}, {self.batch}, {self.lr}")
         if not 0 <= self.jitter < 1:
             raise ConfigError(f"jitter: expected a value in [0, 1), got {self.jitter}")
-        if not 0 <= self.copy_paste <= 1:
-            raise ConfigError(f"copy_paste: expected a share in [0, 1], got {self.copy_paste}")
         if any(not 0 < e < self.epochs for e in self.steps):
             raise ConfigError(f"lr_steps: expected epochs between 1 and {self.epochs - 1}, got {self.lr_steps}")
 
@@ -140,43 +134,6 @@ def _uniform(gen: torch.Generator, lo: float, hi: float) -> float:
     return lo + (hi - lo) * torch.rand(1, generator=gen).item()
 
 
-def _mask_boxes(masks: torch.Tensor) -> torch.Tensor:
-    """Tight boxes (N, 4) float x0, y0, x1, y1 px of non-empty masks (N, H, W)."""
-    rows, cols = masks.any(2), masks.any(1)
-    first = lambda a: a.float().argmax(1)
-    last = lambda a: a.shape[1] - a.flip(1).float().argmax(1)
-    return torch.stack([first(cols), first(rows), last(cols), last(rows)], 1).float().reshape(-1, 4)
-
-
-def copy_paste(image: torch.Tensor, target: dict[str, torch.Tensor], donor: torch.Tensor, donor_target: dict[str, torch.Tensor],
-               gen: torch.Generator, min_visib: float = 0.1, min_pixels: int = 32) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Copy-paste (Ghiasi et al., CVPR 2021): the donor frame's instances, moved together by up to
-    ``PASTE_SHIFT`` of the image's size, pasted over ``image`` (every channel): occluders in front of its
-    objects that are labelled objects themselves. An instance of ``target`` loses the pixels pasted over it
-    and is dropped when less than ``min_visib`` of its mask or fewer than ``min_pixels`` pixels remain; a
-    pasted one is kept when at least ``min_pixels`` of it lie inside the image. Args: image, donor (C, H, W)
-    float of one size; target, donor_target as frame_targets. Returns: the new pair (new tensors)."""
-    h, w = image.shape[-2:]
-    dy, dx = (round(_uniform(gen, -PASTE_SHIFT, PASTE_SHIFT) * n) for n in (h, w))
-    src = (slice(max(0, -dy), min(h, h - dy)), slice(max(0, -dx), min(w, w - dx)))
-    dst = (slice(max(0, dy), min(h, h + dy)), slice(max(0, dx), min(w, w + dx)))
-    pasted_masks = torch.zeros(donor_target["masks"].shape, dtype=torch.bool)
-    pasted_masks[:, dst[0], dst[1]] = donor_target["masks"][:, src[0], src[1]].bool()
-    keep_pasted = pasted_masks.sum((1, 2)) >= min_pixels
-    pasted_masks = pasted_masks[keep_pasted]
-    cover = pasted_masks.any(0)
-    layer = torch.zeros_like(donor)
-    layer[:, dst[0], dst[1]] = donor[:, src[0], src[1]]
-    image = torch.where(cover, layer, image)
-    before = target["masks"].bool()
-    after = before & ~cover
-    area = after.sum((1, 2))
-    keep = (area >= min_pixels) & (area >= min_visib * before.sum((1, 2)))
-    masks = torch.cat([after[keep], pasted_masks])
-    return image, {"boxes": _mask_boxes(masks), "labels": torch.cat([target["labels"][keep], donor_target["labels"][keep_pasted]]),
-                   "masks": masks.to(torch.uint8)}
-
-
 def camera_effects(rgb: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """What a real camera does to an image and the renderer does not: a white balance (per-channel
     gain 0.75-1.25), a tone curve (gamma 0.7-1.4), a Gaussian blur (sigma 0.5-1.5 px, 30 % of the
@@ -218,13 +175,6 @@ def augment(image: torch.Tensor, target: dict[str, torch.Tensor], gen: torch.Gen
         boxes[:, [0, 2]] = w - target["boxes"][:, [2, 0]]
         target = {"boxes": boxes, "labels": target["labels"], "masks": target["masks"].flip(-1)}
     return image, target
-
-
-def _example(dataset: BopDataset, item: tuple[int, int], config: MaskRCNNConfig, class_of: dict[int, int],
-             opt: TrainOptions) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """One frame (scene_id, im_id) as the network's input tensor and its targets, before augmentation."""
-    frame = dataset.frame(*item)
-    return frame_tensor(frame, config), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels)
 
 
 def _optimizer(model: torch.nn.Module, opt: TrainOptions) -> torch.optim.Optimizer:
@@ -283,13 +233,9 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                 torch.manual_seed(draw + 1)  # torchvision's RPN / RoI samplers use the global generator
                 images, targets = [], []
                 for i in idx:
-                    image, target = _example(dataset, items[i], config, class_of, opt)
-                    if opt.copy_paste and torch.rand(1, generator=gen).item() < opt.copy_paste:
-                        donor, donor_target = _example(dataset, items[torch.randint(len(items), (1,), generator=gen).item()],
-                                                       config, class_of, opt)
-                        if donor.shape == image.shape:
-                            image, target = copy_paste(image, target, donor, donor_target, gen, opt.min_visib, opt.min_pixels)
-                    image, target = augment(image, target, gen, opt.jitter, opt.flip, opt.camera_effects)
+                    frame = dataset.frame(*items[i])
+                    image, target = augment(frame_tensor(frame, config), frame_targets(frame, class_of, opt.min_visib, opt.min_pixels),
+                                            gen, opt.jitter, opt.flip, opt.camera_effects)
                     images.append(image)
                     targets.append(target)
                 decay = 0.1 ** sum(epoch >= e for e in opt.steps)
