@@ -24,10 +24,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import rankdata
 
 from patchvote.bop import io
 from patchvote.errors import EstimationError
+from patchvote.metrics import auroc, precision_threshold
 from patchvote.pipeline import FrameContext, PoseModel, RefineConfig
 from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import transform_points
@@ -53,27 +53,6 @@ def perturb(T: np.ndarray, rng: np.random.Generator, max_deg: float, max_shift: 
     out[:, :3, :3] = axis_angle_to_matrix(unit(n) * np.radians(rng.uniform(0, max_deg, (n, 1)))) @ T[:3, :3]
     out[:, :3, 3] += unit(n) * rng.uniform(0, max_shift, (n, 1))
     return out
-
-
-def auroc(score: np.ndarray, right: np.ndarray) -> float:
-    """The probability that a right pose outscores a wrong one (ties count half); NaN without both."""
-    n1, n0 = int(right.sum()), int((~right).sum())
-    if n1 == 0 or n0 == 0:
-        return float("nan")
-    return float((rankdata(score)[right].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
-
-
-def precision_threshold(score: np.ndarray, right: np.ndarray, precision: float = 0.95) -> tuple[float, float]:
-    """The lowest threshold whose poses scoring at least it are right with ``precision``, and the recall
-    there. Returns: (threshold, recall); (inf, 0) when none."""
-    order = np.argsort(-score, kind="stable")
-    hits = np.cumsum(right[order])
-    prec = hits / np.arange(1, len(order) + 1)
-    ok = np.flatnonzero(prec >= precision)
-    if not len(ok) or not right.any():
-        return float("inf"), 0.0
-    i = ok[-1]
-    return float(score[order][i]), float(hits[i] / right.sum())
 
 
 class Object:

@@ -38,7 +38,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
         assert key in res, key
     assert res["objects"] == [1]
     assert res["command"].startswith("patchvote bench --models")
-    assert set(res["results"]) == {"lm", "lmo", "lmo-predicted", "bin", "bin-merged"}
+    assert set(res["results"]) == {"lm", "lmo", "lmo-predicted", "lmo-whole", "bin", "bin-merged"}
     # the predicted-masks run: a Mask R-CNN trained here on other frames, its masks of the lmo frames
     seg = res["segmenter"]
     assert seg["trained_here"] and seg["obj_ids"] == [1] and seg["backbone"] == "efficientnet_lite0" and seg["steps"] > 0
@@ -57,10 +57,14 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
             lo, hi = s["add_ci"]  # the pooled accuracy's 95 % Wilson interval holds it
             assert 0 <= lo <= s["add"] <= hi <= 1 and hi - lo > 0
             assert set(s["per_object"]) == {"1"} and s["per_object"]["1"]["add"] == pytest.approx(s["add"])
-            # every GT mask of the targets (one per instance) was estimated and timed; merged: one per target
-            data = "bin" if name == "bin-merged" else name
-            expected = res["datasets"][data]["targets" if name == "bin-merged" else "instances"]
+            # every GT mask of the targets (one per instance) was estimated and timed; merged and the whole
+            # scene: one per target
+            data = {"bin-merged": "bin", "lmo-whole": "lmo"}.get(name, name)
+            expected = res["datasets"][data]["targets" if name in ("bin-merged", "lmo-whole") else "instances"]
             assert s["timed_targets"] == expected
+            # the score's separation counts every estimate once
+            assert s["score"]["right"] + s["score"]["wrong"] == len(s["scored"]) > 0
+            assert s["score"]["right"] == sum(r for _, r in s["scored"])
             assert (s["f1"] is not None) == name.startswith("bin")
         for b in bench.BASELINES:
             c = res["comparison"][name][b]
@@ -76,9 +80,16 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     table = res["table"]
     assert table in printed
     rows = [line.split() for line in table.splitlines()[2:]]
-    runs = ("lm", "lmo", "lmo-predicted", "bin", "bin-merged")
+    runs = ("lm", "lmo", "lmo-predicted", "lmo-whole", "bin", "bin-merged")
     assert [(r[0], r[1]) for r in rows] == [(d, m) for d in runs for m in bench.METHODS]
-    assert res["object_table"] in printed and len(res["object_table"].splitlines()) == 2 + 5  # one object, 5 runs
+    assert res["object_table"] in printed and len(res["object_table"].splitlines()) == 2 + 6  # one object, 6 runs
+    # the score's table: one row per method, its estimates of every run together
+    assert res["score_table"] in printed
+    score_rows = [line.split() for line in res["score_table"].splitlines()[2:]]
+    assert [r[0] for r in score_rows] == list(bench.METHODS)
+    for r in score_rows:
+        n = sum(len(res["results"][d][r[0]]["scored"]) for d in runs)
+        assert int(r[1]) + int(r[3]) == n  # "right / wrong"
     # ablations: the three variants and the k sweep, k = 0 being the no-fusion variant itself
     abl = res["ablations"]
     assert list(abl["variants"])[:3] == ["k = 0 (no neighbouring patches)", "concatenation", "WNFF"]
@@ -94,6 +105,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert res["command"] in text and res["machine"]["cpu"] in text and f"`{seg['checkpoint']}`" in text
     assert bench.format_bench_table(res, markdown=True) in text
     assert bench.format_object_table(res, markdown=True) in text
+    assert bench.format_score_table(res, markdown=True) in text and "with ground-truth masks on the same frames" in text
     v = res["training"]["main"]["1"]["validation"]  # the votes' validation, per object, on the page
     assert 0 <= v["within_15deg_0.1d"] <= v["any_within_15deg_0.1d"] <= 1 and "| 1 | " in text.split("any hypothesis")[1]
     for p in res["plots"]:

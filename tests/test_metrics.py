@@ -192,6 +192,23 @@ def test_greedy_matching_and_f1_on_a_duplicate():
     assert metrics.precision_recall_f1(0, 0, 3) == {"precision": 0.0, "recall": 0.0, "f1": 0.0}
 
 
+def test_score_separation_by_hand():
+    # Right 0.9, 0.8, 0.5 against wrong 0.8, 0.1: of the 6 pairs the right one scores higher in 4, ties once.
+    score, right = np.array([0.9, 0.8, 0.8, 0.5, 0.1]), np.array([1, 1, 0, 1, 0], dtype=bool)
+    assert metrics.auroc(score, right) == pytest.approx(4.5 / 6)
+    assert metrics.auroc(-score, right) == pytest.approx(1.5 / 6) and np.isnan(metrics.auroc(score, np.ones(5, bool)))
+    # Precision over the estimates scoring at least the threshold; the tie at 0.8 is never split.
+    assert metrics.precision_threshold(score, right, 0.95) == (0.9, pytest.approx(1 / 3))
+    assert metrics.precision_threshold(score, right, 0.7) == (0.5, 1.0)
+    assert metrics.precision_threshold(score, right, 0.6) == (0.1, 1.0)
+    assert metrics.precision_threshold(score, ~right | True, 0.5)[0] == 0.1
+    assert metrics.precision_threshold(score[[2, 4]], right[[2, 4]], 0.5) == (float("inf"), 0.0)
+    assert metrics.precision_threshold(np.zeros(0), np.zeros(0, bool)) == (float("inf"), 0.0)
+    assert metrics.score_separation(score, right) == {"right": 3, "wrong": 2, "auroc": pytest.approx(0.75),
+                                                      "precision": 0.95, "threshold": 0.9, "recall": pytest.approx(1 / 3)}
+    assert metrics.score_separation(score[:2], right[:2])["auroc"] is None
+
+
 def test_auc_is_the_area_under_the_accuracy_curve():
     assert metrics.auc(np.array([0.0, 0.05, np.inf, 0.2]), 0.1) == pytest.approx((1 + 0.5 + 0 + 0) / 4)
     # Against a fine numerical integration of accuracy(t) = fraction of errors below t.
@@ -315,6 +332,12 @@ def test_evaluate_one_miss_and_the_top_n_rule(tiny):
     p_ci, r_ci = f1.pop("precision_ci95"), f1.pop("recall_ci95")
     assert f1 == pytest.approx({"tp": 4, "fp": 1, "fn": 1, "ignored": 1, "precision": 0.8, "recall": 0.8, "f1": 0.8})
     assert p_ci == r_ci == pytest.approx(metrics.wilson_interval(4, 5))
+    # The scores: the wrong part (1.0) outscores three right estimates and ties with one; the hidden
+    # box's estimate (matched to an ignored ground truth) is left out.
+    sep = res["all"]["score"]
+    assert sorted(map(tuple, sep.pop("scored"))) == [(0.8, 1), (0.9, 1), (0.9, 1), (1.0, 0), (1.0, 1)]
+    assert sep == {"right": 4, "wrong": 1, "auroc": pytest.approx(0.5 / 4), "precision": 0.95, "threshold": None, "recall": 0.0}
+    assert res["objects"]["2"]["score"]["auroc"] is None and "scored" not in res["objects"]["2"]["score"]
     # Image 1 has inst_count 2 for the boxes: only the 2 best-scored estimates count. A wrong estimate
     # scored above both pushes one correct estimate out of the top 2.
     rows = gt_rows() + [ResultRow(1, 1, 2, 5.0, I3, np.array([0.0, 0, 900]), 1.25)]

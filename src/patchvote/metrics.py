@@ -27,7 +27,8 @@ from patchvote.pose_error import (BOP19_THRESHOLDS, add_or_adi, depth_to_distanc
 from patchvote.synth.render import Renderer
 
 __all__ = [
-    "match_greedy", "precision_recall_f1", "wilson_interval", "mcnemar", "auc", "check_rows",
+    "match_greedy", "precision_recall_f1", "wilson_interval", "mcnemar", "auc", "auroc", "precision_threshold",
+    "score_separation", "check_rows",
     "EvalSettings", "METRICS", "evaluate", "format_table",
 ]
 
@@ -93,6 +94,45 @@ def auc(errors: np.ndarray, max_threshold: float) -> float:
     return float(np.clip(1.0 - errors / max_threshold, 0.0, 1.0).mean()) if errors.size else 0.0
 
 
+def auroc(score: np.ndarray, right: np.ndarray) -> float:
+    """The probability that a right estimate outscores a wrong one (ties count half); NaN without both.
+    Args: score (N,); right (N,) bool."""
+    from scipy.stats import rankdata
+
+    score, right = np.asarray(score, dtype=np.float64), np.asarray(right, dtype=bool)
+    n1, n0 = int(right.sum()), int((~right).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    return float((rankdata(score)[right].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def precision_threshold(score: np.ndarray, right: np.ndarray, precision: float = 0.95) -> tuple[float, float]:
+    """The lowest score threshold whose estimates scoring at least it are right with ``precision``, and
+    the share of the right estimates kept there. Args: score (N,); right (N,) bool. Returns:
+    (threshold, recall); (inf, 0) when no threshold reaches ``precision``."""
+    score, right = np.asarray(score, dtype=np.float64), np.asarray(right, dtype=bool)
+    if not right.any():
+        return float("inf"), 0.0
+    order = np.argsort(-score, kind="stable")
+    s, hits = score[order], np.cumsum(right[order])
+    cut = np.flatnonzero(np.r_[s[1:] < s[:-1], True])  # the last estimate of each group of equal scores
+    ok = cut[hits[cut] >= precision * (cut + 1)]
+    if not len(ok):
+        return float("inf"), 0.0
+    return float(s[ok[-1]]), float(hits[ok[-1]] / right.sum())
+
+
+def score_separation(score: np.ndarray, right: np.ndarray, precision: float = 0.95) -> dict:
+    """How well scores tell right estimates from wrong ones: counts, ``auroc`` (None without both kinds),
+    the ``threshold`` of ``precision`` and the ``recall`` of the right estimates there
+    (:func:`precision_threshold`; threshold None when none reaches it)."""
+    right = np.asarray(right, dtype=bool)
+    a = auroc(score, right)
+    th, rec = precision_threshold(score, right, precision)
+    return {"right": int(right.sum()), "wrong": int((~right).sum()), "auroc": None if math.isnan(a) else a,
+            "precision": precision, "threshold": None if math.isinf(th) else th, "recall": rec}
+
+
 # ------------------------------------------------------------------------------ dataset evaluation
 @dataclass(frozen=True)
 class EvalSettings:
@@ -118,11 +158,12 @@ class EvalSettings:
 @dataclass
 class _Tally:
     """Running counts of one object (or of all): valid ground truths; ADD(-S)/d of each valid ground
-    truth's match (inf for none); F1 counts; true positives per VSD (tau, threshold), MSSD and MSPD
-    threshold."""
+    truth's match (inf for none); F1 counts and each counted estimate's (score, right); true positives
+    per VSD (tau, threshold), MSSD and MSPD threshold."""
 
     n_gt: int
     add_errors: list
+    scored: list
     tp: int
     fp: int
     fn: int
@@ -133,12 +174,13 @@ class _Tally:
 
     @classmethod
     def empty(cls, s: EvalSettings) -> "_Tally":
-        return cls(0, [], 0, 0, 0, 0, np.zeros((len(s.vsd_taus), len(s.vsd_ths)), dtype=int),
+        return cls(0, [], [], 0, 0, 0, 0, np.zeros((len(s.vsd_taus), len(s.vsd_ths)), dtype=int),
                    np.zeros(len(s.mssd_ths), dtype=int), np.zeros(len(s.mspd_ths), dtype=int))
 
     def __iadd__(self, o: "_Tally") -> "_Tally":
         self.n_gt += o.n_gt
         self.add_errors += o.add_errors
+        self.scored += o.scored
         self.tp, self.fp, self.fn, self.ignored = self.tp + o.tp, self.fp + o.fp, self.fn + o.fn, self.ignored + o.ignored
         self.vsd_tp, self.mssd_tp, self.mspd_tp = self.vsd_tp + o.vsd_tp, self.mssd_tp + o.mssd_tp, self.mspd_tp + o.mspd_tp
         return self
@@ -246,8 +288,10 @@ def _tally_image_object(ests: list[ResultRow], insts: list, inst_count: int, obj
         err[m[m >= 0]] = e_ad[:inst_count][m >= 0, m[m >= 0]]
         t.add_errors = err[valid].tolist()
     if "f1" in metrics:  # every estimate; one matched to an ignored ground truth is left out
-        hit = match_greedy(e_ad, scores, s.add_th)
-        hit = hit[hit >= 0]
+        match = match_greedy(e_ad, scores, s.add_th)
+        counted = np.array([m < 0 or valid[m] for m in match], dtype=bool)
+        t.scored = [(float(sc), bool(m >= 0)) for sc, m in zip(scores[counted], match[counted])]
+        hit = match[match >= 0]
         t.tp, t.ignored = int(valid[hit].sum()), int((~valid[hit]).sum())
         t.fp, t.fn = len(ests) - len(hit), t.n_gt - t.tp
     if "bop" in metrics and valid.any():
@@ -270,8 +314,10 @@ def evaluate(dataset: BopDataset, rows: list[ResultRow], metrics: tuple[str, ...
             the target images are scored.
         metrics: any of "add" (ADD(-S) accuracy at add_th·d and its AUC, of the top inst_count estimates),
             "f1" (precision, recall and F1 of all estimates, matched under ADD(-S) < add_th·d; estimates
-            matched to an ignored ground truth are left out), "bop" (BOP19 AR_VSD, AR_MSSD, AR_MSPD and
-            AR, their mean).
+            matched to an ignored ground truth are left out; with ``score``, how well the scores tell
+            the matched estimates from the others, :func:`score_separation`, and in ``all`` every
+            estimate's ``scored`` [score, right]), "bop" (BOP19 AR_VSD, AR_MSSD, AR_MSPD and AR, their
+            mean).
         models_dir: the models to score with; default ``models_eval`` when the dataset has it (as BOP
             does), else ``models``. Their vertices are the points of ADD, MSSD and MSPD.
         results_path: named in the errors about bad rows.
@@ -371,6 +417,9 @@ def _scores(t: _Tally, metrics: tuple[str, ...], settings: EvalSettings, info: i
         out["f1"] = None if t.tp + t.fp + t.fn == 0 else {
             "tp": t.tp, "fp": t.fp, "fn": t.fn, "ignored": t.ignored, **precision_recall_f1(t.tp, t.fp, t.fn),
             "precision_ci95": wilson_interval(t.tp, t.tp + t.fp), "recall_ci95": wilson_interval(t.tp, t.tp + t.fn)}
+        scored = np.array(t.scored, dtype=np.float64).reshape(-1, 2)
+        out["score"] = {**score_separation(scored[:, 0], scored[:, 1] > 0),
+                        **({"scored": [[float(a), int(b)] for a, b in t.scored]} if info is None else {})}
     if "bop" in metrics:
         if t.n_gt == 0:
             out["bop"] = None

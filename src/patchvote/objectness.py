@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 from torch import nn
 from tqdm import tqdm
 
+from patchvote import metrics
 from patchvote.bop.io import atomic_write
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.geometry.camera import depth_to_cloud
@@ -110,16 +111,6 @@ def _fused(net: PatchVoteNet, p: Patches) -> torch.Tensor:
         return net.fused(f(p.inputs), torch.arange(len(p)), f(p.neighbours), f(p.omega), f(p.geometry))
 
 
-def _auroc(score: np.ndarray, label: np.ndarray) -> float:
-    pos, neg = score[label], score[~label]
-    if not len(pos) or not len(neg):
-        return float("nan")
-    order = np.argsort(np.r_[pos, neg], kind="stable")
-    ranks = np.empty(len(order))
-    ranks[order] = np.arange(1, len(order) + 1)
-    return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
-
-
 def train_objectness(folder: str | Path, minutes: float = 3.0, seed: int = 0, progress: bool = True) -> dict:
     """Train the objectness head of the checkpoint in ``folder`` (obj_XXXXXX/) for ``minutes`` of wall
     time and write FOLDER/objectness.safetensors (atomically). Returns: {"steps", "seconds",
@@ -158,7 +149,7 @@ def train_objectness(folder: str | Path, minutes: float = 3.0, seed: int = 0, pr
     bar.close()
     with torch.inference_mode():
         scores = np.concatenate([torch.sigmoid(head(_fused(net, p))).numpy() for p, _ in held])
-    auroc = _auroc(scores, np.concatenate([label for _, label in held]))
+    auroc = metrics.auroc(scores, np.concatenate([label for _, label in held]))
     state = {k: v.contiguous() for k, v in head.state_dict().items()}
     meta = {"weights_sha256": file_sha256(folder / "weights.safetensors"), "hidden": str(HIDDEN), "auroc": f"{auroc:.4f}"}
     atomic_write(folder / FILE, lambda tmp: save_file(state, str(tmp), metadata=meta))

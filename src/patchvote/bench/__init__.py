@@ -19,12 +19,13 @@ Stages, each reused when its output is present and complete, so a killed run res
    ``workers`` objects at a time; with ``segmenter``, the Mask R-CNN of the ``lmo-predicted`` run
    (:mod:`patchvote.bench.segmentation`) and its masks of the ``lmo`` frames.
 3. Estimation (``OUT/results/RUN/METHOD-HASH/METHOD_DATASET-test.csv``, GT visible masks but for
-   ``bin-merged`` and ``lmo-predicted``), with
-   the runner's per-target timings; HASH names the method's configuration.
+   ``bin-merged``, ``lmo-predicted`` and ``lmo-whole``, where each object is searched for in the whole
+   frame, ``--masks none``), with the runner's per-target timings; HASH names the method's configuration.
 4. Evaluation (``…csv.eval.json``, reused while the CSV is unchanged): ADD(-S)@0.1d, F1, BOP19 AR,
-   each accuracy with its 95 % Wilson interval.
-5. Report: the table pooled over every ground truth, the table per object, ``OUT/results.json``
-   (every number), PNG plots, and the page ``results_md`` when asked for.
+   each accuracy with its 95 % Wilson interval, and how well each method's score tells its right
+   estimates from its wrong ones (AUROC, the threshold of precision 0.95).
+5. Report: the table pooled over every ground truth, the table per object, the score's table,
+   ``OUT/results.json`` (every number), PNG plots, and the page ``results_md`` when asked for.
 
 Time per object: the wall time of one target (cutting its cloud from the mask and estimating it),
 seconds, from the runner's ``.timings.jsonl``.
@@ -43,14 +44,15 @@ from patchvote.bench.config import (BASELINES, BIN_INSTANCES, K_SWEEP, LM_MIN_VI
 from patchvote.bench.data import chosen_objects, dataset_configs, make_datasets, merged_masks, model_ids, restrict_targets
 from patchvote.bench.evaluation import compare, estimate_and_evaluate, method_hash, summary
 from patchvote.bench.segmentation import ensure_segmenter, predicted_masks
-from patchvote.bench.report import format_bench_table, format_object_table, machine_info, make_plots, write_results_md
+from patchvote.bench.report import (format_bench_table, format_object_table, format_score_table, machine_info, make_plots,
+                                    write_results_md)
 from patchvote.bench.training import ablation_configs, ensure_trained, train_config, train_seconds
 from patchvote.bop import io
 from patchvote.config import Config
 from patchvote.errors import ConfigError
 
 __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "PAPER_SUFFIX", "run_bench", "run_ablations",
-           "format_bench_table", "format_object_table", "dataset_configs", "train_config", "ablation_configs",
+           "format_bench_table", "format_object_table", "format_score_table", "dataset_configs", "train_config", "ablation_configs",
            "restrict_targets", "train_seconds", "compare", "machine_info"]
 
 
@@ -104,7 +106,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
             continue
         root = Path(results["datasets"][data]["path"])
         ids = obj_ids[:1] if data == "bin" else obj_ids
-        masks_spec = {"merged": lambda: str(merged_masks(root, ids)), "gt": lambda: "gt",
+        masks_spec = {"merged": lambda: str(merged_masks(root, ids)), "gt": lambda: "gt", "none": lambda: "none",
                       "predicted": lambda: str(predicted_masks(root, Path(results["segmenter"]["checkpoint"])))}[masks]()
         results["results"][name] = {}
         for method in (m for m in METHODS if m in cfg.methods):
@@ -126,11 +128,12 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     results["wall_seconds"] = time.perf_counter() - start
     results["table"] = format_bench_table(results)
     results["object_table"] = format_object_table(results)
+    results["score_table"] = format_score_table(results)
     plots = make_plots(results, out)
     results["plots"] = [str(p) for p in plots]
     results["results_md"] = str(write_results_md(results, plots, Path(cfg.results_md) if cfg.results_md else out / "RESULTS.md"))
     io.save_json(out / "results.json", results)
-    print(results["table"] + "\n\n" + results["object_table"], flush=True)
+    print("\n\n".join(results[k] for k in ("table", "object_table", "score_table")), flush=True)
     say(f"wrote {out / 'results.json'} and {results['results_md']}"
          + f"; {results['wall_seconds'] / 60:.1f} min")
     return results

@@ -16,13 +16,13 @@ __all__ = ["RUNS", "DATASET_TITLES", "METHODS", "BASELINES", "LM_MIN_VISIB", "BI
 
 # What is estimated: (name, dataset, masks); "merged" = one mask per object and image; "predicted" =
 # the segmenter's masks (only with --segmenter).
-RUNS = (("lm", "lm", "gt"), ("lmo", "lmo", "gt"), ("lmo-predicted", "lmo", "predicted"), ("bin", "bin", "gt"),
-        ("bin-merged", "bin", "merged"))
+RUNS = (("lm", "lm", "gt"), ("lmo", "lmo", "gt"), ("lmo-predicted", "lmo", "predicted"), ("lmo-whole", "lmo", "none"),
+        ("bin", "bin", "gt"), ("bin-merged", "bin", "merged"))
 
 
 DATASET_TITLES = {"lm": "LM-style (unoccluded)", "lmo": "LM-O-style (occluded)", "bin": "bin-picking (multi-instance)",
                   "bin-merged": "bin-picking, one mask for all instances",
-                  "lmo-predicted": "LM-O-style, predicted masks"}
+                  "lmo-predicted": "LM-O-style, predicted masks", "lmo-whole": "LM-O-style, no masks (whole scene)"}
 
 
 # The baselines in their classic form and with 3DPVNet's back-end (patchvote.pipeline): the latter say

@@ -16,7 +16,7 @@ from patchvote.config import Config
 __all__ = ["method_hash", "estimate_and_evaluate", "summary", "compare"]
 
 
-EVAL_FORMAT = 2  # what an evaluation file holds; one of another format is evaluated again (2: the hits)
+EVAL_FORMAT = 3  # what an evaluation file holds; one of another format is evaluated again (2: the hits, 3: the scores)
 
 
 def method_hash(method: str, tcfg: Config | None, settings: tuple[str, ...] = ()) -> str:
@@ -67,7 +67,8 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
 
 def summary(result: dict) -> dict:
     """The table's numbers of one (dataset, method), pooled over every ground truth (``all``), with
-    95 % Wilson intervals, and per object; fractions; times in seconds."""
+    95 % Wilson intervals, and per object; the score's separation of right and wrong estimates
+    (``score``) and every estimate's [score, right] (``scored``); fractions; times in seconds."""
     pooled = result["all"]
     times = [t for ts in result["times"].values() for t in ts]
     bop = pooled.get("bop") or {}
@@ -83,6 +84,8 @@ def summary(result: dict) -> dict:
             "n_gt": pooled["n_gt"],
             "f1": f1.get("f1"), "precision_ci": f1.get("precision_ci95"), "recall_ci": f1.get("recall_ci95"),
             "ar_vsd": bop.get("ar_vsd"), "ar_mssd": bop.get("ar_mssd"), "ar_mspd": bop.get("ar_mspd"), "ar": bop.get("ar"),
+            "score": {k: v for k, v in (pooled.get("score") or {}).items() if k != "scored"},
+            "scored": (pooled.get("score") or {}).get("scored", []),
             "time_median_s": _percentile(times, 50), "time_p95_s": _percentile(times, 95), "timed_targets": len(times),
             "per_object": {o: obj(v, o) for o, v in result["objects"].items() if o in result["times"]}}
 

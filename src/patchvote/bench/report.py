@@ -13,7 +13,7 @@ import numpy as np
 from patchvote.bench.config import DATASET_TITLES, LM_MIN_VISIB, METHODS, PAPER_SUFFIX, PAPER_TABLE4
 from patchvote.bop import io
 
-__all__ = ["format_bench_table", "format_object_table", "machine_info", "make_plots", "write_results_md"]
+__all__ = ["format_bench_table", "format_object_table", "format_score_table", "machine_info", "make_plots", "write_results_md"]
 
 
 def _pct(x) -> str:
@@ -23,6 +23,10 @@ def _pct(x) -> str:
 def _ci(x, ci) -> str:
     """A percentage and its interval: '83.2 [78.1-87.4]'."""
     return _pct(x) if x is None or ci is None else f"{100 * x:.1f} [{100 * ci[0]:.1f}-{100 * ci[1]:.1f}]"
+
+
+def _num(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
 
 
 def _ms(x) -> str:
@@ -72,6 +76,30 @@ def _object_rows(results: dict) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
+def _pooled_scores(results: dict) -> dict[str, dict]:
+    """Per method, every run's estimates together: ``scores`` (N,), ``rights`` (N,) bool, and their
+    :func:`patchvote.metrics.score_separation`."""
+    from patchvote.metrics import score_separation
+
+    out = {}
+    for m in METHODS:
+        scored = [p for r in results["results"].values() for p in r.get(m, {}).get("scored", [])]
+        if scored:
+            a = np.array(scored, dtype=np.float64).reshape(-1, 2)
+            out[m] = {"scores": a[:, 0], "rights": a[:, 1] > 0, **score_separation(a[:, 0], a[:, 1] > 0)}
+    return out
+
+
+def _score_rows(results: dict) -> tuple[list[str], list[list[str]]]:
+    runs = list(results["results"])
+    head = ["method", "right / wrong estimates", "AUROC", "threshold of precision 0.95", "right estimates kept"] + \
+           [f"AUROC {r}" for r in runs]
+    rows = [[m, f"{p['right']} / {p['wrong']}", _num(p["auroc"]), _num(p["threshold"]), _pct(p["recall"])]
+            + [_num(results["results"][r].get(m, {}).get("score", {}).get("auroc")) for r in runs]
+            for m, p in _pooled_scores(results).items()]
+    return head, rows
+
+
 def _format(head: list[str], rows: list[list[str]], markdown: bool) -> str:
     if markdown:
         return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows])
@@ -93,6 +121,23 @@ def format_object_table(results: dict, markdown: bool = False) -> str:
     """The per-object table: for each dataset and object, each method's ADD(-S) accuracy (F1 on the
     bin-picking runs, with the recall's interval) and AR, percent, with 95 % Wilson intervals."""
     return _format(*_object_rows(results), markdown)
+
+
+def format_score_table(results: dict, markdown: bool = False) -> str:
+    """The score's table: per method, its estimates of every run together, right (ADD(-S) < 0.1·d,
+    matched as F1 matches them) or wrong, the AUROC of their scores, the least threshold keeping
+    precision >= 0.95 and the share of the right estimates kept there; then each run's AUROC."""
+    return _format(*_score_rows(results), markdown)
+
+
+def _whole_scene_words(results: dict) -> str:
+    """Each method's accuracy in the whole scene as a share of its accuracy with GT masks, "" without the run."""
+    whole, gt = results["results"].get("lmo-whole", {}), results["results"].get("lmo", {})
+    parts = [f"{m} {100 * s['add'] / gt[m]['add']:.0f} % ({_pct(s['add'])} against {_pct(gt[m]['add'])})"
+             for m, s in whole.items() if gt.get(m, {}).get("add")]
+    return ("Without masks (`lmo-whole`: each object searched for in the whole frame, `--masks none`), each method's "
+            "ADD(-S) accuracy as a share of its own with ground-truth masks on the same frames (`lmo`): "
+            + ", ".join(parts) + ".") if parts else ""
 
 
 def machine_info() -> dict:
@@ -161,6 +206,23 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
     ax.legend(fontsize=8, framealpha=0.8)
     out.append(folder / "bench_time.png")
     _savefig(fig, out[-1])
+
+    pooled = _pooled_scores(results)
+    if pooled:
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        for m, p in pooled.items():
+            order = np.argsort(-p["scores"], kind="stable")
+            hits = np.cumsum(p["rights"][order])
+            if hits[-1]:
+                ax.plot(hits / hits[-1], hits / np.arange(1, len(order) + 1), label=f"{m} (AUROC {_num(p['auroc'])})")
+        ax.axhline(0.95, color="grey", lw=0.8, ls=":")
+        ax.set_xlabel("right estimates kept (recall)")
+        ax.set_ylabel("precision of the estimates kept")
+        ax.set_title("The score as a threshold: every run together", fontsize=9)
+        ax.set_ylim(0, 1.02)
+        ax.legend(fontsize=8, framealpha=0.8)
+        out.append(folder / "bench_score.png")
+        _savefig(fig, out[-1])
 
     abl = results.get("ablations")
     if abl:
@@ -260,10 +322,17 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
                  "3DPVNet gets right under ADD(-S), how many only the baseline, and the exact McNemar test's p of "
                  "their being equally often right (below 0.05: a difference the frames resolve)." if baselines else ""), "",
               format_bench_table(results, markdown=True), "",
+              *([_whole_scene_words(results), ""] if _whole_scene_words(results) else []),
               "### Per object", "",
               "ADD(-S) accuracy at 0.1·d with its 95 % Wilson interval (F1 and the recall's interval on the "
               "bin-picking runs) and BOP19 AR, percent.", "",
-              format_object_table(results, markdown=True), ""]
+              format_object_table(results, markdown=True), "",
+              "### The score: right poses against wrong ones", "",
+              "Every estimate of every run, right when it is matched to a ground truth under ADD(-S) < 0.1·d (as F1 "
+              "matches them: by decreasing score, each ground truth once), else wrong. AUROC: the probability that a "
+              "right estimate outscores a wrong one; the least threshold whose estimates scoring at least it are right "
+              "with precision 0.95, and the share of the right estimates kept there (the curves: bench_score.png).", "",
+              format_score_table(results, markdown=True), ""]
     if tr.get("main"):
         secs = [t["seconds"] for t in tr["main"].values() if t["seconds"] is not None]
         lines += [f"3DPVNet training: {tr['epochs']} epochs per object, {np.mean(secs) / 60:.1f} min per object on average "
