@@ -90,6 +90,13 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     for r in score_rows:
         n = sum(len(res["results"][d][r[0]]["scored"]) for d in runs)
         assert int(r[1]) + int(r[3]) == n  # "right / wrong"
+    # where the time goes: a row per run and method, 3DPVNet's votes and refinement among its stages
+    assert res["stage_table"] in printed
+    stage_head, *stage_rows = (line.split() for line in res["stage_table"].splitlines()[:1] + res["stage_table"].splitlines()[2:])
+    assert [(r[0], r[1]) for r in stage_rows] == [(d, m) for d in runs for m in bench.METHODS]
+    assert {"clustering", "refine", "detect"} <= set(stage_head) and stage_head[-1] == "target"
+    ours = res["results"]["lmo"]["3dpvnet"]["stage_median_s"]
+    assert 0 < ours["refine"] < res["results"]["lmo"]["3dpvnet"]["time_p95_s"]
     # ablations: the three variants and the k sweep, k = 0 being the no-fusion variant itself
     abl = res["ablations"]
     assert list(abl["variants"])[:3] == ["k = 0 (no neighbouring patches)", "concatenation", "WNFF"]
@@ -105,6 +112,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert res["command"] in text and res["machine"]["cpu"] in text and f"`{seg['checkpoint']}`" in text
     assert bench.format_bench_table(res, markdown=True) in text
     assert bench.format_object_table(res, markdown=True) in text
+    assert bench.format_stage_table(res, markdown=True) in text
     assert bench.format_score_table(res, markdown=True) in text and "with ground-truth masks on the same frames" in text
     v = res["training"]["main"]["1"]["validation"]  # the votes' validation, per object, on the page
     assert 0 <= v["within_15deg_0.1d"] <= v["any_within_15deg_0.1d"] <= 1 and "| 1 | " in text.split("any hypothesis")[1]

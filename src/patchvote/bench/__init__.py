@@ -24,7 +24,8 @@ Stages, each reused when its output is present and complete, so a killed run res
 4. Evaluation (``…csv.eval.json``, reused while the CSV is unchanged): ADD(-S)@0.1d, F1, BOP19 AR,
    each accuracy with its 95 % Wilson interval, and how well each method's score tells its right
    estimates from its wrong ones (AUROC, the threshold of precision 0.95).
-5. Report: the table pooled over every ground truth, the table per object, the score's table,
+5. Report: the table pooled over every ground truth, the table per object, the score's table, the
+   stages' times,
    ``OUT/results.json`` (every number), PNG plots, and the page ``results_md`` when asked for.
 
 Time per object: the wall time of one target (cutting its cloud from the mask and estimating it),
@@ -44,15 +45,15 @@ from patchvote.bench.config import (BASELINES, BIN_INSTANCES, K_SWEEP, LM_MIN_VI
 from patchvote.bench.data import chosen_objects, dataset_configs, make_datasets, merged_masks, model_ids, restrict_targets
 from patchvote.bench.evaluation import compare, estimate_and_evaluate, method_hash, summary
 from patchvote.bench.segmentation import ensure_segmenter, predicted_masks
-from patchvote.bench.report import (format_bench_table, format_object_table, format_score_table, machine_info, make_plots,
-                                    write_results_md)
+from patchvote.bench.report import (format_bench_table, format_object_table, format_score_table, format_stage_table,
+                                    machine_info, make_plots, write_results_md)
 from patchvote.bench.training import ablation_configs, ensure_trained, train_config, train_seconds
 from patchvote.bop import io
 from patchvote.config import Config
 from patchvote.errors import ConfigError
 
 __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "PAPER_SUFFIX", "run_bench", "run_ablations",
-           "format_bench_table", "format_object_table", "format_score_table", "dataset_configs", "train_config", "ablation_configs",
+           "format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "dataset_configs", "train_config", "ablation_configs",
            "restrict_targets", "train_seconds", "compare", "machine_info"]
 
 
@@ -129,11 +130,12 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     results["table"] = format_bench_table(results)
     results["object_table"] = format_object_table(results)
     results["score_table"] = format_score_table(results)
+    results["stage_table"] = format_stage_table(results)
     plots = make_plots(results, out)
     results["plots"] = [str(p) for p in plots]
     results["results_md"] = str(write_results_md(results, plots, Path(cfg.results_md) if cfg.results_md else out / "RESULTS.md"))
     io.save_json(out / "results.json", results)
-    print("\n\n".join(results[k] for k in ("table", "object_table", "score_table")), flush=True)
+    print("\n\n".join(results[k] for k in ("table", "object_table", "score_table", "stage_table")), flush=True)
     say(f"wrote {out / 'results.json'} and {results['results_md']}"
          + f"; {results['wall_seconds'] / 60:.1f} min")
     return results

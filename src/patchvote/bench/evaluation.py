@@ -36,7 +36,8 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
                           metrics: tuple[str, ...], workers: int, masks: str = "gt", settings: tuple[str, ...] = ()) -> dict:
     """Estimate (resuming ``csv``; ``masks`` as ``patchvote estimate --masks``) and evaluate (reusing
     ``csv.eval.json`` while the CSV and EVAL_FORMAT are unchanged). Returns: the evaluation dict with ``times``
-    (per-target seconds) and ``code`` (the fingerprint of the code that estimated the CSV) added."""
+    (per-target seconds), ``stage_times`` (stage -> each target's seconds in it) and ``code`` (the
+    fingerprint of the code that estimated the CSV) added."""
     from patchvote import metrics as M
     from patchvote.bop.results import read_results
     from patchvote.runner import MethodSpec, estimate_dataset, read_timings
@@ -62,13 +63,19 @@ def estimate_and_evaluate(name: str, root: Path, method: str, source: str, obj_i
     result["code"] = s.run.get("code")
     result["times"] = {str(o): [t["seconds"] for ts in timings.values() for t in ts if t["obj_id"] == o and t["seconds"] is not None]
                        for o in sorted(wanted)}
+    stages: dict[str, list[float]] = {}
+    for t in (t for ts in timings.values() for t in ts if t["obj_id"] in wanted):
+        for stage, seconds in (t.get("stages") or {}).items():
+            stages.setdefault(stage, []).append(seconds)
+    result["stage_times"] = stages
     return result
 
 
 def summary(result: dict) -> dict:
     """The table's numbers of one (dataset, method), pooled over every ground truth (``all``), with
     95 % Wilson intervals, and per object; the score's separation of right and wrong estimates
-    (``score``) and every estimate's [score, right] (``scored``); fractions; times in seconds."""
+    (``score``) and every estimate's [score, right] (``scored``); the median seconds of each stage
+    over the targets (``stage_median_s``); fractions; times in seconds."""
     pooled = result["all"]
     times = [t for ts in result["times"].values() for t in ts]
     bop = pooled.get("bop") or {}
@@ -87,6 +94,7 @@ def summary(result: dict) -> dict:
             "score": {k: v for k, v in (pooled.get("score") or {}).items() if k != "scored"},
             "scored": (pooled.get("score") or {}).get("scored", []),
             "time_median_s": _percentile(times, 50), "time_p95_s": _percentile(times, 95), "timed_targets": len(times),
+            "stage_median_s": {k: _percentile(v, 50) for k, v in result.get("stage_times", {}).items()},
             "per_object": {o: obj(v, o) for o, v in result["objects"].items() if o in result["times"]}}
 
 

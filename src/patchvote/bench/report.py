@@ -13,7 +13,8 @@ import numpy as np
 from patchvote.bench.config import DATASET_TITLES, LM_MIN_VISIB, METHODS, PAPER_SUFFIX, PAPER_TABLE4
 from patchvote.bop import io
 
-__all__ = ["format_bench_table", "format_object_table", "format_score_table", "machine_info", "make_plots", "write_results_md"]
+__all__ = ["format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "machine_info", "make_plots",
+           "write_results_md"]
 
 
 def _pct(x) -> str:
@@ -121,6 +122,15 @@ def format_object_table(results: dict, markdown: bool = False) -> str:
     """The per-object table: for each dataset and object, each method's ADD(-S) accuracy (F1 on the
     bin-picking runs, with the recall's interval) and AR, percent, with 95 % Wilson intervals."""
     return _format(*_object_rows(results), markdown)
+
+
+def format_stage_table(results: dict, markdown: bool = False) -> str:
+    """Where the time goes: per dataset and method, the median milliseconds of each stage over the
+    targets (a stage a target did not run is left out of its median), and of the whole target."""
+    stages = list(dict.fromkeys(k for r in results["results"].values() for s in r.values() for k in s.get("stage_median_s", {})))
+    rows = [[ds, m] + [_ms(s.get("stage_median_s", {}).get(k)) for k in stages] + [_ms(s["time_median_s"])]
+            for ds, methods in results["results"].items() for m, s in methods.items()]
+    return _format(["dataset", "method"] + stages + ["target"], rows, markdown)
 
 
 def format_score_table(results: dict, markdown: bool = False) -> str:
@@ -332,7 +342,11 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
               "matches them: by decreasing score, each ground truth once), else wrong. AUROC: the probability that a "
               "right estimate outscores a wrong one; the least threshold whose estimates scoring at least it are right "
               "with precision 0.95, and the share of the right estimates kept there (the curves: bench_score.png).", "",
-              format_score_table(results, markdown=True), ""]
+              format_score_table(results, markdown=True), "",
+              "### Where the time goes", "",
+              "Median milliseconds per target in each stage the method's estimates report (each median over the "
+              "targets that ran the stage, so they need not add up to the target's), and of the whole target.", "",
+              format_stage_table(results, markdown=True), ""]
     if tr.get("main"):
         secs = [t["seconds"] for t in tr["main"].values() if t["seconds"] is not None]
         lines += [f"3DPVNet training: {tr['epochs']} epochs per object, {np.mean(secs) / 60:.1f} min per object on average "
