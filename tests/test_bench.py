@@ -83,13 +83,13 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     runs = ("lm", "lmo", "lmo-predicted", "lmo-whole", "bin", "bin-merged")
     assert [(r[0], r[1]) for r in rows] == [(d, m) for d in runs for m in bench.METHODS]
     assert res["object_table"] in printed and len(res["object_table"].splitlines()) == 2 + 6  # one object, 6 runs
-    # the score's table: one row per method, its estimates of every run together
+    # the score's table: a row per run and method, then per method its estimates of every run together
     assert res["score_table"] in printed
     score_rows = [line.split() for line in res["score_table"].splitlines()[2:]]
-    assert [r[0] for r in score_rows] == list(bench.METHODS)
+    assert [(r[0], r[1]) for r in score_rows] == [(d, m) for d in runs + ("all",) for m in bench.METHODS]
     for r in score_rows:
-        n = sum(len(res["results"][d][r[0]]["scored"]) for d in runs)
-        assert int(r[1]) + int(r[3]) == n  # "right / wrong"
+        n = sum(len(res["results"][d][r[1]]["scored"]) for d in (runs if r[0] == "all" else (r[0],)))
+        assert int(r[2]) + int(r[4]) == n  # "right / wrong"
     # where the time goes: a row per run and method, 3DPVNet's votes and refinement among its stages
     assert res["stage_table"] in printed
     stage_head, *stage_rows = (line.split() for line in res["stage_table"].splitlines()[:1] + res["stage_table"].splitlines()[2:])

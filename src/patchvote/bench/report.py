@@ -92,13 +92,10 @@ def _pooled_scores(results: dict) -> dict[str, dict]:
 
 
 def _score_rows(results: dict) -> tuple[list[str], list[list[str]]]:
-    runs = list(results["results"])
-    head = ["method", "right / wrong estimates", "AUROC", "threshold of precision 0.95", "right estimates kept"] + \
-           [f"AUROC {r}" for r in runs]
-    rows = [[m, f"{p['right']} / {p['wrong']}", _num(p["auroc"]), _num(p["threshold"]), _pct(p["recall"])]
-            + [_num(results["results"][r].get(m, {}).get("score", {}).get("auroc")) for r in runs]
-            for m, p in _pooled_scores(results).items()]
-    return head, rows
+    head = ["dataset", "method", "right / wrong estimates", "AUROC", "threshold of precision 0.95", "right estimates kept"]
+    cells = lambda p: [f"{p['right']} / {p['wrong']}", _num(p["auroc"]), _num(p["threshold"]), _pct(p["recall"])]  # noqa: E731
+    rows = [[ds, m] + cells(s["score"]) for ds, methods in results["results"].items() for m, s in methods.items() if s.get("score")]
+    return head, rows + [["all", m] + cells(p) for m, p in _pooled_scores(results).items()]
 
 
 def _format(head: list[str], rows: list[list[str]], markdown: bool) -> str:
@@ -134,9 +131,9 @@ def format_stage_table(results: dict, markdown: bool = False) -> str:
 
 
 def format_score_table(results: dict, markdown: bool = False) -> str:
-    """The score's table: per method, its estimates of every run together, right (ADD(-S) < 0.1·d,
-    matched as F1 matches them) or wrong, the AUROC of their scores, the least threshold keeping
-    precision >= 0.95 and the share of the right estimates kept there; then each run's AUROC."""
+    """The score's table: per dataset and method, then per method over every dataset ("all"), its
+    estimates right (ADD(-S) < 0.1·d, matched as F1 matches them) or wrong, the AUROC of their scores,
+    the least threshold keeping precision >= 0.95 and the share of the right estimates kept there."""
     return _format(*_score_rows(results), markdown)
 
 
@@ -338,10 +335,11 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
               "bin-picking runs) and BOP19 AR, percent.", "",
               format_object_table(results, markdown=True), "",
               "### The score: right poses against wrong ones", "",
-              "Every estimate of every run, right when it is matched to a ground truth under ADD(-S) < 0.1·d (as F1 "
-              "matches them: by decreasing score, each ground truth once), else wrong. AUROC: the probability that a "
-              "right estimate outscores a wrong one; the least threshold whose estimates scoring at least it are right "
-              "with precision 0.95, and the share of the right estimates kept there (the curves: bench_score.png).", "",
+              "Every estimate of a run, right when it is matched to a ground truth under ADD(-S) < 0.1·d (as F1 "
+              "matches them: by decreasing score, each ground truth once), else wrong; `all`: a method's estimates of "
+              "every run together. AUROC: the probability that a right estimate outscores a wrong one (- without a "
+              "wrong one); the least threshold whose estimates scoring at least it are right with precision 0.95, and "
+              "the share of the right estimates kept there (the curves: bench_score.png).", "",
               format_score_table(results, markdown=True), "",
               "### Where the time goes", "",
               "Median milliseconds per target in each stage the method's estimates report (each median over the "

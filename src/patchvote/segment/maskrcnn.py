@@ -380,7 +380,6 @@ def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, depth: np.
     return dets
 
 
-
 def predict_dataset(dataset: BopDataset, checkpoint: str | Path, out: str | Path, score_threshold: float = 0.5,
                     scene_ids: list[int] | None = None, progress: bool = True) -> int:
     """Segment every frame of ``dataset`` with the checkpoint's network and write the detections as
