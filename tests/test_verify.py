@@ -86,6 +86,20 @@ def test_an_occluded_right_pose_keeps_its_score(part):
     assert verify(model, _along_ray(T, -0.2 * D)[None], occ.depth, LM_K).score[0] < 0.1
 
 
+def test_the_cells_a_pose_explains(part):
+    _, D, model, _, T = part
+    depth = _frame(part).depth
+    aside = T.copy()
+    aside[0, 3] += 2 * D
+    res = verify(model, np.stack([T, _along_ray(T, 0.01 * D), aside]), depth, LM_K)
+    # in view and unoccluded, the agreeing cells are the explained share of the visible ones
+    assert len(res.agreeing[0]) == round(res.explained[0] * res.cells[0]) > 50
+    assert len(np.unique(res.agreeing[0])) == len(res.agreeing[0])
+    # a pose of the same instance a hair away explains nearly the same cells, a pose elsewhere none of them
+    assert np.isin(res.agreeing[1], res.agreeing[0]).mean() > 0.9
+    assert not np.isin(res.agreeing[2], res.agreeing[0]).any()
+
+
 def test_a_pose_in_free_space_is_rejected(part):
     _, D, model, _, T = part
     # no depth where the pose is: nothing explains it
@@ -129,6 +143,7 @@ def test_batched_equals_one_by_one(part):
         one = verify(model, Ti[None], depth, LM_K)
         for name in ("score", "agree", "violation", "occluded", "explained", "cells"):
             assert getattr(one, name)[0] == pytest.approx(getattr(batch, name)[i], abs=1e-12), name
+        assert np.array_equal(one.agreeing[0], batch.agreeing[i])
     assert len(np.unique(batch.score.round(6))) > 6  # the poses are told apart
 
 

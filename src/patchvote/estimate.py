@@ -27,6 +27,7 @@ from patchvote.patches import Patches, cut_patches, occupied_voxels
 from patchvote.pipeline import Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace
 from patchvote.segment.masks import UNITS_HINT, object_cloud, scale_mismatch
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
+from patchvote.verify import VerifyConfig, verify
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
 __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "VoteConfig", "EstimatorConfig",
@@ -35,7 +36,7 @@ __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "V
 log = logging.getLogger(__name__)
 
 VOXEL = 0.25  # voxel size / r of the surface measure that sizes a segment's patch count
-SAME_PLACE = 0.25  # two objects' poses whose origins are closer than this x their mean diameter compete
+SHARED = 0.5  # a whole-scene pose goes when more than this share of the cells it explains are a kept pose's
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,10 @@ class PoseEstimator(abc.ABC):
         nothing to check."""
 
     @abc.abstractmethod
+    def pose_model(self, obj_id: int) -> PoseModel:
+        """The back-end's view of object ``obj_id``."""
+
+    @abc.abstractmethod
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
                         whole_scene: bool = False) -> list[PoseEstimate]:
         """Poses of up to ``max_instances`` instances of ``obj_id`` in ``cloud`` (N, 3) mm, camera
@@ -128,8 +133,8 @@ class PoseEstimator(abc.ABC):
         Returns: estimates of every target that could be processed, in target order. Targets that
         could not are recorded in ``self.skips`` (cleared at each call) and logged. Whole-scene targets
         share the scene: going down all their candidate poses by score, a pose is kept unless its object
-        has its ``max_instances`` or another object's kept pose lies at the same place (origins closer
-        than SAME_PLACE x the two diameters' mean). A mask whose cloud no instance of its object can
+        has its ``max_instances`` or more than SHARED of the image cells where the camera sees its surface
+        (``verify``'s agreeing cells) are those of a kept pose. A mask whose cloud no instance of its object can
         fill (``scale_mismatch``) is skipped as a mask of something else when another mask of the frame
         fits its object; when none does, the depth's units are wrong: raises ConfigError.
         """
@@ -181,7 +186,7 @@ class PoseEstimator(abc.ABC):
                     out += found[: t.max_instances]
             except EstimationError as e:
                 self._skip(t.obj_id, str(e))
-        return out + self._share(scene)
+        return out + self._share(scene, frame)
 
     def _cloud(self, t: Target, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         """A target's cloud (N, 3) mm: its own, or cut under its mask. Raises EstimationError."""
@@ -197,16 +202,19 @@ class PoseEstimator(abc.ABC):
             raise EstimationError("target has neither a mask nor a cloud")
         return object_cloud(depth, K, np.asarray(t.mask, dtype=bool), self.min_points)
 
-    def _share(self, candidates: list[tuple[PoseEstimate, Target]]) -> list[PoseEstimate]:
+    def _share(self, candidates: list[tuple[PoseEstimate, Target]], frame: FrameContext) -> list[PoseEstimate]:
         """The whole-scene targets' poses kept (see ``estimate``), grouped by target, best first."""
+        config = getattr(self.config, "verify", None) or VerifyConfig()
         kept: list[tuple[PoseEstimate, Target]] = []
+        claimed = np.zeros(0, dtype=np.int64)
         for e, t in sorted(candidates, key=lambda c: -c[0].score):
             if sum(k is t for _, k in kept) >= t.max_instances:
                 continue
-            if any(k.obj_id != e.obj_id and np.linalg.norm(k.t - e.t) < SAME_PLACE *
-                   (self.diameters[k.obj_id] + self.diameters[e.obj_id]) / 2 for k, _ in kept):
+            cells = verify(self.pose_model(e.obj_id).verify, e.T_m2c[None], frame.depth, frame.K, config=config).agreeing[0]
+            if len(cells) and np.isin(cells, claimed).mean() > SHARED:
                 continue
             kept.append((e, t))
+            claimed = np.union1d(claimed, cells)
         order = {id(t): i for i, (_, t) in enumerate(candidates)}
         return [e for e, _ in sorted(kept, key=lambda c: order[id(c[1])])]
 
@@ -389,6 +397,9 @@ class PatchVoteEstimator(PoseEstimator):
             timings["clustering"] = time.perf_counter() - start
         total = sum(c.support for c in clusters)
         return [Hypothesis(c.T_m2c, c.support / total, len(c.members)) for c in clusters], scale
+
+    def pose_model(self, obj_id: int) -> PoseModel:
+        return self.objects[obj_id].model
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
                         whole_scene: bool = False) -> list[PoseEstimate]:

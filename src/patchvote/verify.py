@@ -112,7 +112,9 @@ class VerifyModel:
 class Verification:
     """The terms of each of H hypotheses (see the module docstring), each (H,) float64 in [0, 1]:
     score, agree, violation, occluded, explained; colour: the colour agreement, None when not measured;
-    cells: (H,) int64, the model's visible cells inside the image (V)."""
+    cells: (H,) int64, the model's visible cells inside the image (V); agreeing: per hypothesis, the
+    image cells where the camera sees its surface (A), (A_h,) int64 flat indices, row x (W // cell_px +
+    2) + column, one numbering for every object verified on the frame."""
 
     score: np.ndarray
     agree: np.ndarray
@@ -121,6 +123,7 @@ class Verification:
     explained: np.ndarray
     colour: np.ndarray | None
     cells: np.ndarray
+    agreeing: tuple[np.ndarray, ...]
 
 
 def _observed(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -234,5 +237,8 @@ def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarr
         close[agree] = cos >= np.cos(np.radians(config.colour_tolerance))
         colour = share(count(close), A)
         score = score * colour
+    # The survivors come in the order of their hypotheses (the z-buffer's slots are).
+    flat = (row[seen] * (img_w // config.cell_px + 2) + col[seen])[agree]
+    agreeing = tuple(np.split(flat, np.searchsorted(h[agree], np.arange(1, H))))
     return Verification(score, terms["agree"], terms["violation"], terms["occluded"], terms["explained"], colour,
-                        V.astype(np.int64))
+                        V.astype(np.int64), agreeing)

@@ -172,6 +172,9 @@ class _Stub(PoseEstimator):
     def __init__(self):
         super().__init__({1: 138.6, 2: 138.6}, None)
 
+    def pose_model(self, obj_id):
+        raise AssertionError("no whole scene here: the places are not shared")
+
     def estimate_object(self, obj_id, cloud, max_instances, frame, whole_scene=False):
         left = float(np.mean(cloud[:, 0] < 0))
         score = left if obj_id == 1 else 1 - left

@@ -23,7 +23,7 @@ from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals
 from patchvote.geometry.se3 import invert, transform_points
-from patchvote.pipeline import Backend, BackendConfig, Hypothesis, Segment
+from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, Segment
 from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["FPFHConfig", "FPFHEstimator"]
@@ -130,6 +130,9 @@ class FPFHEstimator(PoseEstimator):
         models = fit_models(models_dir, obj_ids, config.dense_points, config.seed,
                             lambda m: model_features(m, config), "FPFH model features")
         return cls(models, config, backend)
+
+    def pose_model(self, obj_id: int) -> PoseModel:
+        return self.models[obj_id][0].pose
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
                         whole_scene: bool = False) -> list[PoseEstimate]:

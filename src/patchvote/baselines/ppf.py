@@ -21,7 +21,7 @@ from patchvote.config import validate
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
-from patchvote.pipeline import Backend, BackendConfig, Hypothesis, Segment
+from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, Segment
 from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["PPFConfig", "PPFEstimator"]
@@ -91,6 +91,9 @@ class PPFEstimator(PoseEstimator):
         models = fit_models(models_dir, obj_ids, config.dense_points, config.seed,
                             lambda m: train_detector(m, config), "PPF training")
         return cls(models, config, backend)
+
+    def pose_model(self, obj_id: int) -> PoseModel:
+        return self.models[obj_id][0].pose
 
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
                         whole_scene: bool = False) -> list[PoseEstimate]:
