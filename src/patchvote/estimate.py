@@ -134,9 +134,9 @@ class PoseEstimator(abc.ABC):
         could not are recorded in ``self.skips`` (cleared at each call) and logged. Whole-scene targets
         share the scene: going down all their candidate poses by score, a pose is kept unless its object
         has its ``max_instances`` or more than SHARED of the image cells where the camera sees its surface
-        (``verify``'s agreeing cells) are those of a kept pose. A mask whose cloud no instance of its object can
-        fill (``scale_mismatch``) is skipped as a mask of something else when another mask of the frame
-        fits its object; when none does, the depth's units are wrong: raises ConfigError.
+        (``verify``'s agreeing cells) are those of a kept pose. A mask whose cloud no instance of its
+        object can fill (``scale_mismatch``) is skipped as a mask of something else when another mask of
+        the frame fits its object; when none does, the depth's units are wrong: raises ConfigError.
         """
         self.skips = []
         depth = np.asarray(depth, dtype=np.float32)

@@ -25,8 +25,8 @@ Stages, each reused when its output is present and complete, so a killed run res
    each accuracy with its 95 % Wilson interval, and how well each method's score tells its right
    estimates from its wrong ones (AUROC, the threshold of precision 0.95).
 5. Report: the table pooled over every ground truth, the table per object, the score's table, the
-   stages' times,
-   ``OUT/results.json`` (every number), PNG plots, and the page ``results_md`` when asked for.
+   stages' times, ``OUT/results.json`` (every number), PNG plots, and the page ``results_md`` when
+   asked for.
 
 Time per object: the wall time of one target (cutting its cloud from the mask and estimating it),
 seconds, from the runner's ``.timings.jsonl``.
@@ -53,8 +53,8 @@ from patchvote.config import Config
 from patchvote.errors import ConfigError
 
 __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "PAPER_SUFFIX", "run_bench", "run_ablations",
-           "format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "dataset_configs", "train_config", "ablation_configs",
-           "restrict_targets", "train_seconds", "compare", "machine_info"]
+           "format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "dataset_configs",
+           "train_config", "ablation_configs", "restrict_targets", "train_seconds", "compare", "machine_info"]
 
 
 def _settings(method: str, settings: tuple[str, ...]) -> tuple[str, ...]:

@@ -13,8 +13,8 @@ import numpy as np
 from patchvote.bench.config import DATASET_TITLES, LM_MIN_VISIB, METHODS, PAPER_SUFFIX, PAPER_TABLE4
 from patchvote.bop import io
 
-__all__ = ["format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "machine_info", "make_plots",
-           "write_results_md"]
+__all__ = ["format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "machine_info",
+           "make_plots", "write_results_md"]
 
 
 def _pct(x) -> str:
