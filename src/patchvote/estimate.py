@@ -205,12 +205,17 @@ class PoseEstimator(abc.ABC):
     def _share(self, candidates: list[tuple[PoseEstimate, Target]], frame: FrameContext) -> list[PoseEstimate]:
         """The whole-scene targets' poses kept (see ``estimate``), grouped by target, best first."""
         config = getattr(self.config, "verify", None) or VerifyConfig()
+        agreeing: dict[int, np.ndarray] = {}  # candidate index -> its cells, one batched verify per object
+        for obj_id in {e.obj_id for e, _ in candidates}:
+            mine = [i for i, (e, _) in enumerate(candidates) if e.obj_id == obj_id]
+            poses = np.stack([candidates[i][0].T_m2c for i in mine])
+            agreeing.update(zip(mine, verify(self.pose_model(obj_id).verify, poses, frame.depth, frame.K, config=config).agreeing))
         kept: list[tuple[PoseEstimate, Target]] = []
         claimed = np.zeros(0, dtype=np.int64)
-        for e, t in sorted(candidates, key=lambda c: -c[0].score):
+        for i, (e, t) in sorted(enumerate(candidates), key=lambda c: -c[1][0].score):
             if sum(k is t for _, k in kept) >= t.max_instances:
                 continue
-            cells = verify(self.pose_model(e.obj_id).verify, e.T_m2c[None], frame.depth, frame.K, config=config).agreeing[0]
+            cells = agreeing[i]
             if len(cells) and np.isin(cells, claimed).mean() > SHARED:
                 continue
             kept.append((e, t))
