@@ -370,11 +370,13 @@ def _segment(sub) -> None:
     t.add_argument("--out", required=True, help="checkpoint folder (weights.safetensors + config.json)")
     t.add_argument("--split", default="test", help="split folder to train on (default: test)")
     t.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
-    t.add_argument("--backbone", choices=["efficientnet_lite0", "mobilenet", "resnet50"], default="efficientnet_lite0",
+    t.add_argument("--backbone", choices=["efficientnet_lite0", "efficientnet_lite2", "mobilenet", "resnet50"],
+                   default="efficientnet_lite0",
                    help="efficientnet_lite0: EfficientNet-Lite0-FPN with ImageNet weights (CPU, the default); "
+                        "efficientnet_lite2: the larger Lite2, also from ImageNet; "
                         "mobilenet: MobileNetV3-Large-FPN; resnet50: ResNet-50-FPN (the paper's)")
     t.add_argument("--inputs", choices=["rgb", "rgbd"], default="rgb",
-                   help="rgbd: a depth channel beside RGB into the first convolution (efficientnet_lite0)")
+                   help="rgbd: a depth channel beside RGB into the first convolution (efficientnet_lite*)")
     t.add_argument("--epochs", type=int, default=12, help="total epochs (a resumed run continues up to this)")
     t.add_argument("--minutes", type=float, help="stop after this many minutes, with a resumable checkpoint; the rate "
                                                   "is divided by 10 at 3/4 of them (if no --lr-steps epoch came first)")
@@ -386,7 +388,7 @@ def _segment(sub) -> None:
                    help="comma-separated epochs from which the rate is divided by 10 (default: at 3/4 of --epochs)")
     t.add_argument("--min-size", type=int, default=480, help="short image side the network sees, px")
     t.add_argument("--max-size", type=int, default=None, help="long-side cap, px (default 4/3 of --min-size)")
-    t.add_argument("--weights", help="what to start from: imagenet (efficientnet_lite0's default, installed with "
+    t.add_argument("--weights", help="what to start from: imagenet (efficientnet_lite*'s default, installed with "
                                      "patchvote), coco (resnet50: torchvision's COCO Mask R-CNN, from its cache or a "
                                      "download), none (from scratch; the other backbones' default), or a "
                                      "torchvision-compatible Mask R-CNN state dict (.pth/.safetensors)")
@@ -423,7 +425,7 @@ def _segment_train(args) -> int:
 
     dataset = BopDataset(args.dataset, args.split)
     config = None
-    weights = args.weights or ("imagenet" if args.backbone == "efficientnet_lite0" else "none")
+    weights = args.weights or ("imagenet" if args.backbone.startswith("efficientnet_lite") else "none")
     weights = None if weights == "none" or args.resume else weights
     if not args.resume:
         obj_ids = tuple(sorted(dataset.models_info))

@@ -209,7 +209,7 @@ def test_cli_train_refuses_bad_budget_and_weights(tiny_dataset, tmp_path, capsys
     assert main(base + ["--minutes", "0"]) == 2
     assert "--minutes: expected a positive number, got 0" in capsys.readouterr().err
     assert main(base + ["--backbone", "mobilenet", "--weights", "imagenet"]) == 2
-    assert "fits the efficientnet_lite0 backbone, not mobilenet" in capsys.readouterr().err
+    assert "fits the efficientnet_lite0 or efficientnet_lite2 backbone, not mobilenet" in capsys.readouterr().err
     assert main(base + ["--backbone", "mobilenet", "--inputs", "rgbd"]) == 2
-    assert "needs the efficientnet_lite0 backbone" in capsys.readouterr().err
+    assert "needs an efficientnet_lite backbone" in capsys.readouterr().err
     assert not (tmp_path / "ck").exists()  # nothing written

@@ -1,12 +1,13 @@
 """Mask R-CNN (torchvision) segmenting the dataset's objects in RGB or RGB-D images, as the paper's §3.2.
 
 The network has one class per dataset object plus background: class ``i + 1`` is ``obj_ids[i]``.
-Three backbones: ``efficientnet_lite0`` (EfficientNet-Lite0-FPN, patchvote.segment.efficientnet, with
-ImageNet weights installed with the package: the CPU default), ``mobilenet`` (MobileNetV3-Large-FPN)
+Four backbones: ``efficientnet_lite0`` and ``efficientnet_lite2`` (EfficientNet-Lite-FPN,
+patchvote.segment.efficientnet, with ImageNet weights installed with the package; Lite0 is the CPU
+default), ``mobilenet`` (MobileNetV3-Large-FPN)
 and ``resnet50`` (ResNet-50-FPN, the paper's; torchvision's maskrcnn_resnet50_fpn architecture, so its
-COCO weights fit). The first two have slimmer RoI heads, light enough to train on a CPU. A model
+COCO weights fit). All but the last have slimmer RoI heads, light enough to train on a CPU. A model
 starts (``initialise``) from scratch (trainable BatchNorm everywhere), from ImageNet (the backbone;
-``efficientnet_lite0``), from torchvision's COCO weights (``resnet50``; through torchvision's weights
+``efficientnet_lite*``), from torchvision's COCO weights (``resnet50``; through torchvision's weights
 API and cache) or from a torchvision-compatible state dict file; pretrained weights are fine-tuned
 with frozen BatchNorm, as torchvision does, and the class-count-dependent heads are re-initialised.
 
@@ -38,15 +39,15 @@ from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.segment.coco import Segmentation, write_segmentations
-from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, EfficientNetLiteFPN
+from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, VARIANTS as EFFICIENTNETS, EfficientNetLiteFPN
 
 __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
            "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "image_tensor", "missing_input",
            "frame_tensor", "predict", "predict_dataset"]
 
-BACKBONES = ("efficientnet_lite0", "mobilenet", "resnet50")
+BACKBONES = (*EFFICIENTNETS, "mobilenet", "resnet50")
 INPUTS = ("rgb", "rgbd")
-PRETRAINED = {"imagenet": "efficientnet_lite0", "coco": "resnet50"}  # named weights -> the backbone they fit
+PRETRAINED = {"imagenet": tuple(EFFICIENTNETS), "coco": ("resnet50",)}  # named weights -> the backbones they fit
 DEPTH_SCALE_MM = 250.0  # the depth channel: (depth - the image's median depth) / this, clipped to +-DEPTH_CLIP
 DEPTH_CLIP = 4.0
 SEGMENTER_FORMAT_VERSION = 1
@@ -60,7 +61,7 @@ HEAD_PREFIXES = ("roi_heads.box_predictor.", "roi_heads.mask_predictor.mask_fcn_
 @dataclass(frozen=True)
 class MaskRCNNConfig:
     """backbone: one of BACKBONES; obj_ids: class i + 1 is obj_ids[i]; inputs: 'rgb', or 'rgbd' (a
-    depth channel beside RGB; efficientnet_lite0, all stages trained); min_size / max_size:
+    depth channel beside RGB; efficientnet_lite*, all stages trained); min_size / max_size:
     px, the image's short / long side is resized to (torchvision's GeneralizedRCNNTransform);
     frozen_bn: BatchNorm frozen (fine-tuning pretrained weights) or trained (from scratch);
     trainable_layers: backbone stages trained (None: all); rpn_proposals_train: RPN proposals kept per
@@ -82,8 +83,8 @@ class MaskRCNNConfig:
             raise ConfigError(f"backbone: expected one of {BACKBONES}, got '{self.backbone}'")
         if self.inputs not in INPUTS:
             raise ConfigError(f"inputs: expected one of {INPUTS}, got '{self.inputs}'")
-        if self.inputs == "rgbd" and (self.backbone != "efficientnet_lite0" or self.trainable_layers not in (None, 5)):
-            raise ConfigError("inputs 'rgbd': needs the efficientnet_lite0 backbone with all its stages trained "
+        if self.inputs == "rgbd" and (self.backbone not in EFFICIENTNETS or self.trainable_layers not in (None, 5)):
+            raise ConfigError("inputs 'rgbd': needs an efficientnet_lite backbone with all its stages trained "
                               f"(the depth weights of its stem are new), got {self.backbone} with "
                               f"trainable_layers={self.trainable_layers}")
         if not self.obj_ids or len(set(self.obj_ids)) != len(self.obj_ids):
@@ -142,7 +143,7 @@ def build_model(config: MaskRCNNConfig) -> MaskRCNN:
             "rpn_anchor_generator": AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)}
     else:
         layers = 5 if config.trainable_layers is None else config.trainable_layers
-        backbone = EfficientNetLiteFPN(config.channels, config.frozen_bn, layers)
+        backbone = EfficientNetLiteFPN(config.channels, config.frozen_bn, layers, config.backbone)
         heads = _light_heads(config.num_classes, 4)
         extra = {"image_mean": [IMAGE_MEAN] * 3 + [0.0] * (config.channels - 3),
                  "image_std": [IMAGE_STD] * 3 + [1.0] * (config.channels - 3)}
@@ -152,16 +153,17 @@ def build_model(config: MaskRCNNConfig) -> MaskRCNN:
 
 
 def initialise(model: MaskRCNN, config: MaskRCNNConfig, weights: str | Path | None) -> str:
-    """Start ``model`` from ``weights``: None (from scratch), 'imagenet' (the efficientnet_lite0
-    backbone's ImageNet weights, installed with the package), 'coco' (torchvision's COCO Mask R-CNN
+    """Start ``model`` from ``weights``: None (from scratch), 'imagenet' (the efficientnet_lite*
+    backbones' ImageNet weights, installed with the package), 'coco' (torchvision's COCO Mask R-CNN
     for resnet50, from torchvision's cache or its download) or a torchvision-compatible state dict
     file (see ``load_weights_file``). Returns: what was loaded, in words.
     Raises ConfigError (weights for another backbone) or CheckpointError (unreadable or offline)."""
     if weights is None:
         return "from scratch"
     if str(weights) in PRETRAINED:
-        if config.backbone != PRETRAINED[str(weights)]:
-            raise ConfigError(f"--weights {weights}: fits the {PRETRAINED[str(weights)]} backbone, not {config.backbone}")
+        if config.backbone not in PRETRAINED[str(weights)]:
+            raise ConfigError(f"--weights {weights}: fits the {' or '.join(PRETRAINED[str(weights)])} backbone, "
+                              f"not {config.backbone}")
         if weights == "imagenet":
             return f"ImageNet backbone, {len(model.backbone.load_imagenet())} tensors"
         weights = coco_weights_file()
