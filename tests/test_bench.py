@@ -114,6 +114,9 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert bench.format_object_table(res, markdown=True) in text
     assert bench.format_stage_table(res, markdown=True) in text
     assert bench.format_score_table(res, markdown=True) in text and "with ground-truth masks on the same frames" in text
+    head = res["training"]["main"]["1"]["objectness"]  # its objectness head, trained here for the whole scene
+    assert head["steps"] > 0 and not head["reused"] and 0 <= head["auroc"] <= 1
+    assert (Path(res["training"]["main"]["1"]["folder"]) / "objectness.safetensors").is_file()
     v = res["training"]["main"]["1"]["validation"]  # the votes' validation, per object, on the page
     assert 0 <= v["within_15deg_0.1d"] <= v["any_within_15deg_0.1d"] <= 1 and "| 1 | " in text.split("any hypothesis")[1]
     for p in res["plots"]:
@@ -126,12 +129,16 @@ def test_tiny_bench_resumes(tiny_run, capsys):
     root, models, md, argv = tiny_run
     if not (root / "out" / "results.json").exists():
         pytest.skip("needs the end-to-end run")
+    trained = json.loads((root / "out" / "results.json").read_text())["training"]["main"]
     csvs = sorted((root / "out").rglob("*.csv"))
     stamps = [p.stat().st_mtime_ns for p in csvs]
     assert main(argv[:-3] + ["--methods", "fpfh", "--results-md", ""]) == 0
     out = capsys.readouterr().out
     assert "generating" not in out and "data lmo: reusing" in out
     assert [p.stat().st_mtime_ns for p in csvs] == stamps
+    head = trained["1"]["objectness"]
+    bench.training.ensure_objectness(trained, 5.0, workers=2)  # the head fits the network: reused, not trained
+    assert trained["1"]["objectness"] == {**head, "reused": True}
 
 
 def test_train_seconds_adds_resumed_segments(tmp_path):

@@ -237,13 +237,13 @@ class VoteConfig:
     many times m per expected instance (the K-means seeds and check points grow with it);
     scene_patch_factor: the same bound for a whole scene (``Target.whole_scene``), which shows many
     objects' surface; objectness: in a whole scene, each patch's votes weighted by its objectness, the
-    probability that it lies on the object (``patchvote.objectness``; off by default, no measured gain;
-    checkpoints without the head, and segments: weight 1)."""
+    probability that it lies on the object (``patchvote.objectness``, when the checkpoint has the head
+    of ``patchvote objectness``; checkpoints without one, and segments: weight 1)."""
 
     per_patch: int = 0
     max_patch_factor: float = 2.0
     scene_patch_factor: float = 12.0
-    objectness: bool = False
+    objectness: bool = True
 
     def __post_init__(self):
         validate(self)

@@ -37,7 +37,7 @@ from patchvote.synth.scenes import distractor_shapes
 from patchvote.train.checkpoint import file_sha256, load_checkpoint
 from patchvote.train.data import IMAGE_SIZE, LM_K, random_pose
 
-__all__ = ["ObjectnessHead", "clutter_shapes", "scene_patches", "train_objectness", "load_objectness", "FILE"]
+__all__ = ["ObjectnessHead", "clutter_shapes", "scene_patches", "train_objectness", "load_objectness", "trained_head", "FILE"]
 
 FILE = "objectness.safetensors"
 HIDDEN = 64            # the head's hidden width
@@ -151,9 +151,26 @@ def train_objectness(folder: str | Path, minutes: float = 3.0, seed: int = 0, pr
         scores = np.concatenate([torch.sigmoid(head(_fused(net, p))).numpy() for p, _ in held])
     auroc = metrics.auroc(scores, np.concatenate([label for _, label in held]))
     state = {k: v.contiguous() for k, v in head.state_dict().items()}
-    meta = {"weights_sha256": file_sha256(folder / "weights.safetensors"), "hidden": str(HIDDEN), "auroc": f"{auroc:.4f}"}
+    seconds = time.perf_counter() - start
+    meta = {"weights_sha256": file_sha256(folder / "weights.safetensors"), "hidden": str(HIDDEN), "auroc": f"{auroc:.4f}",
+            "steps": str(steps), "seconds": f"{seconds:.1f}"}
     atomic_write(folder / FILE, lambda tmp: save_file(state, str(tmp), metadata=meta))
-    return {"steps": steps, "seconds": time.perf_counter() - start, "auroc": auroc}
+    return {"steps": steps, "seconds": seconds, "auroc": auroc}
+
+
+def trained_head(folder: str | Path) -> dict | None:
+    """What the objectness head of the checkpoint in ``folder`` was trained as, {"steps", "seconds",
+    "auroc"} (None where unrecorded), when it has one trained on its current weights; else None."""
+    path = Path(folder) / FILE
+    try:
+        with safe_open(str(path), "pt") as fh:
+            meta = fh.metadata() or {}
+    except (SafetensorError, OSError, ValueError):
+        return None
+    if meta.get("weights_sha256") != file_sha256(Path(folder) / "weights.safetensors"):
+        return None
+    number = lambda k, kind: kind(meta[k]) if k in meta else None  # noqa: E731
+    return {"steps": number("steps", int), "seconds": number("seconds", float), "auroc": number("auroc", float)}
 
 
 def load_objectness(folder: str | Path, net: PatchVoteNet) -> ObjectnessHead | None:

@@ -76,8 +76,8 @@ def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_
 
     ds = BopDataset(part_scenes)
     fr = next(ds.frames())
-    on = PatchVoteEstimator.load(with_head, config=EstimatorConfig(votes=VoteConfig(objectness=True)))
-    off = PatchVoteEstimator.load(with_head)  # off by default
+    on = PatchVoteEstimator.load(with_head)  # on by default
+    off = PatchVoteEstimator.load(with_head, config=EstimatorConfig(votes=VoteConfig(objectness=False)))
     (scene,) = open_mask_source("none", ds).masks(fr, [1])  # the part's two instances among distractors
     cloud = target_cloud(fr.depth, fr.K, scene.mask, None)
     p_on, _, w_on = on.vote(1, cloud, whole_scene=True)
@@ -90,6 +90,22 @@ def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_
     # with it, its objectness over that of the m most object-like patches: at most 1, and varying
     assert (per_patch_on <= 1 + 1e-9).all() and (per_patch_on > 0).all() and per_patch_on.std() > 0.01
     assert (per_patch_on > 1 - 1e-9).any() and (per_patch_on < 0.5).any()  # the distractors' patches
+
+
+def test_trained_head_records_its_training_and_goes_stale_with_the_weights(with_head, tmp_path):
+    from patchvote.objectness import trained_head
+
+    head = trained_head(with_head / "obj_000001")
+    assert head["steps"] > 0 and 30 < head["seconds"] < 120 and 0.5 < head["auroc"] <= 1
+    shutil.copytree(with_head / "obj_000001", tmp_path / "obj_000001")
+    weights = tmp_path / "obj_000001" / "weights.safetensors"
+    state = load_file(str(weights))
+    key = next(iter(state))
+    state[key] = state[key] + 1e-3
+    save_file(state, str(weights), metadata={"format_version": "1"})
+    assert trained_head(tmp_path / "obj_000001") is None  # other weights: a head to train again
+    (tmp_path / "obj_000001" / FILE).unlink()
+    assert trained_head(tmp_path / "obj_000001") is None
 
 
 def test_a_head_of_other_network_weights_is_refused(with_head, tmp_path):

@@ -12,7 +12,7 @@ from patchvote.config import Config
 from patchvote.errors import ConfigError
 
 __all__ = ["RUNS", "DATASET_TITLES", "METHODS", "BASELINES", "LM_MIN_VISIB", "BIN_INSTANCES", "K_SWEEP", "PAPER_TABLE4",
-           "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "BenchConfig", "say", "training_record", "config_hash"]
+           "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "TINY_OBJECTNESS_MINUTES", "BenchConfig", "say", "training_record", "config_hash"]
 
 # What is estimated: (name, dataset, masks); "merged" = one mask per object and image; "predicted" =
 # the segmenter's masks (only with --segmenter).
@@ -62,6 +62,7 @@ TINY_TRAIN = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours
                   net={"backbone": (16, 32), "head": (64, 32)},
                   data={"views": 8, "distance_mm": (500.0, 700.0)},
                   train={"epochs": 1, "lr_steps": (100,)})
+TINY_OBJECTNESS_MINUTES = 0.05  # and its objectness head's training budget
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,8 @@ class BenchConfig:
     configured k with ``tiny``); tiny: the tiny training configuration
     (TINY_TRAIN); segmenter: a Mask R-CNN checkpoint folder, or 'train' to train one (see
     patchvote.bench.segmentation), whose masks the ``lmo-predicted`` run uses (None: no such run);
-    segmenter_minutes: the training budget of 'train'; results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
+    segmenter_minutes: the training budget of 'train'; objectness_minutes: each 3DPVNet checkpoint's
+    objectness head's (``patchvote objectness``; the whole-scene run weights its votes by it); results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
     ``lmo`` layout (None: MODELS/../test/000002/scene_gt.json when it exists); workers: estimation
     processes; seed: data seed.
     """
@@ -101,6 +103,7 @@ class BenchConfig:
     segmenter: str | None = None
     segmenter_minutes: float = 60.0
     settings: tuple[str, ...] = ()
+    objectness_minutes: float = 3.0
 
     def check(self) -> None:
         if self.frames < 1:
@@ -116,6 +119,8 @@ class BenchConfig:
                               "(no config.json); or pass 'train'")
         if self.segmenter_minutes <= 0:
             raise ConfigError(f"bench: --segmenter-minutes must be > 0, got {self.segmenter_minutes}")
+        if self.objectness_minutes <= 0:
+            raise ConfigError(f"bench: --objectness-minutes must be > 0, got {self.objectness_minutes}")
         if self.workers < 1:
             raise ConfigError(f"bench: --workers must be >= 1, got {self.workers}")
 

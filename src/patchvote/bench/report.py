@@ -350,14 +350,19 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         lines += [f"3DPVNet training: {tr['epochs']} epochs per object, {np.mean(secs) / 60:.1f} min per object on average "
                   f"(from the CAD model alone, {results['config']['workers']} at a time, one thread each). Validation: the "
                   "votes of patches cut from held-out rendered noisy views, within 15° and 0.1·d of the truth: each "
-                  "patch's most confident hypothesis, and whether any of its hypotheses is.", "",
-                  "| object | training min | validation votes within 15° & 0.1·d | any hypothesis | median rotation error |",
-                  "|---|---|---|---|---|"]
+                  "patch's most confident hypothesis, and whether any of its hypotheses is. Objectness: the head that "
+                  "weights each patch's votes in the whole scene (`patchvote objectness`, trained after the network on "
+                  "rendered scenes of the object among clutter shapes), its AUROC on 8 held-out scenes.", "",
+                  "| object | training min | validation votes within 15° & 0.1·d | any hypothesis | median rotation error "
+                  "| objectness: min, scenes, AUROC |",
+                  "|---|---|---|---|---|---|"]
         for o, t in tr["main"].items():
-            v = t.get("validation") or {}
+            v, h = t.get("validation") or {}, t.get("objectness") or {}
             minutes = "-" if t["seconds"] is None else f"{t['seconds'] / 60:.1f}"
+            head = (f"{h['seconds'] / 60:.1f}, {h['steps']}, {h['auroc']:.3f}" if h.get("steps") is not None
+                    else f"-, -, {h['auroc']:.3f}" if h.get("auroc") is not None else "-")
             lines.append(f"| {o} | {minutes} | {_pct(v.get('within_15deg_0.1d'))} % | "
-                         f"{_pct(v.get('any_within_15deg_0.1d'))} % | {v.get('rot_median_deg', float('nan')):.0f}° |")
+                         f"{_pct(v.get('any_within_15deg_0.1d'))} % | {v.get('rot_median_deg', float('nan')):.0f}° | {head} |")
         lines += [""]
     abl = results.get("ablations")
     if abl:

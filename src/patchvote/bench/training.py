@@ -10,7 +10,7 @@ from patchvote.bop import io
 from patchvote.config import Config
 from patchvote.errors import ConfigError
 
-__all__ = ["train_config", "ablation_configs", "train_seconds", "ensure_trained", "last_validation"]
+__all__ = ["train_config", "ablation_configs", "train_seconds", "ensure_trained", "ensure_objectness", "last_validation"]
 
 
 def train_config(cfg: BenchConfig) -> Config:
@@ -85,6 +85,35 @@ def ensure_trained(models: Path, obj_ids: tuple[int, ...], roots: dict[Path, Con
                             "seconds": train_seconds(checkpoint_dir(root, o)), "reused": reused[root, o],
                             "validation": last_validation(checkpoint_dir(root, o))} for o in obj_ids}
             for root, tcfg in roots.items()}
+
+
+def _objectness_one(folder: str, minutes: float) -> None:
+    """In a worker: one checkpoint's objectness head (patchvote.objectness.train_objectness)."""
+    from patchvote.objectness import train_objectness
+    from patchvote.workers import die_with_parent, use_threads
+
+    die_with_parent()
+    use_threads(1)
+    train_objectness(folder, minutes, progress=False)
+
+
+def ensure_objectness(trained: dict, minutes: float, workers: int = 1) -> None:
+    """Give each checkpoint of ``trained`` (``ensure_trained``'s obj_id -> record, completed in place
+    with "objectness": {"steps", "seconds", "auroc", "reused"}) its objectness head
+    (patchvote.objectness, ``minutes`` of training each), unless it has one trained on its weights;
+    ``workers`` at a time, in processes of one torch thread each, as the estimation's."""
+    import multiprocessing as mp
+
+    from patchvote.objectness import trained_head
+
+    todo = [o for o, t in trained.items() if trained_head(t["folder"]) is None]
+    for o in trained:
+        say(f"objectness obj {o}: " + (f"{minutes:g} min into " if o in todo else "reusing ") + trained[o]["folder"])
+    if todo:
+        with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+            pool.starmap(_objectness_one, [(trained[o]["folder"], minutes) for o in todo])
+    for o, t in trained.items():
+        t["objectness"] = {**trained_head(t["folder"]), "reused": o not in todo}
 
 
 def last_validation(folder: Path) -> dict:
