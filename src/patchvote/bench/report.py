@@ -140,7 +140,7 @@ def format_score_table(results: dict, markdown: bool = False) -> str:
 def _whole_scene_words(results: dict) -> str:
     """Each method's accuracy in the whole scene as a share of its accuracy with GT masks, "" without the run."""
     whole, gt = results["results"].get("lmo-whole", {}), results["results"].get("lmo", {})
-    parts = [f"{m} {100 * s['add'] / gt[m]['add']:.0f} % ({_pct(s['add'])} against {_pct(gt[m]['add'])})"
+    parts = [f"{m} {100 * s['add'] / gt[m]['add']:.1f} % ({_pct(s['add'])} against {_pct(gt[m]['add'])})"
              for m, s in whole.items() if gt.get(m, {}).get("add")]
     return ("Without masks (`lmo-whole`: each object searched for in the whole frame, `--masks none`), each method's "
             "ADD(-S) accuracy as a share of its own with ground-truth masks on the same frames (`lmo`): "
