@@ -77,6 +77,16 @@ def test_pyramid_has_strides_8_to_64(variant):
         assert body._blocks[tap + 1]._depthwise_conv.stride == [2, 2]
 
 
+def test_a_missing_weights_package_is_named(monkeypatch):
+    from patchvote.segment.efficientnet import Variant
+
+    monkeypatch.setitem(VARIANTS, "efficientnet_lite9", Variant("efficientnet-lite9", (), "efficientnet-lite9-pytorch-model",
+                                                               "EfficientnetLite9ModelFile"))
+    with pytest.raises(CheckpointError, match=r"efficientnet-lite9: the package efficientnet-lite9-pytorch-model is not "
+                                              r"installed \(pip install efficientnet-lite9-pytorch-model\)"):
+        imagenet_weights_file("efficientnet_lite9")
+
+
 def test_lite2_weights_load_key_for_key():
     state = torch.load(imagenet_weights_file("efficientnet_lite2"), map_location="cpu", weights_only=True)
     backbone = EfficientNetLiteFPN(3, frozen_bn=True, trainable_stages=3, variant="efficientnet_lite2")
