@@ -17,7 +17,8 @@ Stages, each reused when its output is present and complete, so a killed run res
    own list is kept as ``test_targets_all.json``.
 2. Training (``OUT/checkpoints/CONFIG_HASH/obj_XXXXXX``): 3DPVNet per object, resumed or reused,
    ``workers`` objects at a time, then each one's objectness head (``objectness_minutes``; reused
-   when it fits the network's weights), which weights the votes in the whole scene; with ``segmenter``, the Mask R-CNN of the ``lmo-predicted`` run
+   when it fits the network's weights), which weights the votes in the whole scene; with
+   ``segmenter``, the Mask R-CNN of the ``lmo-predicted`` run
    (:mod:`patchvote.bench.segmentation`) and its masks of the ``lmo`` frames.
 3. Estimation (``OUT/results/RUN/METHOD-HASH/METHOD_DATASET-test.csv``, GT visible masks but for
    ``bin-merged``, ``lmo-predicted`` and ``lmo-whole``, where each object is searched for in the whole
