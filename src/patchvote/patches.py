@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from patchvote.config import PatchConfig
 from patchvote.geometry.lrf import local_frames
-from patchvote.geometry.sampling import farthest_point_sampling
+from patchvote.geometry.sampling import farthest_point_sampling, voxel_cells
 
 __all__ = ["Patches", "cut_patches", "ball_samples", "occupied_voxels", "PCA_POINTS"]
 
@@ -82,7 +82,7 @@ def ball_samples(points: np.ndarray, centres: np.ndarray, r: float, limit: int,
 def occupied_voxels(points: np.ndarray, size: float) -> int:
     """How much surface a cloud shows, independent of its density: the number of cubic voxels of
     edge ``size`` mm holding at least one of ``points`` (N, 3) mm."""
-    return len(np.unique(np.floor(points / size).astype(np.int64), axis=0))
+    return voxel_cells(points, size)[1]
 
 
 def cut_patches(points: np.ndarray, diameter: float, cfg: PatchConfig, rng: np.random.Generator,

@@ -1,10 +1,11 @@
-"""Point sampling: farthest point sampling and normals (Open3D). Points are (N, 3) mm."""
+"""Point sampling: farthest point sampling, voxels and normals (Open3D). Points are (N, 3) mm."""
 from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
-__all__ = ["farthest_point_sampling", "estimate_normals"]
+__all__ = ["farthest_point_sampling", "voxel_cells", "estimate_normals"]
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -21,13 +22,23 @@ def farthest_point_sampling(points: np.ndarray, m: int, start: int = 0) -> np.nd
     if m >= n:
         return np.arange(n)
     sampled = np.asarray(_cloud(points).farthest_point_down_sample(m, start).points)
-    # Open3D returns coordinates, exact copies of cloud points: each one's nearest cloud point is its
-    # index, the argmin over the cloud of |p|^2 / 2 - s.p (centred, blocks of 2^22 distances).
-    mean = points.mean(axis=0)
-    p, s = points - mean, sampled - mean
-    half = 0.5 * (p * p).sum(axis=1)
-    rows = max(1, (1 << 22) // n)
-    return np.concatenate([np.argmin(half - s[i:i + rows] @ p.T, axis=1) for i in range(0, m, rows)]).astype(np.int64)
+    # Open3D returns coordinates, exact copies of cloud points: each one's nearest cloud point is its index.
+    return np.sort(cKDTree(points).query(sampled)[1]).astype(np.int64)
+
+
+def voxel_cells(points: np.ndarray, size: float) -> tuple[np.ndarray, int]:
+    """The cubic voxels of edge ``size`` mm that ``points`` (N, 3) mm occupy, numbered in the
+    lexicographic order of their integer coordinates (``np.unique(..., axis=0)``'s order). Returns:
+    each point's voxel (N,) int64, and the number of occupied voxels."""
+    cell = np.floor(np.asarray(points, dtype=np.float64) / size).astype(np.int64)
+    if not len(cell):
+        return np.zeros(0, np.int64), 0
+    cell -= cell.min(axis=0)
+    span = cell.max(axis=0) + 1
+    # One integer per voxel, ordered as its coordinates (x, then y, then z): a 1-D unique, not a row sort.
+    key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
+    keys, inverse = np.unique(key, return_inverse=True)
+    return inverse.reshape(-1).astype(np.int64), len(keys)
 
 
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int = 30, camera: np.ndarray | None = None) -> np.ndarray:

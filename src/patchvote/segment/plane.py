@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.geometry.camera import check_K, pixel_rays
+from patchvote.geometry.sampling import voxel_cells
 
 __all__ = ["PlaneParams", "PlaneSegmentation", "NoPlaneError", "segment_plane", "expected_instances"]
 
@@ -212,11 +213,9 @@ def _clusters(p: np.ndarray, tol: float, fpx: float) -> np.ndarray:
     """Euclidean clustering of points p (N, 3) mm: labels (N,) of the connected components of the
     graph linking points closer than ``tol`` (at least 3 pixels' footprint, 3 z / fpx), computed on a
     voxel grid of half the tolerance."""
-    cell = np.floor(p / (tol / 2)).astype(np.int64)
-    keys, inverse = np.unique(cell, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    inverse, cells = voxel_cells(p, tol / 2)
     counts = np.bincount(inverse)
-    centres = np.zeros((len(keys), 3))
+    centres = np.zeros((cells, 3))
     np.add.at(centres, inverse, p)
     centres /= counts[:, None]
     # At a distance the sensor's points lie farther apart than a small part's tolerance (a pixel spans
@@ -225,7 +224,7 @@ def _clusters(p: np.ndarray, tol: float, fpx: float) -> np.ndarray:
     pairs = cKDTree(centres).query_pairs(float(reach.max()), output_type="ndarray")
     gap = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
     pairs = pairs[gap < np.minimum(reach[pairs[:, 0]], reach[pairs[:, 1]])]
-    graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(keys), len(keys)))
+    graph = sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(cells, cells))
     return connected_components(graph, directed=False)[1][inverse]
 
 
