@@ -43,7 +43,7 @@ class ClusterConfig:
     tau_t: float = 0.1
     tau_R: float = 15.0
     delta: float = 1.0
-    min_votes: float = 0.25
+    min_votes: float = 1.0
     shift_steps: int = 3
 
     def __post_init__(self):
