@@ -7,7 +7,8 @@ by these named stages, run in this order, each switched and set by its section o
     coarse      a short ICP (one stage at 0.1 D) of each, scored
     symmetries  the model's near-symmetries of each instance's best hypothesis, each one more
     refine      the full ICP of each instance's best hypothesis and its alternatives, scored
-    search      a local search around the refined poses of a segment whose best pose scores low
+    search      a local search around the refined poses of a place whose best pose scores low (a whole
+                scene's; a mask's segment too with ``search.masks``)
     select      the best poses of distinct instances, at most the segment's expected count
 
 A whole scene (``Segment.whole_scene``: no mask, the object searched for everywhere) is first split into
@@ -238,9 +239,11 @@ class SearchConfig:
     """A local search for the basins ICP alone does not reach: while the best refined pose of a segment
     of one expected instance scores below ``below``, for at most ``rounds`` rounds, the ``refine.poses``
     best poses so far get ``starts`` more full ICPs each, from the pose moved by a random rotation of
-    RMS ``angle`` degrees about the segment points it explains and a random shift of RMS ``shift`` x D."""
+    RMS ``angle`` degrees about the segment points it explains and a random shift of RMS ``shift`` x D.
+    It searches a whole scene's places; a mask's segment only with ``masks``."""
 
     enabled: bool = True
+    masks: bool = False
     below: float = 0.85
     rounds: int = 2
     starts: int = 16
@@ -288,7 +291,8 @@ class Backend:
         its places, and 'places')."""
         timings = {} if timings is None else timings
         if not segment.whole_scene:
-            return self.stages(model, hyps, segment, timings)
+            names = STAGES if self.config.search.masks else tuple(n for n in STAGES if n != "search")
+            return self.stages(model, hyps, segment, timings, names)
         start = time.perf_counter()
         places = self.places(model, hyps, segment)
         timings["places"] = time.perf_counter() - start

@@ -303,13 +303,18 @@ def test_the_search_recovers_a_pose_icp_alone_does_not(estimator):
 
 def test_every_stage_can_be_switched_off_and_is_traced(estimator, part_scenes):
     """Each back-end stage switched off is neither run nor timed; the trace hook sees the stages that ran,
-    in order; the last one's output is what the estimator returns."""
+    in order; the last one's output is what the estimator returns. A mask's segment is searched only with
+    ``search.masks``."""
     import dataclasses
 
     fr, inst = next(_visible(BopDataset(part_scenes)))
+    seen = []
+    est = PatchVoteEstimator(estimator.objects, estimator.config, trace=lambda stage, hyps, seg: seen.append(stage))
+    [e] = est.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])
+    assert seen == [s for s in STAGES if s != "search"] and "search" not in e.timings
+    searched = dataclasses.replace(estimator.config, search=dataclasses.replace(estimator.config.search, masks=True))
     for off in ("rank", "coarse", "symmetries", "refine", "search"):
-        cfg = estimator.config
-        cfg = dataclasses.replace(cfg, **{off: dataclasses.replace(getattr(cfg, off), enabled=False)})
+        cfg = dataclasses.replace(searched, **{off: dataclasses.replace(getattr(searched, off), enabled=False)})
         seen = []
         est = PatchVoteEstimator(estimator.objects, cfg, trace=lambda stage, hyps, seg: seen.append((stage, hyps)))
         [e] = est.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])
