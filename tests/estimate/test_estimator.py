@@ -36,7 +36,8 @@ def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
         if est:
             e = add_or_adi(est[0].R, est[0].t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False)
             right += e < 0.1 * d
-            assert set(est[0].timings) == {"patches", "network", "clustering", *STAGES, "cloud"}
+            # a mask's segment is not searched (``search.masks``)
+            assert set(est[0].timings) == {"patches", "network", "clustering", *STAGES, "cloud"} - {"search"}
             assert 0 <= est[0].score <= 1
     assert total >= 6
     # this small, mostly flat part trained for a few minutes: well above chance (which is ~0), not the
