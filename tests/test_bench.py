@@ -163,6 +163,27 @@ def test_a_noise_preset_retuned_under_its_name_names_another_training(monkeypatc
     assert training_record(cfg)["noise_model"]["sigma0_mm"] == 1.0
 
 
+def test_a_classic_baselines_results_do_not_depend_on_the_back_ends_stages(monkeypatch):
+    """Changing a back-end stage re-estimates the methods that run it, not the classic PPF and FPFH;
+    the score's settings concern them all."""
+    from patchvote import runner
+    from patchvote.bench.evaluation import method_hash
+
+    methods = ("ppf", "ppf-backend", "fpfh", "fpfh-backend")
+    before = {m: method_hash(m, None) for m in methods}
+    real = runner.method_config
+
+    def changed(section, **values):
+        monkeypatch.setattr(runner, "method_config", lambda m, s=(): dataclasses.replace(
+            real(m, s), **{section: dataclasses.replace(getattr(real(m, s), section), **values)}))
+        return {m: method_hash(m, None) for m in methods}
+
+    search = changed("search", rounds=5)
+    assert [search[m] == before[m] for m in methods] == [True, False, True, False]
+    score = changed("verify", enabled=False)
+    assert all(score[m] != before[m] for m in methods)
+
+
 def test_ablation_configs():
     base = Config.preset("fast")
     variants, sweep = bench.ablation_configs(base, (0, 4, 12))
