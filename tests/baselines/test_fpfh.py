@@ -75,3 +75,14 @@ def test_seeded_ransac_is_reproducible(block):
     depth, cloud = render_cloud(mesh, [pose((-70, 40, 10), (20, 20, 1000))])
     first, second = (est.estimate(depth, K, [Target(BLOCK_ID, cloud=cloud)])[0].T_m2c for _ in range(2))
     np.testing.assert_allclose(first, second, rtol=0, atol=1e-9)  # up to ICP float summation order
+
+
+def test_through_the_back_end_a_masks_segment_is_searched(block_models):
+    """RANSAC's poses are rough: 'fpfh-backend' runs the local search on a mask's segment (D48)."""
+    est = FPFHEstimator.from_models(block_models[0], None, CONFIG, backend=True)
+    mesh, d = block_models[1], block_models[2]
+    T = pose((30, -50, 20), (40, -30, 800))
+    depth, cloud = render_cloud(mesh, [T])
+    poses = est.estimate(depth, K, [Target(BLOCK_ID, cloud=cloud)])
+    assert len(poses) == 1 and add(poses[0].T_m2c, T, mesh) < 0.1 * d
+    assert "search" in poses[0].timings

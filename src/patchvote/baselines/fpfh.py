@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +23,7 @@ from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals
 from patchvote.geometry.se3 import invert, transform_points
-from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, Segment
+from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, SearchConfig, Segment
 from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["FPFHConfig", "FPFHEstimator"]
@@ -45,6 +45,7 @@ class FPFHConfig(BackendConfig):
     confidence: RANSAC stopping; inlier_distance: scene points closer than this / d to a found
     instance are removed before looking for the next; min_points: fewer remaining sampled scene
     points end the search; dense_points, seed: the model's surface sampling and the RANSAC seed.
+    search: the back-end's local search runs on a mask's segment too (RANSAC's poses need it, D48).
     """
 
     voxel: float = 0.05
@@ -62,6 +63,7 @@ class FPFHConfig(BackendConfig):
     min_points: int = 20
     dense_points: int = 20000
     seed: int = 0
+    search: SearchConfig = field(default_factory=lambda: SearchConfig(masks=True))
 
     def __post_init__(self) -> None:
         validate(self)
