@@ -262,9 +262,6 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--upright", type=float, default=0.0,
                    help="share of the objects standing as their model frame has them, z up, instead of in a "
                         "stable pose (LineMOD's models stand so; default 0)")
-    p.add_argument("--decoys", type=float, default=0.0,
-                   help="with --clutter desk, share of the distractors painted in the colours of one of the "
-                        "objects, so that colour alone does not tell an object (default 0)")
     p.add_argument("--layout", nargs="+", default=["random"], metavar=("random|lmo-gt", "FILE"),
                    help="'random', or 'lmo-gt FILE' to take the poses of a BOP scene_gt.json")
     p.add_argument("--seed", type=int, default=0)
@@ -283,7 +280,6 @@ def _run_synth(args) -> int:
                       instances=args.instances, distractors=args.distractors, noise=args.noise, layout=layout,
                       randomise_appearance=args.randomise_appearance, clutter=args.clutter, lighting=args.lighting,
                       elevation_deg=tuple(args.elevation), packing=args.packing, upright=args.upright,
-                      decoys=args.decoys,
                       layout_file=rest[0] if rest else None, camera=args.camera, seed=args.seed, overwrite=args.overwrite)
     print(generate_dataset(args.models, args.out, cfg))
     return 0

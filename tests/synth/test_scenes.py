@@ -14,7 +14,7 @@ from patchvote.geometry.camera import pixel_rays
 from patchvote.geometry.se3 import transform_points
 from patchvote.synth import scenes
 from patchvote.synth.noise import DepthNoise
-from patchvote.synth.objects import demo_objects, write_demo_models
+from patchvote.synth.objects import write_demo_models
 from patchvote.synth.render import Renderer
 from patchvote.synth.scenes import SynthConfig, generate_dataset, visib_mask
 
@@ -249,29 +249,6 @@ def test_desk_distractors_are_varied_and_patterned(models, small_camera, tmp_pat
     assert np.median(desk) > 1.5 * np.median(plain) and np.mean(desk > np.percentile(plain, 95)) > 0.5
 
 
-def test_decoys_wear_the_objects_colours_on_the_same_geometry(models, small_camera):
-    """A decoy's pixels take one part's colour (the demo parts have one each); without decoys the
-    distractors' colours are their own."""
-    chroma = np.array([m.vertex_colors[0] / m.vertex_colors[0].sum() for m in demo_objects().values()])
-
-    def distractors(decoys):  # per visible distractor: its median pixel's chromaticity distance to the nearest part's
-        cfg = SynthConfig(scenes=1, images=2, distractors=20, noise="none", camera=small_camera, seed=2, clutter="desk", decoys=decoys)
-        views = list(scenes.render_views(models, cfg))
-        out = []
-        for v in views:
-            for i, p in enumerate(v.placements):
-                px = v.rgb[v.visible == i].astype(float)
-                if not p.gt and len(px) >= 40:
-                    c = px / np.maximum(px.sum(1, keepdims=True), 1)
-                    out.append(np.median(np.abs(c[:, None] - chroma[None]).max(2).min(1)))
-        return views, np.array(out)
-
-    (plain, own), (decoyed, worn) = distractors(0.0), distractors(1.0)
-    assert len(own) == len(worn) >= 20
-    assert all(np.array_equal(a.depth, b.depth) and np.array_equal(a.visible, b.visible) for a, b in zip(plain, decoyed))
-    assert worn.max() < 0.04 and np.mean(own > 0.06) > 0.3
-
-
 def test_a_record_without_a_newer_field_means_its_default(models, tmp_path):
     cfg = SynthConfig(scenes=2, seed=4)
     record = scenes._config_json(cfg, models)
@@ -350,8 +327,6 @@ def test_cli_errors(models, tmp_path, capsys):
         (["--models", str(models), "--layout", "lmo-gt"], "--layout expects 'random' or 'lmo-gt FILE'"),
         (["--models", str(models), "--upright", "1.5"], r"--upright must lie in \[0, 1\], got 1.5"),
         (["--models", str(models), "--packing", "0"], "--packing must be > 0, got 0.0"),
-        (["--models", str(models), "--decoys", "1.5"], r"--decoys must lie in \[0, 1\], got 1.5"),
-        (["--models", str(models), "--decoys", "0.5"], "--decoys paints the desk's distractors; it needs --clutter desk"),
         (["--models", str(models), "--elevation", "60", "10"], r"elevation range must lie in \(0, 90\]"),
         (["--models", str(models), "--layout", "lmo-gt", str(tmp_path / "gt.json")], r"gt\.json.*not found"),
     ]

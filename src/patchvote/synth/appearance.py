@@ -39,12 +39,11 @@ def _patterns(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
 
 
 def dead_leaves(base: np.ndarray, rng: np.random.Generator, count: int, radius_px: tuple[float, float],
-                cover: float = 1.0, palette: np.ndarray | None = None) -> np.ndarray:
+                cover: float = 1.0) -> np.ndarray:
     """``base`` (H, W, 3) float in [0, 1] with ``count`` discs, ellipses and rotated rectangles painted
-    over it back to front, radii drawn with density r^-3 in ``radius_px``, muted colours (or colours
-    drawn from the rows of ``palette`` (N, 3) in [0, 1]), each flat or, one in two, patterned (see
-    ``_patterns``); ``cover``: the share of shapes painted (< 1 leaves more of the base).
-    Returns: (H, W, 3) float32."""
+    over it back to front, radii drawn with density r^-3 in ``radius_px``, muted colours, each flat or,
+    one in two, patterned (see ``_patterns``); ``cover``: the share of shapes painted (< 1 leaves more
+    of the base). Returns: (H, W, 3) float32."""
     h, w = base.shape[:2]
     ids = np.full((h, w), -1, np.int32)
     r0, r1 = (float(r) ** -2 for r in radius_px)
@@ -62,12 +61,9 @@ def dead_leaves(base: np.ndarray, rng: np.random.Generator, count: int, radius_p
         else:
             box = cv2.boxPoints(((c[0], c[1]), (2 * axes[0], 2 * axes[1]), angle))
             cv2.fillPoly(ids, [np.round(box).astype(np.int32)], i)
-    if palette is None:
-        colours = rng.uniform(0.03, 0.97, (count, 3)).astype(np.float32)
-        mean = colours.mean(1, keepdims=True)  # many muted colours and greys: papers, plastics, metals
-        colours = mean + (colours - mean) * (rng.random((count, 1)) ** 2).astype(np.float32)
-    else:
-        colours = np.asarray(palette, np.float32)[rng.integers(0, len(palette), count)]
+    colours = rng.uniform(0.03, 0.97, (count, 3)).astype(np.float32)
+    mean = colours.mean(1, keepdims=True)  # many muted colours and greys: papers, plastics, metals
+    colours = mean + (colours - mean) * (rng.random((count, 1)) ** 2).astype(np.float32)
     pattern = np.where(rng.random(count) < 0.5, rng.integers(0, 3, count), 3)
     strength = rng.uniform(0.3, 1.0, count).astype(np.float32)
     fields = _patterns((h, w), rng)

@@ -71,8 +71,6 @@ class SynthConfig:
     objects first, closer together the smaller it is (see ``_place``), then the distractors around
     them, as LM-O's objects crowd its board. upright: the share of a random layout's objects standing
     as their model frame has them, z up (LineMOD's objects stand so), instead of in a stable pose.
-    decoys: with the desk's clutter, the share of distractors painted with the colours of one of the
-    objects (dead leaves drawn from its vertex colours), so that colour alone does not tell an object.
     """
 
     scenes: int = 1
@@ -94,7 +92,6 @@ class SynthConfig:
     lighting: str = "lambert"
     packing: float | None = None
     upright: float = 0.0
-    decoys: float = 0.0
     overwrite: bool = False
 
     def check(self) -> None:
@@ -110,10 +107,6 @@ class SynthConfig:
             raise ConfigError(f"synth: --lighting must be 'lambert' or 'shadows', got '{self.lighting}'")
         if not 0.0 <= self.upright <= 1.0:
             raise ConfigError(f"synth: --upright must lie in [0, 1], got {self.upright}")
-        if not 0.0 <= self.decoys <= 1.0:
-            raise ConfigError(f"synth: --decoys must lie in [0, 1], got {self.decoys}")
-        if self.decoys > 0 and self.clutter != "desk":
-            raise ConfigError("synth: --decoys paints the desk's distractors; it needs --clutter desk")
         if self.packing is not None and not self.packing > 0:
             raise ConfigError(f"synth: --packing must be > 0, got {self.packing}")
         if self.layout not in ("random", "lmo-gt"):
@@ -478,8 +471,6 @@ class _Generator:
             patterned = np.array([not p.gt and rng.random() < 0.7 for p in placements] + [False])
             seen = obj & ~on_table & patterned[r.visible]
             albedo[seen] = appearance.dead_leaves(albedo, rng, 1500, (3.0, 80.0))[seen]
-            if self.cfg.decoys > 0:
-                self._paint_decoys(albedo, np.where(on_table, -1, r.visible), placements, rng)
         light_w = np.array([*rng.normal(0, 0.5, 2), 1.0])
         light_w /= np.linalg.norm(light_w)
         light = T_w2c[:3, :3] @ light_w
@@ -499,24 +490,6 @@ class _Generator:
         np.copyto(rgb, background, where=(depth == 0)[..., None])
         rgb = appearance.finish_rgb(rgb, rng)
         return rgb, depth.astype(np.float32), r
-
-    def _paint_decoys(self, albedo: np.ndarray, surface: np.ndarray, placements: list[Placement], rng: np.random.Generator):
-        """Paint each distractor, with probability ``cfg.decoys``, in the colours of one object: dead
-        leaves over the box of its visible pixels, drawn from that object's vertex colours. albedo
-        (H, W, 3) in [0, 1], changed in place; surface (H, W): the placement index seen, -1 none."""
-        palettes = [m.vertex_colors for m in self.meshes.values() if m.vertex_colors is not None]
-        h, w = surface.shape
-        for i, p in enumerate(placements):
-            if p.gt or not palettes or rng.random() >= self.cfg.decoys:
-                continue
-            v, u = np.nonzero(surface == i)
-            if len(u) == 0:
-                continue
-            box = np.s_[v.min():v.max() + 1, u.min():u.max() + 1]
-            count = max(20, round(1500 * (np.ptp(v) + 1) * (np.ptp(u) + 1) / (h * w)))
-            leaves = appearance.dead_leaves(albedo[box], rng, count, (3.0, 80.0), palette=palettes[rng.integers(len(palettes))])
-            mine = surface[box] == i
-            albedo[box][mine] = leaves[mine]
 
     def lamp(self, T_w2c: np.ndarray, placements: list[Placement], lamp_w: np.ndarray, depth: np.ndarray,
              normals: np.ndarray, surface: np.ndarray, penumbra_px: float, rng: np.random.Generator):
