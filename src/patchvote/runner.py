@@ -33,7 +33,7 @@ from patchvote.geometry.camera import check_K
 from patchvote.workers import die_with_parent, use_threads
 
 __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "estimate_frame",
-           "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
+           "classic_sections", "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
            "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
@@ -54,6 +54,17 @@ class MethodSpec:
     settings: tuple[str, ...] = ()
 
 
+def classic_sections(method: str) -> frozenset[str]:
+    """The back-end's sections of ``method``'s configuration that ``--set`` refuses: all of them for the
+    classic PPF and FPFH, which run none of its stages (their score takes ``verify``'s defaults), none
+    for the other methods."""
+    if method not in ("ppf", "fpfh"):
+        return frozenset()
+    from patchvote.pipeline import BackendConfig
+
+    return frozenset(f.name for f in dataclasses.fields(BackendConfig))
+
+
 def method_config(method: str, settings: tuple[str, ...] = ()):
     """The configuration tree of ``method`` with ``settings`` applied (EstimatorConfig, PPFConfig or
     FPFHConfig). Raises ConfigError for an unknown method or setting."""
@@ -66,12 +77,8 @@ def method_config(method: str, settings: tuple[str, ...] = ()):
     else:
         raise ConfigError(f"--method: expected one of {', '.join(METHODS)}, got '{method}'")
     config = apply_settings(cls(), settings)
-    if method in ("ppf", "fpfh"):
-        from patchvote.pipeline import BackendConfig
-
-        backend = {f.name for f in dataclasses.fields(BackendConfig)}
-        if any(s.partition("=")[0].strip().split(".")[0] in backend for s in settings):
-            raise ConfigError(f"--set: the classic {method} has no back-end stages; use --method {method}-backend")
+    if any(s.partition("=")[0].strip().split(".")[0] in classic_sections(method) for s in settings):
+        raise ConfigError(f"--set: the classic {method} has no back-end stages; use --method {method}-backend")
     return config
 
 

@@ -62,12 +62,9 @@ __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "PAPER_
 def _settings(method: str, settings: tuple[str, ...]) -> tuple[str, ...]:
     """Those of ``settings`` that apply to ``method``: whose first name its configuration has (the
     classic baselines have no back-end stages)."""
-    from patchvote.pipeline import BackendConfig
-    from patchvote.runner import method_config
+    from patchvote.runner import classic_sections, method_config
 
-    names = {f.name for f in dataclasses.fields(method_config(method))}
-    if method in ("ppf", "fpfh"):
-        names -= {f.name for f in dataclasses.fields(BackendConfig)}
+    names = {f.name for f in dataclasses.fields(method_config(method))} - classic_sections(method)
     return tuple(s for s in settings if s.partition("=")[0].strip().split(".")[0] in names)
 
 

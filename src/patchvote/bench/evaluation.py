@@ -23,14 +23,11 @@ def method_hash(method: str, tcfg: Config | None, settings: tuple[str, ...] = ()
     """What names a method's results in the bench's caches: the configuration it runs (``settings``
     applied; the classic PPF and FPFH run none of the back-end's stages, only its score) and, for
     3DPVNet, its training."""
-    from patchvote.pipeline import BackendConfig
-    from patchvote.runner import method_config
+    from patchvote.runner import classic_sections, method_config
 
     config = dataclasses.asdict(method_config(method, settings))
-    if method in ("ppf", "fpfh"):
-        for f in dataclasses.fields(BackendConfig):
-            if f.name != "verify":
-                config.pop(f.name)
+    for name in classic_sections(method) - {"verify"}:
+        config.pop(name)
     return config_hash({"train": training_record(tcfg), "estimator": config} if method == "3dpvnet" else config)
 
 
