@@ -394,6 +394,9 @@ def _segment(sub) -> None:
                                      "torchvision-compatible Mask R-CNN state dict (.pth/.safetensors)")
     t.add_argument("--resume", action="store_true",
                    help="continue the checkpoint in --out (mid-epoch if it was stopped; its network settings are kept)")
+    t.add_argument("--average", type=float, default=0.0,
+                   help="predict with an exponential moving average of the weights, of this decay per step "
+                        "(e.g. 0.995; default 0: the last weights)")
     t.add_argument("--seed", type=int, default=0)
     t.set_defaults(run=_segment_train)
     q = seg.add_parser("predict", help="segment a dataset's frames, writing a BOP/COCO segmentation JSON")
@@ -438,7 +441,7 @@ def _segment_train(args) -> int:
     if args.minutes is not None and args.minutes <= 0:
         raise ConfigError(f"--minutes: expected a positive number, got {args.minutes}")
     opts = TrainOptions(epochs=args.epochs, batch=args.batch, lr=args.lr, lr_steps=lr_steps, seed=args.seed,
-                        camera_effects=args.camera_effects,
+                        average=args.average, camera_effects=args.camera_effects,
                         time_limit_s=None if args.minutes is None else 60 * args.minutes)
     with _lock(args, args.out):
         state = train_segmenter(dataset, args.out, config, opts, weights=weights, resume=args.resume,

@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -97,6 +98,38 @@ def test_resume_continues_from_the_checkpoint(tiny_checkpoint, tiny_dataset, tmp
     assert any(not torch.equal(before[k], after[k]) for k in before)
     with pytest.raises(CheckpointError, match="no checkpoint"):
         train_segmenter(BopDataset(tiny_dataset), tmp_path / "none", None, TrainOptions(), resume=True)
+
+
+def test_the_checkpoint_predicts_with_the_weights_average(tiny_dataset, tmp_path):
+    config = MaskRCNNConfig("mobilenet", (1, 2, 3), **SMALL)
+    torch.manual_seed(0)
+    start = build_model(config).state_dict()
+    # one step (the time limit stops after it): the average is 0.1 of the start and 0.9 of the step's
+    # weights, the decay 0.5 ramped up to (1 + 0) / (10 + 0)
+    opts = TrainOptions(epochs=2, batch=2, average=0.5, time_limit_s=0)
+    state = train_segmenter(BopDataset(tiny_dataset), tmp_path / "one", config, opts, progress=False)
+    assert state.step == 1 and state.average == 0.5
+    own = load_file(str(tmp_path / "one" / "training.safetensors"))
+    averaged = load_file(str(tmp_path / "one" / "weights.safetensors"))
+    moved = [k for k in own if own[k].is_floating_point() and not torch.equal(own[k], start[k])]
+    assert moved
+    for k in moved:
+        torch.testing.assert_close(averaged[k], 0.1 * start[k] + 0.9 * own[k])
+    torch.testing.assert_close(load_segmenter(tmp_path / "one")[0].state_dict(), averaged)
+    # stopped after an epoch and resumed, it ends where an uninterrupted run does, average and own weights alike
+    opts = replace(opts, time_limit_s=None)
+    train_segmenter(BopDataset(tiny_dataset), tmp_path / "ck", config, replace(opts, epochs=1), progress=False)
+    resumed = train_segmenter(BopDataset(tiny_dataset), tmp_path / "ck", None, opts, resume=True, progress=False)
+    whole = train_segmenter(BopDataset(tiny_dataset), tmp_path / "whole", config, opts, progress=False)
+    assert resumed == whole and whole.step == 4
+    for name in ("weights.safetensors", "training.safetensors"):
+        torch.testing.assert_close(load_file(str(tmp_path / "ck" / name)), load_file(str(tmp_path / "whole" / name)),
+                                   rtol=0, atol=0)
+    (tmp_path / "ck" / "training.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="training.safetensors: the network's own weights not found"):
+        train_segmenter(BopDataset(tiny_dataset), tmp_path / "ck", None, replace(opts, epochs=3), resume=True)
+    with pytest.raises(ConfigError, match="average"):
+        TrainOptions(average=1.0)
 
 
 def test_half_written_checkpoint_is_detected(tiny_checkpoint, tmp_path):

@@ -42,7 +42,7 @@ from patchvote.segment.coco import Segmentation, write_segmentations
 from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, VARIANTS as EFFICIENTNETS, EfficientNetLiteFPN
 
 __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
-           "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "image_tensor", "missing_input",
+           "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "load_training_weights", "image_tensor", "missing_input",
            "frame_tensor", "predict", "predict_dataset"]
 
 BACKBONES = (*EFFICIENTNETS, "mobilenet", "resnet50")
@@ -51,6 +51,7 @@ PRETRAINED = {"imagenet": tuple(EFFICIENTNETS), "coco": ("resnet50",)}  # named 
 DEPTH_SCALE_MM = 250.0  # the depth channel: (depth - the image's median depth) / this, clipped to +-DEPTH_CLIP
 DEPTH_CLIP = 4.0
 SEGMENTER_FORMAT_VERSION = 1
+TRAINING_WEIGHTS = "training.safetensors"  # the network's own weights when weights.safetensors holds their average
 # Parameters whose shape depends on the number of classes: re-initialised when fine-tuning.
 # The light (mobilenet) model's RoI heads: box MLP width, mask-head conv channels (torchvision: 1024, 4 x 256).
 LIGHT_BOX_FEATURES = 512
@@ -107,7 +108,8 @@ class MaskRCNNConfig:
 @dataclass(frozen=True)
 class TrainState:
     """Where training stands: epochs completed, images seen of the epoch in progress (a run stopped
-    mid-epoch), optimizer steps taken, the seed and hyper-parameters."""
+    mid-epoch), optimizer steps taken, the seed and hyper-parameters; average: the decay of the weights'
+    moving average (0: none, see training.TrainOptions)."""
 
     epoch: int = 0
     epoch_images: int = 0
@@ -115,6 +117,7 @@ class TrainState:
     seed: int = 0
     lr: float = 0.0
     batch: int = 0
+    average: float = 0.0
 
 
 def _light_heads(num_classes: int, levels: int) -> dict:
@@ -244,9 +247,11 @@ def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tens
 
 
 def save_segmenter(folder: str | Path, model: MaskRCNN, config: MaskRCNNConfig, state: TrainState,
-                    optimizer: torch.optim.Optimizer | None = None) -> None:
+                    optimizer: torch.optim.Optimizer | None = None, averaged: dict[str, torch.Tensor] | None = None) -> None:
     """Write the checkpoint folder; each file atomically, config.json last. The weights and optimizer
-    files carry the step in their metadata, so a folder left half-written by a kill is detected."""
+    files carry the step in their metadata, so a folder left half-written by a kill is detected. With
+    ``averaged`` (the weights' moving average, by name) weights.safetensors holds it, the network's own
+    weights going to training.safetensors (what a resumed training continues from)."""
     folder = Path(folder)
     meta = {"format_version": str(SEGMENTER_FORMAT_VERSION), "step": str(state.step)}
     groups = None
@@ -254,6 +259,9 @@ def save_segmenter(folder: str | Path, model: MaskRCNN, config: MaskRCNNConfig, 
         tensors, groups = _optimizer_tensors(optimizer)
         io.atomic_write(folder / "optimizer.safetensors", lambda tmp: save_file(tensors, str(tmp), metadata=meta))
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if averaged is not None:
+        io.atomic_write(folder / TRAINING_WEIGHTS, lambda tmp: save_file(weights, str(tmp), metadata=meta))
+        weights = {k: v.detach().cpu().contiguous() for k, v in averaged.items()}
     io.atomic_write(folder / "weights.safetensors", lambda tmp: save_file(weights, str(tmp), metadata=meta))
     io.save_json(folder / "config.json", {"format_version": SEGMENTER_FORMAT_VERSION, "model": "maskrcnn",
                                           "config": asdict(config), "train": asdict(state), "optimizer_param_groups": groups})
@@ -318,6 +326,17 @@ def load_segmenter(folder: str | Path, with_optimizer: bool = False) -> tuple[Ma
             per_param.setdefault(int(i), {})[name] = t
         opt_state = {"state": per_param, "param_groups": data["optimizer_param_groups"]}
     return model, config, state, opt_state
+
+
+def load_training_weights(folder: str | Path, state: TrainState) -> dict[str, torch.Tensor]:
+    """The network's own weights of a checkpoint whose weights.safetensors holds their moving average
+    (training.safetensors), to resume from. Raises CheckpointError when missing or of another step."""
+    path = Path(folder) / TRAINING_WEIGHTS
+    if not path.is_file():
+        raise CheckpointError(f"{path}: the network's own weights not found; cannot resume a training with --average")
+    if _metadata(path).get("step") != str(state.step):
+        raise CheckpointError(f"{path}: written at another step than config.json says ({state.step})")
+    return load_file(str(path))
 
 
 # ------------------------------------------------------------------------------------------- inference

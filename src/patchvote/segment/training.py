@@ -5,7 +5,8 @@ least ``min_visib`` and whose visible mask has at least ``min_pixels`` pixels; i
 tight box, its label the object's class index. Augmentation: colour jitter (brightness, contrast,
 saturation), optionally camera effects (white balance, tone curve, blur or sharpening, noise, JPEG;
 ``camera_effects``) and horizontal flips, drawn from a seeded torch Generator. AdamW, linear warm-up, the
-learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping. A checkpoint is written
+learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping; optionally an exponential
+moving average of the weights, which the checkpoint then predicts with (``average``). A checkpoint is written
 (atomically) after every epoch, and when training is interrupted (Ctrl-C, SIGTERM) or reaches its time
 limit; ``resume`` continues from it, mid-epoch if need be. Every random draw of a step (augmentation,
 torchvision's box samplers) derives from (seed, step) alone, and an interruption is held back until the
@@ -33,7 +34,7 @@ from tqdm import tqdm
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, frame_tensor, initialise, load_segmenter,
-                                        save_segmenter)
+                                        load_training_weights, save_segmenter)
 
 __all__ = ["TrainOptions", "frame_targets", "camera_effects", "augment", "train_segmenter"]
 
@@ -49,7 +50,9 @@ class TrainOptions:
     3/4 of the epochs when there are at least 4, see ``steps``);
     weight_decay; warmup_steps: linear warm-up; min_visib / min_pixels: instance filter; jitter:
     colour-jitter strength in [0, 1); camera_effects: see ``camera_effects``; flip: horizontal flips;
-    seed; time_limit_s: stop (with a
+    seed; average: the decay per step of an exponential moving average of the weights, which the
+    checkpoint predicts with (0: none; the decay ramps up as (1 + step) / (10 + step) below it; a resumed
+    run keeps its checkpoint's); time_limit_s: stop (with a
     checkpoint, resumable mid-epoch) once training has run this long; the rate is then also divided
     by 10 once ``TIME_DECAY`` of it has passed, if no epoch of ``steps`` came first, so that a budget
     shorter than the epochs still ends at the low rate."""
@@ -66,11 +69,14 @@ class TrainOptions:
     camera_effects: bool = False
     flip: bool = True
     seed: int = 0
+    average: float = 0.0
     time_limit_s: float | None = None
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch < 1 or self.lr <= 0:
             raise ConfigError(f"epochs, batch and lr must be positive, got {self.epochs}, {self.batch}, {self.lr}")
+        if not 0 <= self.average < 1:
+            raise ConfigError(f"average: expected a decay in [0, 1), got {self.average}")
         if not 0 <= self.jitter < 1:
             raise ConfigError(f"jitter: expected a value in [0, 1), got {self.jitter}")
         if any(not 0 < e < self.epochs for e in self.steps):
@@ -181,6 +187,16 @@ def _optimizer(model: torch.nn.Module, opt: TrainOptions) -> torch.optim.Optimiz
     return torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=opt.lr, weight_decay=opt.weight_decay)
 
 
+@torch.no_grad()
+def _update_average(averaged: dict[str, torch.Tensor], model: torch.nn.Module, decay: float) -> None:
+    """averaged <- decay * averaged + (1 - decay) * the model's weights (floating-point entries)."""
+    for k, v in model.state_dict().items():
+        if v.is_floating_point():
+            averaged[k].mul_(decay).add_(v.detach(), alpha=1 - decay)
+        else:
+            averaged[k].copy_(v)
+
+
 def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig | None, opt: TrainOptions,
           weights: str | Path | None = None, resume: bool = False, scene_ids: list[int] | None = None,
           progress: bool = True) -> TrainState:
@@ -202,6 +218,10 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
         optimizer = _optimizer(model, opt)
         optimizer.load_state_dict(opt_state)
         state = replace(state, lr=opt.lr, batch=opt.batch)
+        averaged = None
+        if state.average:
+            averaged = {k: v.clone() for k, v in model.state_dict().items()}
+            model.load_state_dict(load_training_weights(out, state))
     else:
         if config is None:
             raise ConfigError("a network configuration is needed to start training")
@@ -209,7 +229,8 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
         model = build_model(config)
         log.info("starting from %s", initialise(model, config, weights))
         optimizer = _optimizer(model, opt)
-        state = TrainState(seed=opt.seed, lr=opt.lr, batch=opt.batch)
+        state = TrainState(seed=opt.seed, lr=opt.lr, batch=opt.batch, average=opt.average)
+        averaged = {k: v.detach().clone() for k, v in model.state_dict().items()} if opt.average else None
     class_of = {o: c for c, o in config.class_to_obj().items()}
     unknown = sorted(set(dataset.models_info) - set(class_of))
     if unknown:
@@ -255,18 +276,20 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
                     torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
                     optimizer.step()
                     state = replace(state, step=state.step + 1, epoch_images=state.epoch_images + len(idx))
+                    if averaged is not None:
+                        _update_average(averaged, model, min(state.average, state.step / (state.step + 9)))
                 running = loss.item() if running is None else 0.9 * running + 0.1 * loss.item()
                 bar.set_postfix(loss=f"{running:.3f}", mask=f"{losses['loss_mask'].item():.3f}")
                 if opt.time_limit_s is not None and time.monotonic() - start > opt.time_limit_s:
                     bar.close()
-                    save_segmenter(out, model, config, state, optimizer)
+                    save_segmenter(out, model, config, state, optimizer, averaged)
                     log.info("time limit reached in epoch %d after %d images; checkpoint %s", epoch + 1, state.epoch_images, out)
                     return state
         except KeyboardInterrupt:
             bar.close()
-            save_segmenter(out, model, config, state, optimizer)
+            save_segmenter(out, model, config, state, optimizer, averaged)
             raise
         state = replace(state, epoch=epoch + 1, epoch_images=0)
-        save_segmenter(out, model, config, state, optimizer)
+        save_segmenter(out, model, config, state, optimizer, averaged)
         log.info("epoch %d: loss %.4f, checkpoint %s", epoch + 1, running, out)
     return state
