@@ -401,7 +401,8 @@ def _segment(sub) -> None:
     t.set_defaults(run=_segment_train)
     q = seg.add_parser("predict", help="segment a dataset's frames, writing a BOP/COCO segmentation JSON")
     q.add_argument("--dataset", required=True, help="BOP dataset folder")
-    q.add_argument("--checkpoint", required=True, help="checkpoint folder of `segment train`")
+    q.add_argument("--checkpoint", required=True, nargs="+",
+                   help="checkpoint folder of `segment train`; several: their ensemble, the detections fused")
     q.add_argument("--out", required=True, help="results file to write (JSON)")
     q.add_argument("--split", default="test")
     q.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
@@ -504,7 +505,8 @@ def _add_estimate(sub) -> None:
                    help="ppf-backend, fpfh-backend: the baseline's hypotheses through 3DPVNet's back-end")
     p.add_argument("--out", required=True, help="results CSV, named METHOD_DATASET-SPLIT.csv")
     _set_arg(p)
-    p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, maskrcnn:CKPT, "
+    p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, "
+                                                 "maskrcnn:CKPT[,CKPT...] (several: their ensemble), "
                                                  "'plane' (what stands on the support plane; options below) or "
                                                  "'none' (each object searched for in the whole scene)")
     _min_score_arg(p)

@@ -10,8 +10,8 @@ from patchvote.bop.dataset import BopDataset
 from patchvote.cli import main
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.coco import mask_bbox, read_segmentations, rle_decode
-from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, build_model, load_segmenter, load_weights_file,
-                                        predict)
+from patchvote.segment.maskrcnn import (LIGHT_BOX_FEATURES, MaskRCNNConfig, Segmenter, TrainState, build_model,
+                                        fuse_detections, load_segmenter, load_weights_file, predict, save_segmenter)
 from patchvote.segment.training import TrainOptions, augment, frame_targets, train_segmenter
 
 SMALL = dict(min_size=120, max_size=160)
@@ -130,6 +130,44 @@ def test_the_checkpoint_predicts_with_the_weights_average(tiny_dataset, tmp_path
         train_segmenter(BopDataset(tiny_dataset), tmp_path / "ck", None, replace(opts, epochs=3), resume=True)
     with pytest.raises(ConfigError, match="average"):
         TrainOptions(average=1.0)
+
+
+def _box_mask(x0, y0, x1, y1):
+    m = np.zeros((40, 60), bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def test_an_ensembles_detections_are_fused():
+    a = [(1, 0.9, _box_mask(0, 0, 10, 10)), (2, 0.8, _box_mask(20, 20, 30, 30)), (1, 0.3, _box_mask(40, 0, 50, 10))]
+    b = [(1, 0.7, _box_mask(1, 0, 11, 10)),  # IoU 9/11 with a's first: the same detection
+         (2, 0.6, _box_mask(25, 20, 35, 30)),  # IoU 1/3 with a's object 2: another one
+         (1, 0.5, _box_mask(40, 0, 50, 10)), (1, 0.4, _box_mask(40, 0, 50, 10))]  # one member pairs once
+    fused = fuse_detections([a, b])
+    assert [(o, round(s, 6)) for o, s, _ in fused] == [(1, 0.8), (2, 0.4), (1, 0.4), (2, 0.3), (1, 0.2)]
+    assert fused[0][2] is a[0][2]  # the best-scored member's mask
+    assert fuse_detections([a, []]) == [(o, s / 2, m) for o, s, m in a] and fuse_detections([[], []]) == []
+
+
+def test_an_ensemble_of_one_network_twice_is_that_network(tiny_checkpoint, tiny_dataset, tmp_path, capsys):
+    frame = next(BopDataset(tiny_dataset).frames())
+    one, twice = Segmenter.load(tiny_checkpoint), Segmenter.load([tiny_checkpoint, tiny_checkpoint])
+    expected = one.detect(frame.rgb, score_threshold=0.0)
+    got = twice.detect(frame.rgb, score_threshold=0.0)
+    assert expected and [(o, s) for o, s, _ in got] == [(o, s) for o, s, _ in expected]
+    assert all(np.array_equal(m, n) for (_, _, m), (_, _, n) in zip(got, expected))
+    assert main(["segment", "predict", "--dataset", str(tiny_dataset), "--checkpoint", str(tiny_checkpoint),
+                 str(tiny_checkpoint), "--out", str(tmp_path / "dets.json"), "--score-threshold", "0"]) == 0
+    assert len(read_segmentations(tmp_path / "dets.json")) > 0
+    other = tmp_path / "other"
+    config = MaskRCNNConfig("mobilenet", (1, 2), **SMALL)
+    other.mkdir()
+    save_segmenter(other, build_model(config), config, TrainState())
+    with pytest.raises(CheckpointError, match="trained for objects \\[1, 2\\].*must agree"):
+        Segmenter.load([tiny_checkpoint, other])
+    assert main(["estimate", "--dataset", str(tiny_dataset), "--checkpoints", str(tmp_path), "--method", "ppf",
+                 "--out", str(tmp_path / "ppf_tiny-test.csv"), "--masks", f"maskrcnn:{tiny_checkpoint},{other}"]) == 2
+    assert "must agree" in capsys.readouterr().err
 
 
 def test_half_written_checkpoint_is_detected(tiny_checkpoint, tmp_path):

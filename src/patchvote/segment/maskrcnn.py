@@ -32,18 +32,18 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
-from torchvision.ops import misc as misc_ops
+from torchvision.ops import box_iou, misc as misc_ops
 from tqdm import tqdm
 
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
-from patchvote.segment.coco import Segmentation, write_segmentations
+from patchvote.segment.coco import Segmentation, mask_bbox, write_segmentations
 from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, VARIANTS as EFFICIENTNETS, EfficientNetLiteFPN
 
 __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
            "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "load_training_weights", "image_tensor", "missing_input",
-           "frame_tensor", "predict", "predict_dataset"]
+           "frame_tensor", "predict", "Segmenter", "fuse_detections", "predict_dataset"]
 
 BACKBONES = (*EFFICIENTNETS, "mobilenet", "resnet50")
 INPUTS = ("rgb", "rgbd")
@@ -401,20 +401,90 @@ def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, depth: np.
     return dets
 
 
-def predict_dataset(dataset: BopDataset, checkpoint: str | Path, out: str | Path, score_threshold: float = 0.5,
+FUSE_IOU = 0.5  # box IoU at which two members' detections of one object are the same detection
+
+
+@dataclass(frozen=True)
+class Segmenter:
+    """Mask R-CNNs trained for the same objects, one per checkpoint folder; with several, each image's
+    detections are fused (``detect``): an ensemble of trainings that differ by their seed or renders."""
+
+    folders: tuple[Path, ...]
+    models: tuple[MaskRCNN, ...]
+    configs: tuple[MaskRCNNConfig, ...]
+
+    @classmethod
+    def load(cls, folders) -> "Segmenter":
+        """Args: folders: a checkpoint folder or several. Raises CheckpointError (unreadable, or
+        members trained for other objects or inputs than the first)."""
+        folders = (Path(folders),) if isinstance(folders, (str, Path)) else tuple(Path(f) for f in folders)
+        if not folders:
+            raise CheckpointError("a segmenter needs at least one checkpoint folder")
+        loaded = [load_segmenter(f)[:2] for f in folders]
+        first = loaded[0][1]
+        for f, (_, c) in zip(folders[1:], loaded[1:]):
+            if (c.obj_ids, c.inputs) != (first.obj_ids, first.inputs):
+                raise CheckpointError(f"{f}: trained for objects {list(c.obj_ids)} on {c.inputs}, but {folders[0]} for "
+                                      f"{list(first.obj_ids)} on {first.inputs}; an ensemble's members must agree")
+        return cls(folders, tuple(m for m, _ in loaded), tuple(c for _, c in loaded))
+
+    @property
+    def config(self) -> MaskRCNNConfig:
+        """The first member's configuration (the members share objects and inputs)."""
+        return self.configs[0]
+
+    def to(self, device: str) -> "Segmenter":
+        for m in self.models:
+            m.to(device)
+        return self
+
+    def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None, score_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
+        """Segment one image (see ``predict``); several members' detections, each down to the
+        network's own 0.05, are fused by ``fuse_detections``. Returns: (obj_id, score, mask (H, W)
+        bool), best first, scores >= score_threshold."""
+        if len(self.models) == 1:
+            return predict(self.models[0], self.config, rgb, depth, score_threshold)
+        fused = fuse_detections([predict(m, c, rgb, depth, 0.0) for m, c in zip(self.models, self.configs)])
+        return [d for d in fused if d[1] >= score_threshold]
+
+
+def fuse_detections(members: list[list[tuple[int, float, np.ndarray]]]) -> list[tuple[int, float, np.ndarray]]:
+    """One image's detections by several networks, fused: paired per object, greedily from the
+    best-scored, at box IoU >= FUSE_IOU (the masks' tight boxes), at most one per member; a pair's
+    score is the mean over all members (0 for a member without one), its mask the best-scored one's.
+    Args: members: per network, (obj_id, score, mask (H, W) bool). Returns: the fused, best first."""
+    pooled = sorted(((o, s, m, i) for i, dets in enumerate(members) for o, s, m in dets), key=lambda d: -d[1])
+    boxes = torch.tensor([mask_bbox(m) for _, _, m, _ in pooled], dtype=torch.float32).reshape(-1, 4)
+    boxes[:, 2:] += boxes[:, :2]
+    iou = box_iou(boxes, boxes)
+    used, fused = [False] * len(pooled), []
+    for a, (obj, score, mask, member) in enumerate(pooled):
+        if used[a]:
+            continue
+        used[a], paired, total = True, {member}, score
+        for b in range(a + 1, len(pooled)):
+            if not used[b] and pooled[b][0] == obj and pooled[b][3] not in paired and iou[a, b] >= FUSE_IOU:
+                used[b] = True
+                paired.add(pooled[b][3])
+                total += pooled[b][1]
+        fused.append((obj, total / len(members), mask))
+    return sorted(fused, key=lambda d: -d[1])
+
+
+def predict_dataset(dataset: BopDataset, checkpoints, out: str | Path, score_threshold: float = 0.5,
                     scene_ids: list[int] | None = None, progress: bool = True) -> int:
-    """Segment every frame of ``dataset`` with the checkpoint's network and write the detections as
-    a BOP/COCO segmentation results file ``out`` (atomically; ``time``: seconds for that image).
-    Returns: the number of detections written."""
-    model, config, _, _ = load_segmenter(checkpoint)
+    """Segment every frame of ``dataset`` with the checkpoint's network (several: their ensemble, see
+    ``Segmenter``) and write the detections as a BOP/COCO segmentation results file ``out``
+    (atomically; ``time``: seconds for that image). Returns: the number of detections written."""
+    segmenter = Segmenter.load(checkpoints)
     segs = []
     frames = dataset.frames(scene_ids, load_masks=False)
     for frame in tqdm(frames, desc="segmenting", unit="image", disable=not progress):
-        missing = missing_input(frame, config)
+        missing = missing_input(frame, segmenter.config)
         if missing:
             raise BopFormatError(dataset.scene_dir(frame.scene_id), missing)
         start = time.perf_counter()
-        dets = predict(model, config, frame.rgb, frame.depth, score_threshold)
+        dets = segmenter.detect(frame.rgb, frame.depth, score_threshold)
         elapsed = time.perf_counter() - start
         segs += [Segmentation.from_mask(frame.scene_id, frame.im_id, o, s, m, elapsed) for o, s, m in dets]
     write_segmentations(out, segs)

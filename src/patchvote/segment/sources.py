@@ -2,7 +2,8 @@
 
 - ``gt``: the dataset's ground-truth ``mask_visib`` (score 1);
 - ``PATH.json``: an external segmentation results file (BOP/COCO format, see patchvote.segment.coco);
-- ``maskrcnn:CKPT``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image;
+- ``maskrcnn:CKPT[,CKPT...]``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image (several
+  checkpoints: their ensemble, maskrcnn.Segmenter);
 - ``plane`` (or ``plane:name=value,...``): class-agnostic components standing on the frame's support
   plane (patchvote.segment.plane), offered to every requested object;
 - ``none`` (or ``none:name=value,...``, the plane's options): no mask, the whole scene: every valid
@@ -19,7 +20,7 @@ import numpy as np
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import BopFormatError, ConfigError, EstimationError
 from patchvote.segment.coco import Segmentation, read_segmentations
-from patchvote.segment.maskrcnn import load_segmenter, missing_input, predict
+from patchvote.segment.maskrcnn import Segmenter, missing_input
 from patchvote.segment.plane import NoPlaneError, PlaneParams, expected_instances, segment_plane
 
 __all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "WholeScene",
@@ -138,16 +139,16 @@ class SegmentationFile(MaskSource):
 
 
 class MaskRCNNMasks(MaskSource):
-    """Our Mask R-CNN run on the frame's RGB image. Objects the checkpoint was not trained on get no
-    detection (see ``cannot``); the frame's other objects are segmented as usual."""
+    """Our Mask R-CNN run on the frame's RGB image (several checkpoints: their ensemble, see
+    maskrcnn.Segmenter). Objects the checkpoint was not trained on get no detection (see ``cannot``);
+    the frame's other objects are segmented as usual."""
 
     name = "maskrcnn"
 
-    def __init__(self, checkpoint: str | Path, score_threshold: float = 0.5, device: str = "cpu"):
-        self.checkpoint = Path(checkpoint)
-        self.model, self.config, _, _ = load_segmenter(self.checkpoint)
-        self.model.to(device)
-        self.device = device
+    def __init__(self, checkpoints, score_threshold: float = 0.5, device: str = "cpu"):
+        self.segmenter = Segmenter.load(checkpoints).to(device)
+        self.checkpoint = self.segmenter.folders[0]
+        self.config = self.segmenter.config
         self.score_threshold = score_threshold
 
     @property
@@ -166,7 +167,7 @@ class MaskRCNNMasks(MaskSource):
         missing = missing_input(frame, self.config)
         if missing:
             raise EstimationError(missing)
-        dets = predict(self.model, self.config, frame.rgb, frame.depth, self.score_threshold)
+        dets = self.segmenter.detect(frame.rgb, frame.depth, self.score_threshold)
         return _ranked([Detection(o, m, s) for o, s, m in dets if o in wanted])
 
 
@@ -274,7 +275,7 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
             raise ConfigError(f"--masks {spec}: whole must be 0, 1 or auto, got '{flag}'")
         return PlaneMasks(diameters, params, whole=None if flag == "auto" else flag == "1")
     if spec.startswith("maskrcnn:"):
-        src = MaskRCNNMasks(spec[len("maskrcnn:"):], **kw)
+        src = MaskRCNNMasks(spec[len("maskrcnn:"):].split(","), **kw)
         if dataset is not None and not set(src.obj_ids) & set(dataset.models_info):
             raise ConfigError(f"{src.checkpoint}: trained for objects {list(src.obj_ids)}, none of which is in "
                               f"{dataset.root} (objects {sorted(dataset.models_info)})")
@@ -285,4 +286,4 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
             raise ConfigError(f"--masks: segmentation file {path} not found")
         return SegmentationFile(path, **kw)
     raise ConfigError(f"--masks: expected 'gt', 'plane[:name=value,...]', 'none[:name=value,...]', "
-                      f"'maskrcnn:CHECKPOINT' or a segmentation .json file, got '{spec}'")
+                      f"'maskrcnn:CHECKPOINT[,CHECKPOINT...]' or a segmentation .json file, got '{spec}'")
