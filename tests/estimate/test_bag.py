@@ -248,7 +248,7 @@ def good_bag(frames, tmp_path_factory):
                                                   r"holds sensor_msgs/msg/Image messages, expected sensor_msgs/msg/CameraInfo"),
     ("colour as depth", ["--depth-topic", RGB], r"topic /camera/color/image_raw: message 0: field 'encoding' is 'rgb8': "
                                                 r"expected a depth image, 16UC1 \(mm\) or 32FC1 \(m\)"),
-    ("masks json", ["--masks", "segm.json"], r"--masks: expected 'plane', 'none' or 'maskrcnn:CHECKPOINT', got 'segm.json'"),
+    ("masks json", ["--masks", "segm.json"], r"--masks: expected 'plane', 'none' or 'maskrcnn:CHECKPOINT\[,CHECKPOINT\.\.\.\]', got 'segm.json'"),
     ("maskrcnn without colour", ["--masks", "maskrcnn:whatever"], r"--masks maskrcnn segments the colour images: give --rgb-topic"),
 ])
 def test_bad_arguments_are_refused_and_nothing_is_written(case, argv, message, good_bag, tiny_checkpoints, tmp_path, capsys):
