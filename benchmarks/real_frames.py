@@ -66,12 +66,14 @@ def one(name: str, dataset: Path, ckpts: str, objects: str, instances: int, mode
 
 def predicted(name: str, dataset: Path, segmenter: str, ckpts: str | None, objects: str, instances: int, work: Path,
               img: Path, models: str | None) -> list[str]:
-    """The segmenter's masks of every frame drawn over it; with checkpoints, the poses from those masks."""
-    tag = f"{name}-{Path(segmenter).name}"
+    """The segmenter's masks of every frame drawn over it (``segmenter``: a checkpoint, or several
+    separated by commas, fused); with checkpoints, the poses from those masks."""
+    members = segmenter.split(",")
+    tag = f"{name}-{'+'.join(Path(m).name for m in members)}"
     shutil.rmtree(work / tag, ignore_errors=True)
     (work / tag).mkdir(parents=True)
     segm = work / tag / "segm.json"
-    run(["segment", "predict", "--dataset", str(dataset), "--checkpoint", segmenter, "--out", str(segm)])
+    run(["segment", "predict", "--dataset", str(dataset), "--checkpoint", *members, "--out", str(segm)])
     dets = json.loads(segm.read_text())
     rows = []
     img.mkdir(parents=True, exist_ok=True)
@@ -118,7 +120,7 @@ def main() -> None:
     p.add_argument("--lm", help="checkpoints of LM objects, for lm-scene6")
     p.add_argument("--lm-objects", default="6")
     p.add_argument("--segmenter", nargs="+", default=[],
-                   help="Mask R-CNN checkpoints of LM-O objects (patchvote segment train), for lm-scene6; poses from the first's masks")
+                   help="Mask R-CNN checkpoints of LM-O objects (patchvote segment train), for lm-scene6 (A,B: their ensemble); poses from the first's masks")
     p.add_argument("--segmenter-objects", default="1,5,6,9", help="the objects estimated from its masks")
     p.add_argument("--cup-segmenter", help="a Mask R-CNN checkpoint of the IC-BIN cup: its masks of the bin frames")
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_real"))
