@@ -120,7 +120,8 @@ def main() -> None:
     p.add_argument("--lm", help="checkpoints of LM objects, for lm-scene6")
     p.add_argument("--lm-objects", default="6")
     p.add_argument("--segmenter", nargs="+", default=[],
-                   help="Mask R-CNN checkpoints of LM-O objects (patchvote segment train), for lm-scene6 (A,B: their ensemble); poses from the first's masks")
+                   help="Mask R-CNN checkpoints of LM-O objects (patchvote segment train), for lm-scene6 "
+                        "(A,B: their ensemble); poses from the first's masks")
     p.add_argument("--segmenter-objects", default="1,5,6,9", help="the objects estimated from its masks")
     p.add_argument("--cup-segmenter", help="a Mask R-CNN checkpoint of the IC-BIN cup: its masks of the bin frames")
     p.add_argument("--work", type=Path, default=Path("/tmp/patchvote_real"))

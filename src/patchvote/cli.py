@@ -675,7 +675,8 @@ def _add_estimate_bag(sub) -> None:
     p.add_argument("--objects", type=_int_list, required=True, help="object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--instances", type=int, default=1, help="instances of each object per frame (default 1)")
     p.add_argument("--masks", default="plane", help="'plane' (what stands on the support plane; options below), "
-                                                    "'none' (the whole scene) or maskrcnn:CKPT[,CKPT...] (needs --rgb-topic)")
+                                                    "'none' (the whole scene) or maskrcnn:CKPT[,CKPT...] "
+                                                    "(needs --rgb-topic; several: their ensemble)")
     p.add_argument("--out", required=True, help="output folder (poses.jsonl, run.json, bag/)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording of every frame")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -441,7 +441,8 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
 
     start = time.perf_counter()
     if not (masks_spec in ("plane", "none") or masks_spec.startswith(("plane:", "none:", "maskrcnn:"))):
-        raise ConfigError(f"--masks: expected 'plane', 'none' or 'maskrcnn:CHECKPOINT[,CHECKPOINT...]', got '{masks_spec}'")
+        raise ConfigError(f"--masks: expected 'plane', 'none' or 'maskrcnn:CHECKPOINT[,CHECKPOINT...]', "
+                          f"got '{masks_spec}'")
     if masks_spec.startswith("maskrcnn:") and not topics.rgb:
         raise ConfigError("--masks maskrcnn segments the colour images: give --rgb-topic")
     if not objects:
@@ -456,7 +457,8 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     resolved = lambda p: str(Path(p).resolve()) if Path(p).exists() else str(p)  # noqa: E731
     run = {"bag": resolved(bag), "topics": [topics.depth, topics.camera_info, topics.rgb],
            "checkpoints": resolved(checkpoints), "objects": {str(o): n for o, n in sorted(objects.items())},
-           "masks": masks_spec if not masks_spec.startswith("maskrcnn:") else "maskrcnn:" + ",".join(resolved(p) for p in masks_spec[9:].split(",")),
+           "masks": masks_spec if not masks_spec.startswith("maskrcnn:")
+           else "maskrcnn:" + ",".join(resolved(p) for p in masks_spec[9:].split(",")),
            "sync_tolerance_s": tolerance_s, "code": code_fingerprint()}
     done = _resume(jsonl, out / "run.json", run, {f.index for f in frames.frames})
     todo = [f for f in frames.frames if f.index not in done]

@@ -42,8 +42,8 @@ from patchvote.segment.coco import Segmentation, mask_bbox, write_segmentations
 from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, VARIANTS as EFFICIENTNETS, EfficientNetLiteFPN
 
 __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
-           "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "load_training_weights", "image_tensor", "missing_input",
-           "frame_tensor", "predict", "Segmenter", "fuse_detections", "predict_dataset"]
+           "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "load_training_weights",
+           "image_tensor", "missing_input", "frame_tensor", "predict", "Segmenter", "fuse_detections", "predict_dataset"]
 
 BACKBONES = (*EFFICIENTNETS, "mobilenet", "resnet50")
 INPUTS = ("rgb", "rgbd")
@@ -247,7 +247,8 @@ def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tens
 
 
 def save_segmenter(folder: str | Path, model: MaskRCNN, config: MaskRCNNConfig, state: TrainState,
-                    optimizer: torch.optim.Optimizer | None = None, averaged: dict[str, torch.Tensor] | None = None) -> None:
+                    optimizer: torch.optim.Optimizer | None = None,
+                    averaged: dict[str, torch.Tensor] | None = None) -> None:
     """Write the checkpoint folder; each file atomically, config.json last. The weights and optimizer
     files carry the step in their metadata, so a folder left half-written by a kill is detected. With
     ``averaged`` (the weights' moving average, by name) weights.safetensors holds it, the network's own
@@ -438,7 +439,8 @@ class Segmenter:
             m.to(device)
         return self
 
-    def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None, score_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
+    def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None,
+               score_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
         """Segment one image (see ``predict``); several members' detections, each down to the
         network's own 0.05, are fused by ``fuse_detections``. Returns: (obj_id, score, mask (H, W)
         bool), best first, scores >= score_threshold."""

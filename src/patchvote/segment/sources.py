@@ -2,8 +2,8 @@
 
 - ``gt``: the dataset's ground-truth ``mask_visib`` (score 1);
 - ``PATH.json``: an external segmentation results file (BOP/COCO format, see patchvote.segment.coco);
-- ``maskrcnn:CKPT[,CKPT...]``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image (several
-  checkpoints: their ensemble, maskrcnn.Segmenter);
+- ``maskrcnn:CKPT[,CKPT...]``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image
+  (several checkpoints: their ensemble, maskrcnn.Segmenter);
 - ``plane`` (or ``plane:name=value,...``): class-agnostic components standing on the frame's support
   plane (patchvote.segment.plane), offered to every requested object;
 - ``none`` (or ``none:name=value,...``, the plane's options): no mask, the whole scene: every valid
