@@ -16,7 +16,7 @@ from typing import Any
 
 from patchvote.errors import ConfigError
 
-__all__ = ["PatchConfig", "NetConfig", "DataConfig", "TrainConfig", "Config", "validate", "apply_settings"]
+__all__ = ["PatchConfig", "NetConfig", "DataConfig", "TrainConfig", "Config", "validate", "apply_settings", "setting_section"]
 
 
 def _check_value(where: str, value: Any, hint: Any) -> None:
@@ -253,6 +253,11 @@ def _parse(where: str, text: str, hint: Any) -> Any:
         except ValueError:
             raise ConfigError(f"{where}: expected {hint.__name__}, got '{text}'") from None
     return text
+
+
+def setting_section(setting: str) -> str:
+    """The first name of a ``section.key=value`` setting (its top-level section or field)."""
+    return setting.partition("=")[0].strip().split(".")[0]
 
 
 def apply_settings(config: Any, settings: list[str] | tuple[str, ...]) -> Any:

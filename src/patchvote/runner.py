@@ -26,14 +26,14 @@ from tqdm import tqdm
 
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.bop.results import ResultRow, ResultsAppender, parse_result_name
-from patchvote.config import apply_settings
+from patchvote.config import apply_settings, setting_section
 from patchvote.errors import BopFormatError, ConfigError, EstimationError, PatchvoteError
 from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
 from patchvote.workers import die_with_parent, use_threads
 
-__all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "estimate_frame",
-           "classic_sections", "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
+__all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "estimate_frame", "classic_sections",
+           "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
            "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
@@ -77,7 +77,7 @@ def method_config(method: str, settings: tuple[str, ...] = ()):
     else:
         raise ConfigError(f"--method: expected one of {', '.join(METHODS)}, got '{method}'")
     config = apply_settings(cls(), settings)
-    if any(s.partition("=")[0].strip().split(".")[0] in classic_sections(method) for s in settings):
+    if any(setting_section(s) in classic_sections(method) for s in settings):
         raise ConfigError(f"--set: the classic {method} has no back-end stages; use --method {method}-backend")
     return config
 

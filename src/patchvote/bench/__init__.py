@@ -62,10 +62,11 @@ __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "PAPER_
 def _settings(method: str, settings: tuple[str, ...]) -> tuple[str, ...]:
     """Those of ``settings`` that apply to ``method``: whose first name its configuration has (the
     classic baselines have no back-end stages)."""
+    from patchvote.config import setting_section
     from patchvote.runner import classic_sections, method_config
 
     names = {f.name for f in dataclasses.fields(method_config(method))} - classic_sections(method)
-    return tuple(s for s in settings if s.partition("=")[0].strip().split(".")[0] in names)
+    return tuple(s for s in settings if setting_section(s) in names)
 
 
 def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
