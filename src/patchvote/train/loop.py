@@ -6,6 +6,7 @@ saved, so a run killed at any point and resumed ends exactly where an uninterrup
 """
 from __future__ import annotations
 
+import atexit
 import json
 import logging
 import math
@@ -69,9 +70,13 @@ def vote_errors(P: np.ndarray, T_m2c: np.ndarray, symmetries: np.ndarray) -> tup
 
 
 def _distributed() -> tuple[int, int]:
+    """(rank, world size) under torchrun, else (0, 1). The process group lives as long as the process and
+    is destroyed at its exit, before the interpreter's finalisation (gloo's worker threads abort a process
+    that leaves it alive)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        atexit.register(dist.destroy_process_group)
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
@@ -264,8 +269,9 @@ def train(mesh_path: str | Path, obj_id: int, info: ModelInfo, out_root: str | P
     first = 0
     if resume and (folder / "resume.safetensors").exists():
         first = load_resume(folder, net, optimizer) + 1
-    # Each rank's BatchNorm statistics follow its own batches, averaged over the ranks after each epoch.
-    model = torch.nn.parallel.DistributedDataParallel(net, broadcast_buffers=False) if world > 1 else net
+    # Each rank's BatchNorm statistics follow its own batches (synchronised only at the start), averaged
+    # over the ranks after each epoch.
+    model = torch.nn.parallel.DistributedDataParallel(net, forward_sync_buffers=False) if world > 1 else net
     writer = None
     if rank == 0:
         folder.mkdir(parents=True, exist_ok=True)
