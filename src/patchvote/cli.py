@@ -563,19 +563,20 @@ def _add_estimate_frame(sub) -> None:
     p = sub.add_parser("estimate-frame", help="estimate poses in one RGB-D frame of your own camera",
                        description="One frame: depth PNG (x depth_scale = mm), camera JSON (BOP camera.json: fx, fy, "
                                    "cx, cy, width, height, depth_scale), and either one mask PNG per object (--mask, "
-                                   "non-zero = object), --masks plane --obj IDS (what stands on the support plane) or "
-                                   "--masks none --obj IDS (each object searched for in the whole scene). "
-                                   "Prints poses as JSON.")
+                                   "non-zero = object), --masks plane --obj IDS (what stands on the support plane), "
+                                   "--masks none --obj IDS (each object searched for in the whole scene) or --masks "
+                                   "maskrcnn:CKPT[,CKPT...] --obj IDS --rgb RGB.png (a Mask R-CNN's masks of the colour "
+                                   "image). Prints poses as JSON.")
     p.add_argument("--depth", required=True, help="16-bit depth PNG")
     p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
     p.add_argument("--mask", action="append", metavar="OBJ_ID:MASK.png",
                    help="an object's mask, e.g. 1:mask_1.png (repeatable)")
-    p.add_argument("--masks", choices=["plane", "none"],
-                   help="plane: masks from the scene itself; none: the whole scene; for the objects of --obj")
-    p.add_argument("--obj", type=_int_list, help="with --masks plane or none: the object ids to look for, e.g. 1 or 1,5,6")
+    p.add_argument("--masks", help="plane: masks from the scene itself; none: the whole scene; maskrcnn:CKPT[,CKPT...]: "
+                                   "a Mask R-CNN's (several: their ensemble); for the objects of --obj")
+    p.add_argument("--obj", type=_int_list, help="with --masks: the object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--checkpoints", required=True)
-    p.add_argument("--rgb", help="RGB image, registered to the depth: the verification's colour factor "
-                                 "(verify.colour_tolerance) compares it with the model's colours")
+    p.add_argument("--rgb", help="RGB image, registered to the depth: what --masks maskrcnn segments, and what the "
+                                 "verification's colour factor (verify.colour_tolerance) compares with the model's colours")
     p.add_argument("--instances", type=int, default=1, help="instances to look for per mask, at least 1 "
                                                             "(--masks plane, none: per object)")
     p.add_argument("--out", help="also write the poses to this JSON file")
@@ -620,9 +621,14 @@ def _run_estimate_frame(args) -> int:
         from patchvote.runner import estimate_depth
         from patchvote.segment.sources import open_mask_source
 
+        maskrcnn = args.masks.startswith("maskrcnn:")
+        if not (args.masks in ("plane", "none") or maskrcnn):
+            raise ConfigError(f"--masks: expected 'plane', 'none' or 'maskrcnn:CHECKPOINT[,CHECKPOINT...]', got '{args.masks}'")
         if args.mask:
-            raise ConfigError(f"--mask and --masks {args.masks} exclude each other: give mask files or let the "
-                              f"{'plane find them' if args.masks == 'plane' else 'whole scene be searched'}")
+            find = {"plane": "plane find them", "none": "whole scene be searched"}.get(args.masks, "Mask R-CNN find them")
+            raise ConfigError(f"--mask and --masks {args.masks} exclude each other: give mask files or let the {find}")
+        if maskrcnn and rgb is None:
+            raise ConfigError("--masks maskrcnn segments the colour image: give --rgb")
         if not args.obj:
             raise ConfigError(f"--masks {args.masks} needs --obj, the object ids to look for (e.g. --obj 1)")
         estimator = PatchVoteEstimator.load(args.checkpoints, sorted(set(args.obj)), config)

@@ -220,8 +220,9 @@ def estimate_depth(estimator: PoseEstimator, depth, K, wanted: dict[int, int], m
                    rgb=None) -> tuple[list[PoseEstimate], list[Skip]]:
     """One frame of your own camera with a mask source (e.g. plane masks, or none), as
     :func:`estimate_in_frame`. Args: depth (H, W) mm; K (3, 3); wanted: obj_id -> instances; masks: a
-    MaskSource that needs only the depth ('plane', 'none', or 'json' for scene 0 image 0); min_score: poses
-    scoring less are left out; rgb (H, W, 3) uint8 or None, for the verification's colour factor. Returns:
+    MaskSource of one frame ('plane', 'none', 'maskrcnn' on rgb, or 'json' for scene 0 image 0); min_score:
+    poses scoring less are left out; rgb (H, W, 3) uint8 or None: what 'maskrcnn' segments, and the
+    verification's colour factor. Returns:
     the estimates, best first per object, and the skips with their reasons."""
     frame = Frame(0, 0, np.asarray(K, dtype=np.float64), rgb, np.asarray(depth, dtype=np.float32), ())
     found, skips, _ = estimate_in_frame(frame, masks, estimator, wanted, min_score)

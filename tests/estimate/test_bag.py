@@ -341,3 +341,20 @@ def test_maskrcnn_masks_segment_the_colour_images(frames, part_scenes, tiny_chec
     source = open_mask_source(f"maskrcnn:{seg}")
     with pytest.raises(Exception, match="no rgb image for Mask R-CNN"):  # what a frame without colour gets
         source.masks(Frame(0, 0, frames[0][1], None, frames[0][0].astype(np.float32), ()), [1])
+    # estimate-frame on the same depth and colour images finds the same poses, or skips the frame
+    done = {x["frame"]: x["poses"] for x in lines}
+    for n, (depth, K, rgb) in enumerate(frames):
+        io.save_depth(tmp_path / "depth.png", depth, 1.0)
+        io.save_rgb(tmp_path / "rgb.png", rgb)
+        io.save_camera(tmp_path / "camera.json", io.Camera(K, depth.shape[1], depth.shape[0], 1.0))
+        code, stdout, err = run_cli(["estimate-frame", "--depth", str(tmp_path / "depth.png"), "--rgb", str(tmp_path / "rgb.png"),
+                                     "--camera", str(tmp_path / "camera.json"), "--masks", f"maskrcnn:{seg}", "--obj", "1",
+                                     "--instances", "2", "--checkpoints", str(tiny_checkpoints)], capsys)
+        assert code == 0, err
+        got = json.loads(stdout)
+        if n in done:
+            assert [p["obj_id"] for p in got["poses"]] == [p["obj_id"] for p in done[n]]
+            for a, b in zip(got["poses"], done[n]):
+                np.testing.assert_allclose(a["cam_t_m2c"], b["cam_t_m2c"], atol=1e-6, rtol=0)
+        else:
+            assert not got["poses"] and got["skipped"], got

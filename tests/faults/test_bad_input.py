@@ -121,6 +121,9 @@ def test_estimate_frame_bad_inputs(data, tiny_checkpoints, tmp_path, capsys):
         "mask as depth PNG": (ok[:2] + [str(f["mask"])] + ok[3:], ("mask.png", "16-bit depth PNG")),
         "instances 0": (ok + ["--instances", "0"], ("--instances", "at least 1")),
         "instances -1": (ok + ["--instances", "-1"], ("--instances", "at least 1")),
+        "masks json": (ok[:-2] + ["--masks", "segm.json", "--obj", "1"], ("--masks", "expected 'plane', 'none' or 'maskrcnn:")),
+        "maskrcnn without colour": (ok[:-2] + ["--masks", f"maskrcnn:{tmp_path}", "--obj", "1"], ("--masks maskrcnn", "give --rgb")),
+        "maskrcnn and mask files": (ok + ["--masks", f"maskrcnn:{tmp_path}", "--obj", "1"], ("exclude each other", "Mask R-CNN")),
     }
     for name, (argv, says) in cases.items():
         fails(capsys, *argv, "--out", str(out), says=says)
