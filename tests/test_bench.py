@@ -41,8 +41,8 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert set(res["results"]) == {"lm", "lmo", "lmo-predicted", "lmo-whole", "bin", "bin-merged"}
     # the predicted-masks run: a Mask R-CNN trained here on other frames, its masks of the lmo frames
     seg = res["segmenter"]
-    assert seg["trained_here"] and seg["obj_ids"] == [1] and seg["backbone"] == "efficientnet_lite0" and seg["steps"] > 0
-    assert (Path(seg["checkpoint"]) / "bench_done").is_file()
+    assert seg["trained_here"] and seg["obj_ids"] == [1] and seg["backbone"] == "efficientnet_lite0" and seg["steps"][0] > 0
+    assert len(seg["checkpoints"]) == 1 and (Path(seg["checkpoints"][0]) / "bench_done").is_file()
     lmo = Path(res["datasets"]["lmo"]["path"])
     assert len(list(lmo.glob("predicted_masks-*.json"))) == 1
     predicted = res["results"]["lmo-predicted"]
@@ -109,7 +109,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     # RESULTS.md with the command, machine, table and figures
     text = md.read_text()
     assert text.startswith("# Results: 3DPVNet against PPF and FPFH\n") and "\n## 3DPVNet against PPF and FPFH\n" in text
-    assert res["command"] in text and res["machine"]["cpu"] in text and f"`{seg['checkpoint']}`" in text
+    assert res["command"] in text and res["machine"]["cpu"] in text and f"`{seg['checkpoints'][0]}`" in text
     assert bench.format_bench_table(res, markdown=True) in text
     assert bench.format_object_table(res, markdown=True) in text
     assert bench.format_stage_table(res, markdown=True) in text

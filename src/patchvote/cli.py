@@ -407,6 +407,8 @@ def _segment(sub) -> None:
     q.add_argument("--split", default="test")
     q.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
     q.add_argument("--score-threshold", type=float, default=0.5, help="drop detections scoring below (default 0.5)")
+    q.add_argument("--no-flip", action="store_true", help="segment the image alone, not its mirror image too (half "
+                                                          "the time, poorer masks)")
     q.set_defaults(run=_segment_predict)
     e = seg.add_parser("evaluate", help="score a BOP/COCO segmentation JSON against a dataset's ground truth: "
                                         "AP50, AP 0.50:0.95, top-1 recall, mask IoU per object")
@@ -458,7 +460,8 @@ def _segment_predict(args) -> int:
 
     if not 0 <= args.score_threshold <= 1:
         raise ConfigError(f"--score-threshold: expected a value in [0, 1], got {args.score_threshold}")
-    n = predict_dataset(BopDataset(args.dataset, args.split), args.checkpoint, args.out, args.score_threshold, args.scenes)
+    n = predict_dataset(BopDataset(args.dataset, args.split), args.checkpoint, args.out, args.score_threshold, args.scenes,
+                        flip=not args.no_flip)
     print(f"{args.out}: {n} detections")
     return 0
 
@@ -506,7 +509,8 @@ def _add_estimate(sub) -> None:
     p.add_argument("--out", required=True, help="results CSV, named METHOD_DATASET-SPLIT.csv")
     _set_arg(p)
     p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, "
-                                                 "maskrcnn:CKPT[,CKPT...] (several: their ensemble), "
+                                                 "maskrcnn:CKPT[,CKPT...][,flip=0] (several: their ensemble; flip=0: "
+                                                 "the image alone, not its mirror image too), "
                                                  "'plane' (what stands on the support plane; options below) or "
                                                  "'none' (each object searched for in the whole scene)")
     _min_score_arg(p)
@@ -681,7 +685,7 @@ def _add_estimate_bag(sub) -> None:
     p.add_argument("--objects", type=_int_list, required=True, help="object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--instances", type=int, default=1, help="instances of each object per frame (default 1)")
     p.add_argument("--masks", default="plane", help="'plane' (what stands on the support plane; options below), "
-                                                    "'none' (the whole scene) or maskrcnn:CKPT[,CKPT...] "
+                                                    "'none' (the whole scene) or maskrcnn:CKPT[,CKPT...][,flip=0] "
                                                     "(needs --rgb-topic; several: their ensemble)")
     p.add_argument("--out", required=True, help="output folder (poses.jsonl, run.json, bag/)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording of every frame")
@@ -842,7 +846,8 @@ def _add_bench(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="estimation processes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--segmenter", help="adds the run lmo-predicted, with masks from this Mask R-CNN checkpoint "
-                                       "(`patchvote segment train`), or 'train' to train one on synthetic frames first")
+                                       "(`patchvote segment train`; CKPT,CKPT...: their ensemble), or 'train' to train "
+                                       "one on synthetic frames first")
     p.add_argument("--segmenter-minutes", type=float, default=60.0, help="training budget of --segmenter train (default 60)")
     p.add_argument("--objectness-minutes", type=float, default=3.0,
                    help="training budget of each 3DPVNet checkpoint's objectness head, used in the whole scene (default 3)")

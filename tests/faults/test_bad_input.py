@@ -423,6 +423,15 @@ def test_bench_results_page_defaults_inside_out():
     assert args.results_md is None and BenchConfig("m", "o").results_md is None
 
 
+def test_bench_names_the_segmenter_folder_that_is_no_checkpoint(part_models, tmp_path, capsys):
+    one = tmp_path / "seg0"
+    one.mkdir()
+    (one / "config.json").write_text("{}")
+    fails(capsys, "bench", "--models", str(part_models), "--out", str(tmp_path / "out"), "--tiny", "--segmenter",
+          f"{one},{tmp_path / 'seg1'}", says=(f"--segmenter {tmp_path / 'seg1'}: not a checkpoint folder", "no config.json"))
+    assert not (tmp_path / "out").exists()
+
+
 # ------------------------------------------------------------------------------------- kill, resume
 def test_kill_workers_mid_run_then_resume(data24, tiny_checkpoints, tmp_path):
     ds = data24

@@ -212,10 +212,11 @@ def test_rendered_masks_are_the_renderers_silhouettes(tiny_dataset):
     w, h = ds.camera.width, ds.camera.height
     truths = ev.load_truths(ds)
     renderer = Renderer({o: ds.model(o) for o in ds.models_info})
-    ious = []
+    shown = hidden = 0
     for frame in ds.frames(load_rgb=False):
         truth = truths[(frame.scene_id, frame.im_id)]
         masks = ev.rendered_masks(renderer, truth, w, h)
+        scene = renderer.render(truth.K, w, h, list(zip(truth.obj_ids, truth.T_m2c)))
         sils = [renderer.silhouette(o, T, truth.K, w, h) for o, T in zip(truth.obj_ids, truth.T_m2c)]
         assert masks.sum(0).max() <= 1  # the ground truths occlude each other: no pixel is two objects'
         for i, (m, inst) in enumerate(zip(masks, frame.instances)):
@@ -225,11 +226,14 @@ def test_rendered_masks_are_the_renderers_silhouettes(tiny_dataset):
             others = np.logical_or.reduce([s for j, s in enumerate(sils) if j != i] + [np.zeros((h, w), bool)])
             assert not (m & ~(sils[i] & boxed)).any()  # inside its own silhouette and visible box
             assert not (sils[i] & ~others & boxed & ~m).any()  # and all of it no other object covers
-            if inst.info.visib_fract >= 0.1:
-                ious.append((m & inst.mask_visib).sum() / (m | inst.mask_visib).sum())
-    # The synthetic frames' mask_visib (the same renderer, a depth test against the noisy depth, the
-    # distractor in front of some): measured mean IoU 0.998, the lowest 0.986, over 10 instances.
-    assert len(ious) >= 8 and np.mean(ious) > 0.99 and min(ious) > 0.95
+            # The synthetic frames' mask_visib (a depth test against the noisy depth) lies within it, and
+            # what else it holds the distractor hides: the frame's depth lies in front of the object there.
+            assert (inst.mask_visib & ~m).sum() <= 0.01 * inst.mask_visib.sum() + 1
+            rest = m & ~inst.mask_visib
+            shown += inst.mask_visib.sum()
+            hidden += (rest & (frame.depth > 0) & (frame.depth < scene.depths[i] - 5.0)).sum()
+            assert (rest & ~((frame.depth > 0) & (frame.depth < scene.depths[i] - 5.0))).sum() <= 0.01 * m.sum() + 1
+    assert shown > 3000  # ten instances, most of them wholly visible
 
 
 def test_mask_visib_detections_score_one(tiny_dataset):
@@ -239,7 +243,16 @@ def test_mask_visib_detections_score_one(tiny_dataset):
     report = ev.evaluate_segmentations(ds, segs)
     # Their boxes are bbox_visib exactly (synth derives it from mask_visib): AP 1 at every IoU.
     assert report["mean"]["ap50"] == 1.0 and report["mean"]["ap"] == 1.0 and report["mean"]["top1_recall"] == 1.0
-    assert report["mean"]["mask_iou"] > 0.99 and report["default_threshold"]["recall"] == 1.0
+    assert report["default_threshold"]["recall"] == 1.0
+    # Each match's mask IoU is mask_visib's against the rendered ground truth (which ignores the
+    # distractor); the report's is their mean over the matches of each object, then over the objects.
+    truths, renderer, per_object = ev.load_truths(ds), Renderer({o: ds.model(o) for o in ds.models_info}), {}
+    for f in ds.frames(load_rgb=False):
+        rendered = ev.rendered_masks(renderer, truths[(f.scene_id, f.im_id)], ds.camera.width, ds.camera.height)
+        for m, i in zip(rendered, f.instances):
+            if i.info.visib_fract >= 0.1:
+                per_object.setdefault(i.obj_id, []).append((m & i.mask_visib).sum() / (m | i.mask_visib).sum())
+    assert report["mean"]["mask_iou"] == pytest.approx(np.mean([np.mean(v) for v in per_object.values()]), abs=1e-12)
 
 
 def test_ground_truth_detections_on_the_real_frames():

@@ -66,6 +66,17 @@ def test_maskrcnn_source_format(tiny_checkpoint, tiny_dataset, frames):
     assert src.cannot(1) is None and "trained for objects [1, 2, 3], not 42" in src.cannot(42)
 
 
+def test_maskrcnn_source_flips_unless_told(tiny_checkpoint):
+    assert open_mask_source(f"maskrcnn:{tiny_checkpoint}").segmenter.flip
+    plain = open_mask_source(f"maskrcnn:{tiny_checkpoint},{tiny_checkpoint},flip=0").segmenter
+    assert not plain.flip and len(plain.models) == 2
+    for spec, says in ((f"maskrcnn:{tiny_checkpoint},flip=2", "expected the option flip=0 or flip=1, got 'flip=2'"),
+                       (f"maskrcnn:{tiny_checkpoint},mirror=1", "got 'mirror=1'"),
+                       ("maskrcnn:flip=0", "expected a checkpoint folder")):
+        with pytest.raises(ConfigError, match=says):
+            open_mask_source(spec)
+
+
 def test_bad_specs(tmp_path):
     with pytest.raises(ConfigError, match="expected 'gt'"):
         open_mask_source("gtx")

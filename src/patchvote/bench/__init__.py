@@ -110,7 +110,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
         root = Path(results["datasets"][data]["path"])
         ids = obj_ids[:1] if data == "bin" else obj_ids
         masks_spec = {"merged": lambda: str(merged_masks(root, ids)), "gt": lambda: "gt", "none": lambda: "none",
-                      "predicted": lambda: str(predicted_masks(root, Path(results["segmenter"]["checkpoint"])))}[masks]()
+                      "predicted": lambda: str(predicted_masks(root, results["segmenter"]["checkpoints"]))}[masks]()
         results["results"][name] = {}
         for method in (m for m in METHODS if m in cfg.methods):
             source = str(main_root) if method == "3dpvnet" else str(root / "models")

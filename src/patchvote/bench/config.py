@@ -78,7 +78,8 @@ class BenchConfig:
     ablations: also run Table 4 and the k sweep (on ``lmo``, object ``ablation_object``, default the
     first of ``objects``); k_sweep: the k values (None: K_SWEEP, or 0 and the
     configured k with ``tiny``); tiny: the tiny training configuration
-    (TINY_TRAIN); segmenter: a Mask R-CNN checkpoint folder, or 'train' to train one (see
+    (TINY_TRAIN); segmenter: Mask R-CNN checkpoint folders, comma-separated (several: their
+    ensemble), or 'train' to train one (see
     patchvote.bench.segmentation), whose masks the ``lmo-predicted`` run uses (None: no such run);
     segmenter_minutes: the training budget of 'train'; objectness_minutes: each 3DPVNet checkpoint's
     objectness head's (``patchvote objectness``; the whole-scene run weights its votes by it); results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
@@ -114,9 +115,10 @@ class BenchConfig:
             raise ConfigError(f"bench: --methods: expected some of {','.join(METHODS)}, got {','.join(self.methods) or 'none'}")
         if self.k_sweep is not None and (not self.k_sweep or any(k < 0 for k in self.k_sweep)):
             raise ConfigError(f"bench: --k-sweep values must be >= 0, got {self.k_sweep}")
-        if self.segmenter not in (None, "train") and not (Path(self.segmenter) / "config.json").is_file():
-            raise ConfigError(f"bench: --segmenter {self.segmenter}: not a checkpoint folder of `patchvote segment train` "
-                              "(no config.json); or pass 'train'")
+        for folder in [] if self.segmenter in (None, "train") else self.segmenter.split(","):
+            if not (Path(folder) / "config.json").is_file():
+                raise ConfigError(f"bench: --segmenter {folder}: not a checkpoint folder of `patchvote segment train` "
+                                  "(no config.json); or pass 'train'")
         if self.segmenter_minutes <= 0:
             raise ConfigError(f"bench: --segmenter-minutes must be > 0, got {self.segmenter_minutes}")
         if self.objectness_minutes <= 0:

@@ -261,10 +261,14 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
 def _segmenter_words(seg: dict | None) -> str:
     if not seg:
         return "."
+    n = len(seg["checkpoints"])
     how = ("trained by this benchmark" if seg["trained_here"] else "given by --segmenter") + \
-          f", {seg['backbone']} on {seg['inputs'].upper()}, {seg['steps']} steps ({seg['images_seen']} images)"
-    return (f"; but for the run `lmo-predicted`, which gets the masks a Mask R-CNN predicts on the `lmo` frames "
-            f"(`{seg['checkpoint']}`, {how}), as a user without ground truth would.")
+          f", {seg['backbone']} on {seg['inputs'].upper()}, {' + '.join(map(str, seg['steps']))} steps " \
+          f"({' + '.join(map(str, seg['images_seen']))} images)"
+    which = "a Mask R-CNN predicts" if n == 1 else f"{n} Mask R-CNNs predict, fused,"
+    folders = ", ".join(f"`{c}`" for c in seg["checkpoints"])
+    return (f"; but for the run `lmo-predicted`, which gets the masks {which} on the `lmo` frames ({folders}, {how}), "
+            f"as a user without ground truth would.")
 
 
 def _code_words(results: dict) -> str:

@@ -1,12 +1,13 @@
 """Stage 2b, segmentation: the Mask R-CNN whose predicted masks the ``lmo-predicted`` run uses, so
 the report shows what a user without ground-truth masks gets.
 
-``--segmenter CKPT`` takes a checkpoint of ``patchvote segment train``; ``--segmenter train`` trains
+``--segmenter CKPT[,CKPT...]`` takes checkpoints of ``patchvote segment train`` (several: their
+ensemble, ``maskrcnn.Segmenter``); ``--segmenter train`` trains
 one here (EfficientNet-Lite0-FPN from ImageNet, RGB) on ``SEGMENTER_SCENES`` x 4 random-layout
 synthetic frames of the benchmarked objects (``OUT/data/segment-train``, another seed than the test
 frames), for ``segmenter_minutes`` of wall time at most (``OUT/segmenter``, resumed when
 interrupted, reused once finished). Its masks for a dataset's frames are written once to
-``ROOT/predicted_masks-HASH.json`` (HASH: the checkpoint's weights).
+``ROOT/predicted_masks-HASH.json`` (HASH: the checkpoints' weights).
 """
 from __future__ import annotations
 
@@ -26,15 +27,15 @@ SEGMENTER_TRAIN = dict(min_size=400, max_size=533, roi_batch=64, epochs=8, lr_st
 
 
 def ensure_segmenter(cfg: BenchConfig, obj_ids: tuple[int, ...], out: Path) -> dict:
-    """The checkpoint folder of the bench's segmenter, trained first when ``cfg.segmenter`` is 'train'.
-    Returns: what the page says of it (checkpoint, backbone, inputs, obj_ids, epochs, steps, ...). Raises ConfigError when the
-    checkpoint does not segment every benchmarked object."""
-    from patchvote.segment.maskrcnn import MaskRCNNConfig, load_segmenter
+    """The checkpoint folders of the bench's segmenter, trained first when ``cfg.segmenter`` is 'train'.
+    Returns: what the page says of it (checkpoints, backbone, inputs, obj_ids, steps, ...; per network).
+    Raises ConfigError when it does not segment every benchmarked object."""
+    from patchvote.segment.maskrcnn import MaskRCNNConfig, Segmenter
     from patchvote.segment.training import TrainOptions, train_segmenter
     from patchvote.synth.scenes import SynthConfig, generate_dataset
 
     trained_here = cfg.segmenter == "train"
-    folder = out / "segmenter" if trained_here else Path(cfg.segmenter)
+    folder = out / "segmenter"
     if trained_here and not (folder / DONE).is_file():
         data = out / "data" / "segment-train"
         if not data.is_dir():
@@ -50,22 +51,25 @@ def ensure_segmenter(cfg: BenchConfig, obj_ids: tuple[int, ...], out: Path) -> d
         train_segmenter(BopDataset(data), folder, None if resume else config, opts, weights=None if resume else "imagenet",
                         resume=resume)
         (folder / DONE).write_text("training finished: its epochs or its time limit\n")
-    _, config, state, _ = load_segmenter(folder)
+    segmenter = Segmenter.load([folder] if trained_here else cfg.segmenter.split(","))
+    config = segmenter.config
     missing = sorted(set(obj_ids) - set(config.obj_ids))
     if missing:
-        raise ConfigError(f"bench: --segmenter {folder} segments objects {list(config.obj_ids)}, not {missing}")
-    return {"checkpoint": str(folder), "backbone": config.backbone, "inputs": config.inputs, "obj_ids": list(config.obj_ids),
-            "epochs": state.epoch, "steps": state.step, "images_seen": state.step * state.batch, "trained_here": trained_here}
+        raise ConfigError(f"bench: --segmenter {cfg.segmenter} segments objects {list(config.obj_ids)}, not {missing}")
+    return {"checkpoints": [str(f) for f in segmenter.folders], "backbone": config.backbone, "inputs": config.inputs,
+            "obj_ids": list(config.obj_ids), "steps": [s.step for s in segmenter.states],
+            "images_seen": [s.step * s.batch for s in segmenter.states], "trained_here": trained_here}
 
 
-def predicted_masks(root: Path, checkpoint: Path) -> Path:
-    """ROOT/predicted_masks-HASH.json, the checkpoint's detections on every frame of the dataset
-    (written once; atomically)."""
+def predicted_masks(root: Path, checkpoints: list[Path], flip: bool = True) -> Path:
+    """ROOT/predicted_masks-HASH.json, the checkpoints' (fused) detections on every frame of the dataset
+    (flip: of the mirror images too; written once; atomically)."""
     from patchvote.segment.maskrcnn import predict_dataset
     from patchvote.train.checkpoint import file_sha256
 
-    path = root / f"predicted_masks-{config_hash(file_sha256(checkpoint / 'weights.safetensors'))}.json"
+    weights = [file_sha256(Path(c) / "weights.safetensors") for c in checkpoints]
+    path = root / f"predicted_masks-{config_hash({'weights': weights, 'flip': flip})}.json"
     if not path.is_file():
-        say(f"segment {root} with {checkpoint} -> {path}")
-        predict_dataset(BopDataset(root), checkpoint, path)
+        say(f"segment {root} with {', '.join(map(str, checkpoints))} -> {path}")
+        predict_dataset(BopDataset(root), checkpoints, path, flip=flip)
     return path

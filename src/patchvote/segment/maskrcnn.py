@@ -408,26 +408,31 @@ FUSE_IOU = 0.5  # box IoU at which two members' detections of one object are the
 @dataclass(frozen=True)
 class Segmenter:
     """Mask R-CNNs trained for the same objects, one per checkpoint folder; with several, each image's
-    detections are fused (``detect``): an ensemble of trainings that differ by their seed or renders."""
+    detections are fused (``detect``): an ensemble of trainings that differ by their seed or renders.
+    flip: each network also segments the mirrored image (it was trained on mirrored ones too), its
+    detections mirrored back and fused with the others (twice the time; docs/DECISIONS.md D50)."""
 
     folders: tuple[Path, ...]
     models: tuple[MaskRCNN, ...]
     configs: tuple[MaskRCNNConfig, ...]
+    states: tuple[TrainState, ...]
+    flip: bool = True
 
     @classmethod
-    def load(cls, folders) -> "Segmenter":
-        """Args: folders: a checkpoint folder or several. Raises CheckpointError (unreadable, or
-        members trained for other objects or inputs than the first)."""
+    def load(cls, folders, flip: bool = True) -> "Segmenter":
+        """Args: folders: a checkpoint folder or several; flip: see the class. Raises CheckpointError
+        (unreadable, or members trained for other objects or inputs than the first)."""
         folders = (Path(folders),) if isinstance(folders, (str, Path)) else tuple(Path(f) for f in folders)
         if not folders:
             raise CheckpointError("a segmenter needs at least one checkpoint folder")
-        loaded = [load_segmenter(f)[:2] for f in folders]
+        loaded = [load_segmenter(f)[:3] for f in folders]
         first = loaded[0][1]
-        for f, (_, c) in zip(folders[1:], loaded[1:]):
+        for f, (_, c, _) in zip(folders[1:], loaded[1:]):
             if (c.obj_ids, c.inputs) != (first.obj_ids, first.inputs):
                 raise CheckpointError(f"{f}: trained for objects {list(c.obj_ids)} on {c.inputs}, but {folders[0]} for "
                                       f"{list(first.obj_ids)} on {first.inputs}; an ensemble's members must agree")
-        return cls(folders, tuple(m for m, _ in loaded), tuple(c for _, c in loaded))
+        models, configs, states = zip(*loaded)
+        return cls(folders, models, configs, states, flip)
 
     @property
     def config(self) -> MaskRCNNConfig:
@@ -441,13 +446,17 @@ class Segmenter:
 
     def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None,
                score_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
-        """Segment one image (see ``predict``); several members' detections, each down to the
-        network's own 0.05, are fused by ``fuse_detections``. Returns: (obj_id, score, mask (H, W)
-        bool), best first, scores >= score_threshold."""
-        if len(self.models) == 1:
+        """Segment one image (see ``predict``); several members' detections (with ``flip``, two per
+        network), each down to the network's own 0.05, are fused by ``fuse_detections``. Returns:
+        (obj_id, score, mask (H, W) bool), best first, scores >= score_threshold."""
+        if len(self.models) == 1 and not self.flip:
             return predict(self.models[0], self.config, rgb, depth, score_threshold)
-        fused = fuse_detections([predict(m, c, rgb, depth, 0.0) for m, c in zip(self.models, self.configs)])
-        return [d for d in fused if d[1] >= score_threshold]
+        members = [predict(m, c, rgb, depth, 0.0) for m, c in zip(self.models, self.configs)]
+        if self.flip:
+            mirrored = np.ascontiguousarray(rgb[:, ::-1]), None if depth is None else np.ascontiguousarray(depth[:, ::-1])
+            members += [[(o, s, np.ascontiguousarray(mask[:, ::-1])) for o, s, mask in predict(m, c, *mirrored, 0.0)]
+                        for m, c in zip(self.models, self.configs)]
+        return [d for d in fuse_detections(members) if d[1] >= score_threshold]
 
 
 def fuse_detections(members: list[list[tuple[int, float, np.ndarray]]]) -> list[tuple[int, float, np.ndarray]]:
@@ -474,11 +483,12 @@ def fuse_detections(members: list[list[tuple[int, float, np.ndarray]]]) -> list[
 
 
 def predict_dataset(dataset: BopDataset, checkpoints, out: str | Path, score_threshold: float = 0.5,
-                    scene_ids: list[int] | None = None, progress: bool = True) -> int:
-    """Segment every frame of ``dataset`` with the checkpoint's network (several: their ensemble, see
-    ``Segmenter``) and write the detections as a BOP/COCO segmentation results file ``out``
-    (atomically; ``time``: seconds for that image). Returns: the number of detections written."""
-    segmenter = Segmenter.load(checkpoints)
+                    scene_ids: list[int] | None = None, progress: bool = True, flip: bool = True) -> int:
+    """Segment every frame of ``dataset`` with the checkpoint's network (several: their ensemble; flip:
+    with the mirrored image too; see ``Segmenter``) and write the detections as a BOP/COCO segmentation
+    results file ``out`` (atomically; ``time``: seconds for that image). Returns: the number of
+    detections written."""
+    segmenter = Segmenter.load(checkpoints, flip)
     segs = []
     frames = dataset.frames(scene_ids, load_masks=False)
     for frame in tqdm(frames, desc="segmenting", unit="image", disable=not progress):

@@ -2,8 +2,9 @@
 
 - ``gt``: the dataset's ground-truth ``mask_visib`` (score 1);
 - ``PATH.json``: an external segmentation results file (BOP/COCO format, see patchvote.segment.coco);
-- ``maskrcnn:CKPT[,CKPT...]``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB image
-  (several checkpoints: their ensemble, maskrcnn.Segmenter);
+- ``maskrcnn:CKPT[,CKPT...][,flip=0]``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB
+  image and its mirror image (flip=0: the image alone; several checkpoints: their ensemble,
+  maskrcnn.Segmenter);
 - ``plane`` (or ``plane:name=value,...``): class-agnostic components standing on the frame's support
   plane (patchvote.segment.plane), offered to every requested object;
 - ``none`` (or ``none:name=value,...``, the plane's options): no mask, the whole scene: every valid
@@ -145,8 +146,8 @@ class MaskRCNNMasks(MaskSource):
 
     name = "maskrcnn"
 
-    def __init__(self, checkpoints, score_threshold: float = 0.5, device: str = "cpu"):
-        self.segmenter = Segmenter.load(checkpoints).to(device)
+    def __init__(self, checkpoints, score_threshold: float = 0.5, device: str = "cpu", flip: bool = True):
+        self.segmenter = Segmenter.load(checkpoints, flip).to(device)
         self.checkpoint = self.segmenter.folders[0]
         self.config = self.segmenter.config
         self.score_threshold = score_threshold
@@ -275,7 +276,8 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
             raise ConfigError(f"--masks {spec}: whole must be 0, 1 or auto, got '{flag}'")
         return PlaneMasks(diameters, params, whole=None if flag == "auto" else flag == "1")
     if spec.startswith("maskrcnn:"):
-        src = MaskRCNNMasks(spec[len("maskrcnn:"):].split(","), **kw)
+        folders, flip = _maskrcnn_options(spec)
+        src = MaskRCNNMasks(folders, flip=flip, **kw)
         if dataset is not None and not set(src.obj_ids) & set(dataset.models_info):
             raise ConfigError(f"{src.checkpoint}: trained for objects {list(src.obj_ids)}, none of which is in "
                               f"{dataset.root} (objects {sorted(dataset.models_info)})")
@@ -286,4 +288,18 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
             raise ConfigError(f"--masks: segmentation file {path} not found")
         return SegmentationFile(path, **kw)
     raise ConfigError(f"--masks: expected 'gt', 'plane[:name=value,...]', 'none[:name=value,...]', "
-                      f"'maskrcnn:CHECKPOINT[,CHECKPOINT...]' or a segmentation .json file, got '{spec}'")
+                      f"'maskrcnn:CHECKPOINT[,CHECKPOINT...][,flip=0]' or a segmentation .json file, got '{spec}'")
+
+
+def _maskrcnn_options(spec: str) -> tuple[list[str], bool]:
+    """'maskrcnn:CKPT[,CKPT...][,flip=0|1]' -> (checkpoint folders, flip). Raises ConfigError."""
+    items = spec[len("maskrcnn:"):].split(",")
+    folders, flip = [i for i in items if "=" not in i], True
+    for item in (i for i in items if "=" in i):
+        name, value = (x.strip() for x in item.split("=", 1))
+        if name != "flip" or value not in ("0", "1"):
+            raise ConfigError(f"--masks {spec}: expected the option flip=0 or flip=1, got '{item}'")
+        flip = value == "1"
+    if not folders:
+        raise ConfigError(f"--masks {spec}: expected a checkpoint folder, e.g. maskrcnn:seg_ckpt")
+    return folders, flip
