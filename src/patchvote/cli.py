@@ -575,7 +575,7 @@ def _add_estimate_frame(sub) -> None:
     p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
     p.add_argument("--mask", action="append", metavar="OBJ_ID:MASK.png",
                    help="an object's mask, e.g. 1:mask_1.png (repeatable)")
-    p.add_argument("--masks", help="plane: masks from the scene itself; none: the whole scene; maskrcnn:CKPT[,CKPT...]: "
+    p.add_argument("--masks", help="plane: masks from the scene itself; none: the whole scene; maskrcnn:CKPT[,CKPT...][,flip=0]: "
                                    "a Mask R-CNN's (several: their ensemble); for the objects of --obj")
     p.add_argument("--obj", type=_int_list, help="with --masks: the object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--checkpoints", required=True)
