@@ -76,8 +76,14 @@ def _distributed() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-        atexit.register(dist.destroy_process_group)
+        atexit.register(_destroy_process_group)
     return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _destroy_process_group() -> None:
+    """At exit: the group ``_distributed`` created, unless the caller has destroyed it already."""
+    if dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def native_bf16(device: torch.device) -> bool:
