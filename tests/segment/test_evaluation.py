@@ -212,7 +212,7 @@ def test_rendered_masks_are_the_renderers_silhouettes(tiny_dataset):
     w, h = ds.camera.width, ds.camera.height
     truths = ev.load_truths(ds)
     renderer = Renderer({o: ds.model(o) for o in ds.models_info})
-    shown = hidden = 0
+    shown = 0
     for frame in ds.frames(load_rgb=False):
         truth = truths[(frame.scene_id, frame.im_id)]
         masks = ev.rendered_masks(renderer, truth, w, h)
@@ -229,10 +229,9 @@ def test_rendered_masks_are_the_renderers_silhouettes(tiny_dataset):
             # The synthetic frames' mask_visib (a depth test against the noisy depth) lies within it, and
             # what else it holds the distractor hides: the frame's depth lies in front of the object there.
             assert (inst.mask_visib & ~m).sum() <= 0.01 * inst.mask_visib.sum() + 1
-            rest = m & ~inst.mask_visib
+            in_front = (frame.depth > 0) & (frame.depth < scene.depths[i] - 5.0)
+            assert (m & ~inst.mask_visib & ~in_front).sum() <= 0.01 * m.sum() + 1
             shown += inst.mask_visib.sum()
-            hidden += (rest & (frame.depth > 0) & (frame.depth < scene.depths[i] - 5.0)).sum()
-            assert (rest & ~((frame.depth > 0) & (frame.depth < scene.depths[i] - 5.0))).sum() <= 0.01 * m.sum() + 1
     assert shown > 3000  # ten instances, most of them wholly visible
 
 
