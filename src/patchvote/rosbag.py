@@ -437,7 +437,7 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     frame (patchvote.rerun_log). Resumes a killed run. Raises BagError / ConfigError before writing."""
     from patchvote.estimate import PatchVoteEstimator
     from patchvote.runner import code_fingerprint, estimate_in_frame
-    from patchvote.segment.sources import open_mask_source
+    from patchvote.segment.sources import maskrcnn_options, open_mask_source
 
     start = time.perf_counter()
     if not (masks_spec in ("plane", "none") or masks_spec.startswith(("plane:", "none:", "maskrcnn:"))):
@@ -455,11 +455,13 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     out = Path(out_dir)
     jsonl = out / "poses.jsonl"
     resolved = lambda p: str(Path(p).resolve()) if Path(p).exists() else str(p)  # noqa: E731
+    recorded = masks_spec
+    if masks_spec.startswith("maskrcnn:"):  # the segmenter's folders, absolute
+        folders, flip = maskrcnn_options(masks_spec)
+        recorded = "maskrcnn:" + ",".join([*map(resolved, folders), *([] if flip else ["flip=0"])])
     run = {"bag": resolved(bag), "topics": [topics.depth, topics.camera_info, topics.rgb],
            "checkpoints": resolved(checkpoints), "objects": {str(o): n for o, n in sorted(objects.items())},
-           "masks": masks_spec if not masks_spec.startswith("maskrcnn:")
-           else "maskrcnn:" + ",".join(resolved(p) for p in masks_spec[9:].split(",")),
-           "sync_tolerance_s": tolerance_s, "code": code_fingerprint()}
+           "masks": recorded, "sync_tolerance_s": tolerance_s, "code": code_fingerprint()}
     done = _resume(jsonl, out / "run.json", run, {f.index for f in frames.frames})
     todo = [f for f in frames.frames if f.index not in done]
     n_poses = 0

@@ -24,7 +24,7 @@ from patchvote.segment.coco import Segmentation, read_segmentations
 from patchvote.segment.maskrcnn import Segmenter, missing_input
 from patchvote.segment.plane import NoPlaneError, PlaneParams, expected_instances, segment_plane
 
-__all__ = ["Detection", "MaskSource", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "WholeScene",
+__all__ = ["Detection", "MaskSource", "maskrcnn_options", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "WholeScene",
            "open_mask_source"]
 
 
@@ -276,7 +276,7 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
             raise ConfigError(f"--masks {spec}: whole must be 0, 1 or auto, got '{flag}'")
         return PlaneMasks(diameters, params, whole=None if flag == "auto" else flag == "1")
     if spec.startswith("maskrcnn:"):
-        folders, flip = _maskrcnn_options(spec)
+        folders, flip = maskrcnn_options(spec)
         src = MaskRCNNMasks(folders, flip=flip, **kw)
         if dataset is not None and not set(src.obj_ids) & set(dataset.models_info):
             raise ConfigError(f"{src.checkpoint}: trained for objects {list(src.obj_ids)}, none of which is in "
@@ -291,7 +291,7 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
                       f"'maskrcnn:CHECKPOINT[,CHECKPOINT...][,flip=0]' or a segmentation .json file, got '{spec}'")
 
 
-def _maskrcnn_options(spec: str) -> tuple[list[str], bool]:
+def maskrcnn_options(spec: str) -> tuple[list[str], bool]:
     """'maskrcnn:CKPT[,CKPT...][,flip=0|1]' -> (checkpoint folders, flip). Raises ConfigError."""
     items = spec[len("maskrcnn:"):].split(",")
     folders, flip = [i for i in items if "=" not in i], True
