@@ -406,10 +406,20 @@ def _segment(sub) -> None:
     q.add_argument("--out", required=True, help="results file to write (JSON)")
     q.add_argument("--split", default="test")
     q.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
-    q.add_argument("--score-threshold", type=float, default=0.5, help="drop detections scoring below (default 0.5)")
+    q.add_argument("--score-threshold", type=float, help="drop detections scoring below (default 0.3, "
+                                                         "maskrcnn.SCORE_THRESHOLD)")
     q.add_argument("--no-flip", action="store_true", help="segment the image alone, not its mirror image too (half "
                                                           "the time, poorer masks)")
+    q.add_argument("--no-appearance", action="store_true",
+                   help="keep the networks' scores, unchecked against the templates of the renders")
     q.set_defaults(run=_segment_predict)
+    m = seg.add_parser("templates", help="the appearance check's templates of a checkpoint: masked crops of its "
+                                         "training renders' objects (segment train makes them; this rebuilds them)")
+    m.add_argument("--checkpoint", required=True, help="checkpoint folder of `segment train`")
+    m.add_argument("--dataset", required=True, help="the BOP dataset it was trained on (its renders)")
+    m.add_argument("--split", default="test")
+    m.add_argument("--scenes", type=_int_list, help="comma-separated scene ids (default: all)")
+    m.set_defaults(run=_segment_templates)
     e = seg.add_parser("evaluate", help="score a BOP/COCO segmentation JSON against a dataset's ground truth: "
                                         "AP50, AP 0.50:0.95, top-1 recall, mask IoU per object")
     e.add_argument("--dataset", required=True, help="BOP dataset folder (camera.json, scene_gt.json, scene_gt_info.json)")
@@ -456,13 +466,29 @@ def _segment_train(args) -> int:
 def _segment_predict(args) -> int:
     from patchvote.bop.dataset import BopDataset
     from patchvote.errors import ConfigError
-    from patchvote.segment.maskrcnn import predict_dataset
+    from patchvote.segment.maskrcnn import SCORE_THRESHOLD, predict_dataset
 
-    if not 0 <= args.score_threshold <= 1:
-        raise ConfigError(f"--score-threshold: expected a value in [0, 1], got {args.score_threshold}")
-    n = predict_dataset(BopDataset(args.dataset, args.split), args.checkpoint, args.out, args.score_threshold, args.scenes,
-                        flip=not args.no_flip)
+    threshold = SCORE_THRESHOLD if args.score_threshold is None else args.score_threshold
+    if not 0 <= threshold <= 1:
+        raise ConfigError(f"--score-threshold: expected a value in [0, 1], got {threshold}")
+    n = predict_dataset(BopDataset(args.dataset, args.split), args.checkpoint, args.out, threshold, args.scenes,
+                        flip=not args.no_flip, appearance=not args.no_appearance)
     print(f"{args.out}: {n} detections")
+    return 0
+
+
+def _segment_templates(args) -> int:
+    from pathlib import Path
+
+    from patchvote.bop.dataset import BopDataset
+    from patchvote.segment.maskrcnn import load_segmenter
+    from patchvote.segment.templates import TEMPLATES_FILE, build_templates
+
+    config = load_segmenter(args.checkpoint)[1]
+    with _lock(args, args.checkpoint):
+        templates = build_templates(BopDataset(args.dataset, args.split), config.obj_ids, args.scenes)
+        templates.save(args.checkpoint)
+    print(f"{Path(args.checkpoint) / TEMPLATES_FILE}: {len(templates.obj_ids)} templates of objects {list(config.obj_ids)}")
     return 0
 
 
@@ -509,8 +535,9 @@ def _add_estimate(sub) -> None:
     p.add_argument("--out", required=True, help="results CSV, named METHOD_DATASET-SPLIT.csv")
     _set_arg(p)
     p.add_argument("--masks", default="gt", help="'gt' (mask_visib), a BOP/COCO segmentation JSON, "
-                                                 "maskrcnn:CKPT[,CKPT...][,flip=0] (several: their ensemble; flip=0: "
-                                                 "the image alone, not its mirror image too), "
+                                                 "maskrcnn:CKPT[,CKPT...][,flip=0][,appearance=0] (several: their ensemble; "
+                                                 "flip=0: the image alone, not its mirror image too; appearance=0: "
+                                                 "detections not checked against the renders), "
                                                  "'plane' (what stands on the support plane; options below) or "
                                                  "'none' (each object searched for in the whole scene)")
     _min_score_arg(p)
@@ -575,7 +602,7 @@ def _add_estimate_frame(sub) -> None:
     p.add_argument("--camera", required=True, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
     p.add_argument("--mask", action="append", metavar="OBJ_ID:MASK.png",
                    help="an object's mask, e.g. 1:mask_1.png (repeatable)")
-    p.add_argument("--masks", help="plane: masks from the scene itself; none: the whole scene; maskrcnn:CKPT[,CKPT...][,flip=0]: "
+    p.add_argument("--masks", help="plane: masks from the scene itself; none: the whole scene; maskrcnn:CKPT[,CKPT...][,flip=0][,appearance=0]: "
                                    "a Mask R-CNN's (several: their ensemble); for the objects of --obj")
     p.add_argument("--obj", type=_int_list, help="with --masks: the object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--checkpoints", required=True)
@@ -685,7 +712,7 @@ def _add_estimate_bag(sub) -> None:
     p.add_argument("--objects", type=_int_list, required=True, help="object ids to look for, e.g. 1 or 1,5,6")
     p.add_argument("--instances", type=int, default=1, help="instances of each object per frame (default 1)")
     p.add_argument("--masks", default="plane", help="'plane' (what stands on the support plane; options below), "
-                                                    "'none' (the whole scene) or maskrcnn:CKPT[,CKPT...][,flip=0] "
+                                                    "'none' (the whole scene) or maskrcnn:CKPT[,CKPT...][,flip=0][,appearance=0] "
                                                     "(needs --rgb-topic; several: their ensemble)")
     p.add_argument("--out", required=True, help="output folder (poses.jsonl, run.json, bag/)")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording of every frame")

@@ -457,8 +457,8 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     resolved = lambda p: str(Path(p).resolve()) if Path(p).exists() else str(p)  # noqa: E731
     recorded = masks_spec
     if masks_spec.startswith("maskrcnn:"):  # the segmenter's folders, absolute
-        folders, flip = maskrcnn_options(masks_spec)
-        recorded = "maskrcnn:" + ",".join([*map(resolved, folders), *([] if flip else ["flip=0"])])
+        folders, options = maskrcnn_options(masks_spec)
+        recorded = "maskrcnn:" + ",".join([*map(resolved, folders), *(f"{k}=0" for k, on in options.items() if not on)])
     run = {"bag": resolved(bag), "topics": [topics.depth, topics.camera_info, topics.rgb],
            "checkpoints": resolved(checkpoints), "objects": {str(o): n for o, n in sorted(objects.items())},
            "masks": recorded, "sync_tolerance_s": tolerance_s, "code": code_fingerprint()}

@@ -173,16 +173,16 @@ def test_an_ensemble_of_one_network_twice_is_that_network(tiny_checkpoint, tiny_
 def test_a_flipping_segmenter_sees_the_mirrored_image_mirrored(tiny_checkpoint, tiny_dataset, tmp_path):
     """With flip (the default), a network's detections in the image and in its mirror image are fused:
     the mirror image gets the same detections, mirrored; without it, a network's are not
-    mirror-symmetric."""
+    mirror-symmetric. (Without the appearance check, whose ImageNet features are not.)"""
     rgb = next(BopDataset(tiny_dataset).frames()).rgb
     mirror = np.ascontiguousarray(rgb[:, ::-1])
-    flipping = Segmenter.load(tiny_checkpoint)
+    flipping = Segmenter.load(tiny_checkpoint, appearance=False)
     seen, mirrored = flipping.detect(rgb, score_threshold=0.0), flipping.detect(mirror, score_threshold=0.0)
     assert seen and [(o, round(s, 5)) for o, s, _ in seen] == [(o, round(s, 5)) for o, s, _ in mirrored]
     assert all(np.array_equal(m[:, ::-1], n) for (_, _, m), (_, _, n) in zip(seen, mirrored))
-    plain = Segmenter.load(tiny_checkpoint, flip=False)
+    plain = Segmenter.load(tiny_checkpoint, flip=False, appearance=False)
     assert [s for _, s, _ in plain.detect(rgb, score_threshold=0.0)] != [s for _, s, _ in plain.detect(mirror, score_threshold=0.0)]
-    for flag, segmenter in (([], flipping), (["--no-flip"], plain)):  # segment predict, with and without
+    for flag, segmenter in ((["--no-appearance"], flipping), (["--no-flip", "--no-appearance"], plain)):  # segment predict
         assert main(["segment", "predict", "--dataset", str(tiny_dataset), "--checkpoint", str(tiny_checkpoint), "--out",
                      str(tmp_path / "dets.json"), "--score-threshold", "0", "--scenes", "0", *flag]) == 0
         first = [d for d in read_segmentations(tmp_path / "dets.json") if d.image_id == 0]

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -70,10 +72,10 @@ def test_maskrcnn_source_flips_unless_told(tiny_checkpoint):
     assert open_mask_source(f"maskrcnn:{tiny_checkpoint}").segmenter.flip
     plain = open_mask_source(f"maskrcnn:{tiny_checkpoint},{tiny_checkpoint},flip=0").segmenter
     assert not plain.flip and len(plain.models) == 2
-    for spec, says in ((f"maskrcnn:{tiny_checkpoint},flip=2", "expected the option flip=0 or flip=1, got 'flip=2'"),
+    for spec, says in ((f"maskrcnn:{tiny_checkpoint},flip=2", "expected the options flip=0|1, appearance=0|1, got 'flip=2'"),
                        (f"maskrcnn:{tiny_checkpoint},mirror=1", "got 'mirror=1'"),
                        ("maskrcnn:flip=0", "expected a checkpoint folder")):
-        with pytest.raises(ConfigError, match=says):
+        with pytest.raises(ConfigError, match=re.escape(says)):
             open_mask_source(spec)
 
 

@@ -265,7 +265,8 @@ def _segmenter_words(seg: dict | None) -> str:
     how = ("trained by this benchmark" if seg["trained_here"] else "given by --segmenter") + \
           f", {seg['backbone']} on {seg['inputs'].upper()}, {' + '.join(map(str, seg['steps']))} steps " \
           f"({' + '.join(map(str, seg['images_seen']))} images)"
-    which = ("a Mask R-CNN predicts" if n == 1 else f"{n} Mask R-CNNs predict") + " (with the mirror images, fused)"
+    which = ("a Mask R-CNN predicts" if n == 1 else f"{n} Mask R-CNNs predict") + " (with the mirror images, fused" + \
+            (", checked against the renders)" if seg.get("appearance") else ")")
     folders = ", ".join(f"`{c}`" for c in seg["checkpoints"])
     return (f"; but for the run `lmo-predicted`, which gets the masks {which} on the `lmo` frames ({folders}, {how}), "
             f"as a user without ground truth would.")

@@ -58,17 +58,21 @@ def ensure_segmenter(cfg: BenchConfig, obj_ids: tuple[int, ...], out: Path) -> d
         raise ConfigError(f"bench: --segmenter {cfg.segmenter} segments objects {list(config.obj_ids)}, not {missing}")
     return {"checkpoints": [str(f) for f in segmenter.folders], "backbone": config.backbone, "inputs": config.inputs,
             "obj_ids": list(config.obj_ids), "steps": [s.step for s in segmenter.states],
-            "images_seen": [s.step * s.batch for s in segmenter.states], "trained_here": trained_here}
+            "images_seen": [s.step * s.batch for s in segmenter.states], "trained_here": trained_here,
+            "appearance": segmenter.templates is not None}
 
 
 def predicted_masks(root: Path, checkpoints: list[Path], flip: bool = True) -> Path:
     """ROOT/predicted_masks-HASH.json, the checkpoints' (fused) detections on every frame of the dataset
-    (flip: of the mirror images too; written once; atomically)."""
+    (flip: of the mirror images too; checked against their templates if they have any; written once;
+    atomically)."""
     from patchvote.segment.maskrcnn import predict_dataset
+    from patchvote.segment.templates import TEMPLATES_FILE
     from patchvote.train.checkpoint import file_sha256
 
     weights = [file_sha256(Path(c) / "weights.safetensors") for c in checkpoints]
-    path = root / f"predicted_masks-{config_hash({'weights': weights, 'flip': flip})}.json"
+    templates = [file_sha256(Path(c) / TEMPLATES_FILE) if (Path(c) / TEMPLATES_FILE).is_file() else None for c in checkpoints]
+    path = root / f"predicted_masks-{config_hash({'weights': weights, 'flip': flip, 'templates': templates})}.json"
     if not path.is_file():
         say(f"segment {root} with {', '.join(map(str, checkpoints))} -> {path}")
         predict_dataset(BopDataset(root), checkpoints, path, flip=flip)

@@ -17,6 +17,7 @@ Nothing is ever unpickled.
 """
 from __future__ import annotations
 
+import logging
 import pickle  # only for its exception: torch.load(weights_only=True) never unpickles code
 import time
 from dataclasses import asdict, dataclass, fields
@@ -40,6 +41,7 @@ from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import BopFormatError, CheckpointError, ConfigError
 from patchvote.segment.coco import Segmentation, mask_bbox, write_segmentations
 from patchvote.segment.efficientnet import IMAGE_MEAN, IMAGE_STD, VARIANTS as EFFICIENTNETS, EfficientNetLiteFPN
+from patchvote.segment.templates import Templates
 
 __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", "TrainState", "build_model", "initialise",
            "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "load_training_weights",
@@ -51,6 +53,8 @@ PRETRAINED = {"imagenet": tuple(EFFICIENTNETS), "coco": ("resnet50",)}  # named 
 DEPTH_SCALE_MM = 250.0  # the depth channel: (depth - the image's median depth) / this, clipped to +-DEPTH_CLIP
 DEPTH_CLIP = 4.0
 SEGMENTER_FORMAT_VERSION = 1
+log = logging.getLogger(__name__)
+
 TRAINING_WEIGHTS = "training.safetensors"  # the network's own weights when weights.safetensors holds their average
 # Parameters whose shape depends on the number of classes: re-initialised when fine-tuning.
 # The light (mobilenet) model's RoI heads: box MLP width, mask-head conv channels (torchvision: 1024, 4 x 256).
@@ -403,6 +407,7 @@ def predict(model: MaskRCNN, config: MaskRCNNConfig, rgb: np.ndarray, depth: np.
 
 
 FUSE_IOU = 0.5  # box IoU at which two members' detections of one object are the same detection
+SCORE_THRESHOLD = 0.3  # a segmenter's detections kept by default (D51: the recall that 0.5 kept before the appearance check)
 
 
 @dataclass(frozen=True)
@@ -410,18 +415,21 @@ class Segmenter:
     """Mask R-CNNs trained for the same objects, one per checkpoint folder; with several, each image's
     detections are fused (``detect``): an ensemble of trainings that differ by their seed or renders.
     flip: each network also segments the mirrored image (it was trained on mirrored ones too), its
-    detections mirrored back and fused with the others (twice the time; docs/DECISIONS.md D50)."""
+    detections mirrored back and fused with the others (twice the time; docs/DECISIONS.md D50).
+    templates: the appearance check of the detections (patchvote.segment.templates, D51); None: off."""
 
     folders: tuple[Path, ...]
     models: tuple[MaskRCNN, ...]
     configs: tuple[MaskRCNNConfig, ...]
     states: tuple[TrainState, ...]
     flip: bool = True
+    templates: Templates | None = None
 
     @classmethod
-    def load(cls, folders, flip: bool = True) -> "Segmenter":
-        """Args: folders: a checkpoint folder or several; flip: see the class. Raises CheckpointError
-        (unreadable, or members trained for other objects or inputs than the first)."""
+    def load(cls, folders, flip: bool = True, appearance: bool = True) -> "Segmenter":
+        """Args: folders: a checkpoint folder or several; flip: see the class; appearance: check the
+        detections against the members' templates (a warning when none has any). Raises
+        CheckpointError (unreadable, or members trained for other objects or inputs than the first)."""
         folders = (Path(folders),) if isinstance(folders, (str, Path)) else tuple(Path(f) for f in folders)
         if not folders:
             raise CheckpointError("a segmenter needs at least one checkpoint folder")
@@ -431,8 +439,12 @@ class Segmenter:
             if (c.obj_ids, c.inputs) != (first.obj_ids, first.inputs):
                 raise CheckpointError(f"{f}: trained for objects {list(c.obj_ids)} on {c.inputs}, but {folders[0]} for "
                                       f"{list(first.obj_ids)} on {first.inputs}; an ensemble's members must agree")
+        templates = Templates.of_members(folders) if appearance else None
+        if appearance and templates is None:
+            log.warning("%s: no templates, the detections are not checked against the renders "
+                        "(patchvote segment templates --checkpoint CKPT --dataset RENDERS)", ", ".join(map(str, folders)))
         models, configs, states = zip(*loaded)
-        return cls(folders, models, configs, states, flip)
+        return cls(folders, models, configs, states, flip, templates)
 
     @property
     def config(self) -> MaskRCNNConfig:
@@ -445,18 +457,20 @@ class Segmenter:
         return self
 
     def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None,
-               score_threshold: float = 0.5) -> list[tuple[int, float, np.ndarray]]:
+               score_threshold: float = SCORE_THRESHOLD) -> list[tuple[int, float, np.ndarray]]:
         """Segment one image (see ``predict``); several members' detections (with ``flip``, two per
-        network), each down to the network's own 0.05, are fused by ``fuse_detections``. Returns:
-        (obj_id, score, mask (H, W) bool), best first, scores >= score_threshold."""
-        if len(self.models) == 1 and not self.flip:
-            return predict(self.models[0], self.config, rgb, depth, score_threshold)
+        network), each down to the network's own 0.05, are fused by ``fuse_detections``, then checked
+        against the templates. Returns: (obj_id, score, mask (H, W) bool), best first, scores >=
+        score_threshold."""
         members = [predict(m, c, rgb, depth, 0.0) for m, c in zip(self.models, self.configs)]
         if self.flip:
             mirrored = np.ascontiguousarray(rgb[:, ::-1]), None if depth is None else np.ascontiguousarray(depth[:, ::-1])
             members += [[(o, s, np.ascontiguousarray(mask[:, ::-1])) for o, s, mask in predict(m, c, *mirrored, 0.0)]
                         for m, c in zip(self.models, self.configs)]
-        return [d for d in fuse_detections(members) if d[1] >= score_threshold]
+        dets = members[0] if len(members) == 1 else fuse_detections(members)
+        if self.templates is not None:
+            dets = self.templates.rescore(rgb, dets)
+        return [d for d in dets if d[1] >= score_threshold]
 
 
 def fuse_detections(members: list[list[tuple[int, float, np.ndarray]]]) -> list[tuple[int, float, np.ndarray]]:
@@ -482,13 +496,14 @@ def fuse_detections(members: list[list[tuple[int, float, np.ndarray]]]) -> list[
     return sorted(fused, key=lambda d: -d[1])
 
 
-def predict_dataset(dataset: BopDataset, checkpoints, out: str | Path, score_threshold: float = 0.5,
-                    scene_ids: list[int] | None = None, progress: bool = True, flip: bool = True) -> int:
+def predict_dataset(dataset: BopDataset, checkpoints, out: str | Path, score_threshold: float = SCORE_THRESHOLD,
+                    scene_ids: list[int] | None = None, progress: bool = True, flip: bool = True,
+                    appearance: bool = True) -> int:
     """Segment every frame of ``dataset`` with the checkpoint's network (several: their ensemble; flip:
-    with the mirrored image too; see ``Segmenter``) and write the detections as a BOP/COCO segmentation
+    with the mirrored image too; appearance: checked against the templates; see ``Segmenter``) and write the detections as a BOP/COCO segmentation
     results file ``out`` (atomically; ``time``: seconds for that image). Returns: the number of
     detections written."""
-    segmenter = Segmenter.load(checkpoints, flip)
+    segmenter = Segmenter.load(checkpoints, flip, appearance)
     segs = []
     frames = dataset.frames(scene_ids, load_masks=False)
     for frame in tqdm(frames, desc="segmenting", unit="image", disable=not progress):

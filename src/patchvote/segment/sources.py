@@ -2,9 +2,9 @@
 
 - ``gt``: the dataset's ground-truth ``mask_visib`` (score 1);
 - ``PATH.json``: an external segmentation results file (BOP/COCO format, see patchvote.segment.coco);
-- ``maskrcnn:CKPT[,CKPT...][,flip=0]``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the frame's RGB
-  image and its mirror image (flip=0: the image alone; several checkpoints: their ensemble,
-  maskrcnn.Segmenter);
+- ``maskrcnn:CKPT[,CKPT...][,flip=0][,appearance=0]``: our Mask R-CNN (patchvote.segment.maskrcnn) run on the
+  frame's RGB image and its mirror image, its detections checked against the renders (flip=0: the image
+  alone; appearance=0: unchecked; several checkpoints: their ensemble, maskrcnn.Segmenter);
 - ``plane`` (or ``plane:name=value,...``): class-agnostic components standing on the frame's support
   plane (patchvote.segment.plane), offered to every requested object;
 - ``none`` (or ``none:name=value,...``, the plane's options): no mask, the whole scene: every valid
@@ -21,7 +21,7 @@ import numpy as np
 from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import BopFormatError, ConfigError, EstimationError
 from patchvote.segment.coco import Segmentation, read_segmentations
-from patchvote.segment.maskrcnn import Segmenter, missing_input
+from patchvote.segment.maskrcnn import SCORE_THRESHOLD, Segmenter, missing_input
 from patchvote.segment.plane import NoPlaneError, PlaneParams, expected_instances, segment_plane
 
 __all__ = ["Detection", "MaskSource", "maskrcnn_options", "GtMasks", "SegmentationFile", "MaskRCNNMasks", "PlaneMasks", "WholeScene",
@@ -146,8 +146,9 @@ class MaskRCNNMasks(MaskSource):
 
     name = "maskrcnn"
 
-    def __init__(self, checkpoints, score_threshold: float = 0.5, device: str = "cpu", flip: bool = True):
-        self.segmenter = Segmenter.load(checkpoints, flip).to(device)
+    def __init__(self, checkpoints, score_threshold: float = SCORE_THRESHOLD, device: str = "cpu", flip: bool = True,
+                 appearance: bool = True):
+        self.segmenter = Segmenter.load(checkpoints, flip, appearance).to(device)
         self.checkpoint = self.segmenter.folders[0]
         self.config = self.segmenter.config
         self.score_threshold = score_threshold
@@ -256,7 +257,7 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
     'none[:name=value,...]' (the whole scene, the plane's options deciding what is the support plane).
     ``dataset``: when given, a Mask R-CNN checkpoint sharing no object with it is refused, and the plane
     source takes the objects' diameters from it (else from ``diameters``, obj_id -> mm).
-    ``score_threshold``: None keeps each source's default (JSON 0, Mask R-CNN 0.5).
+    ``score_threshold``: None keeps each source's default (JSON 0, Mask R-CNN maskrcnn.SCORE_THRESHOLD).
     Raises ConfigError for an unknown spec, CheckpointError / BopFormatError for unreadable files."""
     kw = {} if score_threshold is None else {"score_threshold": score_threshold}
     if spec == "gt":
@@ -276,8 +277,8 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
             raise ConfigError(f"--masks {spec}: whole must be 0, 1 or auto, got '{flag}'")
         return PlaneMasks(diameters, params, whole=None if flag == "auto" else flag == "1")
     if spec.startswith("maskrcnn:"):
-        folders, flip = maskrcnn_options(spec)
-        src = MaskRCNNMasks(folders, flip=flip, **kw)
+        folders, options = maskrcnn_options(spec)
+        src = MaskRCNNMasks(folders, **options, **kw)
         if dataset is not None and not set(src.obj_ids) & set(dataset.models_info):
             raise ConfigError(f"{src.checkpoint}: trained for objects {list(src.obj_ids)}, none of which is in "
                               f"{dataset.root} (objects {sorted(dataset.models_info)})")
@@ -288,18 +289,23 @@ def open_mask_source(spec: str, dataset: BopDataset | None = None, score_thresho
             raise ConfigError(f"--masks: segmentation file {path} not found")
         return SegmentationFile(path, **kw)
     raise ConfigError(f"--masks: expected 'gt', 'plane[:name=value,...]', 'none[:name=value,...]', "
-                      f"'maskrcnn:CHECKPOINT[,CHECKPOINT...][,flip=0]' or a segmentation .json file, got '{spec}'")
+                      f"'maskrcnn:CHECKPOINT[,CHECKPOINT...][,flip=0][,appearance=0]' or a segmentation .json file, got '{spec}'")
 
 
-def maskrcnn_options(spec: str) -> tuple[list[str], bool]:
-    """'maskrcnn:CKPT[,CKPT...][,flip=0|1]' -> (checkpoint folders, flip). Raises ConfigError."""
+MASKRCNN_OPTIONS = ("flip", "appearance")  # the switches of maskrcnn:..., each on unless =0
+
+
+def maskrcnn_options(spec: str) -> tuple[list[str], dict[str, bool]]:
+    """'maskrcnn:CKPT[,CKPT...][,flip=0|1][,appearance=0|1]' -> (checkpoint folders, {option: on}).
+    Raises ConfigError."""
     items = spec[len("maskrcnn:"):].split(",")
-    folders, flip = [i for i in items if "=" not in i], True
+    folders, options = [i for i in items if "=" not in i], dict.fromkeys(MASKRCNN_OPTIONS, True)
     for item in (i for i in items if "=" in i):
         name, value = (x.strip() for x in item.split("=", 1))
-        if name != "flip" or value not in ("0", "1"):
-            raise ConfigError(f"--masks {spec}: expected the option flip=0 or flip=1, got '{item}'")
-        flip = value == "1"
+        if name not in options or value not in ("0", "1"):
+            raise ConfigError(f"--masks {spec}: expected the options {', '.join(o + '=0|1' for o in MASKRCNN_OPTIONS)}, "
+                              f"got '{item}'")
+        options[name] = value == "1"
     if not folders:
         raise ConfigError(f"--masks {spec}: expected a checkpoint folder, e.g. maskrcnn:seg_ckpt")
-    return folders, flip
+    return folders, options

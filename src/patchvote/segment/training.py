@@ -8,7 +8,8 @@ saturation), optionally camera effects (white balance, tone curve, blur or sharp
 learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping; optionally an exponential
 moving average of the weights, which the checkpoint then predicts with (``average``). A checkpoint is written
 (atomically) after every epoch, and when training is interrupted (Ctrl-C, SIGTERM) or reaches its time
-limit; ``resume`` continues from it, mid-epoch if need be. Every random draw of a step (augmentation,
+limit; ``resume`` continues from it, mid-epoch if need be. Before the first step the folder gets the
+appearance check's templates of the dataset (patchvote.segment.templates), unless it has them. Every random draw of a step (augmentation,
 torchvision's box samplers) derives from (seed, step) alone, and an interruption is held back until the
 step in progress (forward pass, BatchNorm statistics, optimiser update) is done, so a run resumed from any
 checkpoint ends where an uninterrupted one does.
@@ -35,6 +36,7 @@ from patchvote.bop.dataset import BopDataset, Frame
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.segment.maskrcnn import (MaskRCNNConfig, TrainState, build_model, frame_tensor, initialise, load_segmenter,
                                         load_training_weights, save_segmenter)
+from patchvote.segment.templates import Templates, build_templates
 
 __all__ = ["TrainOptions", "frame_targets", "camera_effects", "augment", "train_segmenter"]
 
@@ -231,6 +233,8 @@ def train_segmenter(dataset: BopDataset, out: str | Path, config: MaskRCNNConfig
         optimizer = _optimizer(model, opt)
         state = TrainState(seed=opt.seed, lr=opt.lr, batch=opt.batch, average=opt.average)
         averaged = {k: v.detach().clone() for k, v in model.state_dict().items()} if opt.average else None
+    if Templates.load(out) is None:  # the appearance check's, made once per checkpoint
+        build_templates(dataset, config.obj_ids, scene_ids, progress=progress).save(out)
     class_of = {o: c for c, o in config.class_to_obj().items()}
     unknown = sorted(set(dataset.models_info) - set(class_of))
     if unknown:
