@@ -2,13 +2,14 @@
 
 A Mask R-CNN trained on renders leans on colour: on real LM-O images the holepuncher's best false
 detections are blue cups, toy cars and bins. Templates are masked crops of the training renders'
-instances at least ``MIN_VISIB`` visible and ``MIN_AREA`` of the image, ``PER_OBJECT`` per object, embedded by EfficientNet-Lite0's
-ImageNet features (the head convolution, average-pooled, unit length; the ImageNet weights, not the
-segmenter's fine-tuned ones). A detection's similarity is the mean cosine of its crop to its object's
-``TOP_K`` nearest templates, and its score is multiplied by min(1, exp(``WEIGHT`` (similarity -
-reference))), the reference being how alike the templates are: the median of each template's similarity
-to the others of its object. Only each object's ``TOP_DETECTIONS`` best detections in an image are
-embedded; the others take the least factor among them, so their order is kept (docs/DECISIONS.md D51).
+instances at least ``MIN_VISIB`` visible on ``MIN_AREA`` of the image, ``PER_OBJECT`` per object,
+embedded by EfficientNet-Lite0's ImageNet features (the head convolution, average-pooled, unit length;
+the ImageNet weights, not the segmenter's fine-tuned ones). A detection's similarity is the mean cosine
+of its crop to its object's ``TOP_K`` nearest templates, and its score is multiplied by min(1,
+exp(``WEIGHT`` (similarity - reference))), the reference being how alike the templates are: the median
+of each template's similarity to the others of its object. Only each object's ``TOP_DETECTIONS`` best
+detections in an image are embedded; the others take the least factor among them, so their order is
+kept (docs/DECISIONS.md D51).
 
 File: ``templates.safetensors`` in the segmenter's checkpoint folder (``features`` (T, C) float16,
 ``obj_ids`` (T,) int64; its metadata the format version and the embedding).
