@@ -17,14 +17,14 @@ import numpy as np
 import torch
 import trimesh
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from torch import nn
 from tqdm import tqdm
 
 from patchvote import metrics
-from patchvote.bop.io import atomic_write
+from patchvote.bop.io import atomic_write, read_safetensors
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.geometry.camera import depth_to_cloud
 from patchvote.geometry.mesh import Mesh, load_mesh
@@ -179,12 +179,7 @@ def load_objectness(folder: str | Path, net: PatchVoteNet) -> ObjectnessHead | N
     path = Path(folder) / FILE
     if not path.is_file():
         return None
-    try:
-        with safe_open(str(path), "pt") as fh:
-            meta = fh.metadata() or {}
-        state = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: unreadable objectness head ({e})") from None
+    state, meta = read_safetensors(path, "objectness head")
     if meta.get("weights_sha256") != file_sha256(Path(folder) / "weights.safetensors"):
         raise CheckpointError(f"{path}: trained on other network weights than {Path(folder) / 'weights.safetensors'}; "
                               f"train it again: patchvote objectness --checkpoints {Path(folder).parent}")

@@ -61,7 +61,7 @@ def test_the_templates_file_round_trips_and_refuses_another(tmp_path):
     with pytest.raises(CheckpointError, match="embedding efficientnet_lite0.*'resnet50'.*segment templates"):
         Templates.load(tmp_path)
     (tmp_path / TEMPLATES_FILE).write_bytes(b"not safetensors")
-    with pytest.raises(CheckpointError, match="not a readable safetensors file"):
+    with pytest.raises(CheckpointError, match="templates.safetensors: unreadable templates"):
         Templates.load(tmp_path)
 
 

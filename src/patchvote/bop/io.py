@@ -15,7 +15,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from patchvote.errors import BopFormatError, MeshError
+from patchvote.errors import BopFormatError, CheckpointError, MeshError
 from patchvote.geometry.mesh import Mesh, load_mesh
 
 __all__ = [
@@ -131,6 +131,20 @@ class GtInfo:
 # ------------------------------------------------------------------------------------------ primitives
 _UMASK = os.umask(0o022)  # read once at import (os.umask can only be read by setting it)
 os.umask(_UMASK)
+
+
+def read_safetensors(path: str | Path, what: str) -> tuple[dict, dict[str, str]]:
+    """A safetensors file's tensors (by name, torch) and metadata. Raises CheckpointError naming the
+    file and ``what`` it should hold when it cannot be read."""
+    from safetensors import SafetensorError, safe_open
+    from safetensors.torch import load_file
+
+    try:
+        with safe_open(str(path), "pt") as f:
+            meta = f.metadata() or {}
+        return load_file(str(path)), meta
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: unreadable {what} ({e})") from None
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> None:

@@ -22,8 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from tqdm import tqdm
 
 from patchvote.bop import io
@@ -126,17 +125,10 @@ class Templates:
     def load(cls, folder: str | Path) -> "Templates | None":
         """``folder``'s templates, None when it has none. Raises CheckpointError (unreadable, another
         format or embedding)."""
-        from safetensors import safe_open
-
         path = Path(folder) / TEMPLATES_FILE
         if not path.exists():
             return None
-        try:
-            with safe_open(str(path), "pt") as f:
-                meta = f.metadata() or {}
-            tensors = load_file(str(path))
-        except (SafetensorError, OSError) as e:
-            raise CheckpointError(f"{path}: not a readable safetensors file: {e}") from None
+        tensors, meta = io.read_safetensors(path, "templates")
         if meta.get("format_version") != TEMPLATES_FORMAT_VERSION or meta.get("embedding") != EMBEDDING:
             raise CheckpointError(f"{path}: expected format {TEMPLATES_FORMAT_VERSION} of embedding {EMBEDDING}, got "
                                   f"{meta.get('format_version')!r} of {meta.get('embedding')!r}; rebuild it with "

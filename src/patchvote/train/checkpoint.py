@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import SafetensorError, safe_open
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from patchvote.bop.io import atomic_write, save_json
+from patchvote.bop.io import atomic_write, read_safetensors, save_json
 from patchvote.config import Config
 from patchvote.errors import CheckpointError, ConfigError
 from patchvote.model.net import PatchVoteNet
@@ -148,12 +148,7 @@ def save_resume(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optim
 def load_resume(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optimizer) -> int:
     """Restore net and optimiser from ``resume.safetensors``; returns the last completed epoch."""
     path = folder / "resume.safetensors"
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: unreadable resume state ({e})") from None
+    tensors, meta = read_safetensors(path, "resume state")
     if meta.get("format_version") != str(FORMAT_VERSION):
         raise CheckpointError(f"{path}: field 'format_version': expected {FORMAT_VERSION}, got {meta.get('format_version')!r}")
     try:
