@@ -12,8 +12,9 @@ API and cache) or from a torchvision-compatible state dict file; pretrained weig
 with frozen BatchNorm, as torchvision does, and the class-count-dependent heads are re-initialised.
 
 Checkpoint folder: ``weights.safetensors`` (model state), ``config.json`` (MaskRCNNConfig, format
-version, epoch and step), ``optimizer.safetensors`` (for resuming; its param groups in config.json).
-Nothing is ever unpickled.
+version, epoch and step), ``optimizer.safetensors`` (for resuming; its param groups in config.json),
+``templates.safetensors`` (the appearance check's, patchvote.segment.templates). Nothing is ever
+unpickled.
 """
 from __future__ import annotations
 
@@ -47,14 +48,14 @@ __all__ = ["BACKBONES", "INPUTS", "SEGMENTER_FORMAT_VERSION", "MaskRCNNConfig", 
            "coco_weights_file", "load_weights_file", "save_segmenter", "load_segmenter", "load_training_weights",
            "image_tensor", "missing_input", "frame_tensor", "predict", "Segmenter", "fuse_detections", "predict_dataset"]
 
+log = logging.getLogger(__name__)
+
 BACKBONES = (*EFFICIENTNETS, "mobilenet", "resnet50")
 INPUTS = ("rgb", "rgbd")
 PRETRAINED = {"imagenet": tuple(EFFICIENTNETS), "coco": ("resnet50",)}  # named weights -> the backbones they fit
 DEPTH_SCALE_MM = 250.0  # the depth channel: (depth - the image's median depth) / this, clipped to +-DEPTH_CLIP
 DEPTH_CLIP = 4.0
 SEGMENTER_FORMAT_VERSION = 1
-log = logging.getLogger(__name__)
-
 TRAINING_WEIGHTS = "training.safetensors"  # the network's own weights when weights.safetensors holds their average
 # Parameters whose shape depends on the number of classes: re-initialised when fine-tuning.
 # The light (mobilenet) model's RoI heads: box MLP width, mask-head conv channels (torchvision: 1024, 4 x 256).
