@@ -501,9 +501,9 @@ def predict_dataset(dataset: BopDataset, checkpoints, out: str | Path, score_thr
                     scene_ids: list[int] | None = None, progress: bool = True, flip: bool = True,
                     appearance: bool = True) -> int:
     """Segment every frame of ``dataset`` with the checkpoint's network (several: their ensemble; flip:
-    with the mirrored image too; appearance: checked against the templates; see ``Segmenter``) and write the detections as a BOP/COCO segmentation
-    results file ``out`` (atomically; ``time``: seconds for that image). Returns: the number of
-    detections written."""
+    with the mirrored image too; appearance: checked against the templates; see ``Segmenter``) and
+    write the detections as a BOP/COCO segmentation results file ``out`` (atomically; ``time``:
+    seconds for that image). Returns: the number of detections written."""
     segmenter = Segmenter.load(checkpoints, flip, appearance)
     segs = []
     frames = dataset.frames(scene_ids, load_masks=False)

@@ -150,11 +150,17 @@ class Templates:
     def rescore(self, rgb: np.ndarray, detections: list[tuple[int, float, np.ndarray]]) -> list[tuple[int, float, np.ndarray]]:
         """One image's detections (obj_id, score, mask (H, W) bool), best first -> the same, each score
         times min(1, exp(WEIGHT (similarity - reference))), best first (see the module)."""
+        if not detections:
+            return []
+        groups = {}
+        for i, d in enumerate(detections):  # per object, best first
+            groups.setdefault(d[0], []).append(i)
+        checked = [i for group in groups.values() for i in group[:TOP_DETECTIONS]]  # embedded in one batch
+        features = dict(zip(checked, self.embedder(np.stack([crop(rgb, detections[i][2]) for i in checked]))))
         factor = np.ones(len(detections))
-        for obj in {d[0] for d in detections}:
-            group = [i for i, d in enumerate(detections) if d[0] == obj]  # best first
+        for obj, group in groups.items():
             top = group[:TOP_DETECTIONS]
-            sim = self.similarity(obj, self.embedder(np.stack([crop(rgb, detections[i][2]) for i in top])))
+            sim = self.similarity(obj, np.stack([features[i] for i in top]))
             factor[top] = np.minimum(1.0, np.exp(WEIGHT * (sim - self.reference)))
             factor[group[TOP_DETECTIONS:]] = factor[top].min()
         return sorted(((o, float(s * f), m) for (o, s, m), f in zip(detections, factor)), key=lambda d: -d[1])

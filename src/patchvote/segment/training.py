@@ -9,10 +9,10 @@ learning rate divided by 10 at each epoch of ``lr_steps``, gradient clipping; op
 moving average of the weights, which the checkpoint then predicts with (``average``). A checkpoint is written
 (atomically) after every epoch, and when training is interrupted (Ctrl-C, SIGTERM) or reaches its time
 limit; ``resume`` continues from it, mid-epoch if need be. Before the first step the folder gets the
-appearance check's templates of the dataset (patchvote.segment.templates), unless it has them. Every random draw of a step (augmentation,
-torchvision's box samplers) derives from (seed, step) alone, and an interruption is held back until the
-step in progress (forward pass, BatchNorm statistics, optimiser update) is done, so a run resumed from any
-checkpoint ends where an uninterrupted one does.
+appearance check's templates of the dataset (patchvote.segment.templates), unless it has them. Every
+random draw of a step (augmentation, torchvision's box samplers) derives from (seed, step) alone, and an
+interruption is held back until the step in progress (forward pass, BatchNorm statistics, optimiser
+update) is done, so a run resumed from any checkpoint ends where an uninterrupted one does.
 """
 from __future__ import annotations
 
