@@ -15,6 +15,7 @@ from patchvote.cli import main
 from patchvote.config import Config
 from patchvote.runner import read_timings, timings_path
 from patchvote.synth.objects import write_demo_models
+from patchvote.synth.scenes import SynthConfig, generate_dataset
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +23,9 @@ def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
     models = write_demo_models(root / "models")
     md = root / "docs" / "RESULTS.md"
+    real = generate_dataset(models, root / "real", SynthConfig(scenes=1, images=2, objects=(1,), seed=5))  # as real images
     argv = ["bench", "--models", str(models), "--out", str(root / "out"), "--tiny", "--frames", "2", "--segmenter", "train",
-            "--ablations",
+            "--real-images", str(real), "--ablations",
             "--results-md", str(md)]
     return root, models, md, argv
 
@@ -45,6 +47,14 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert len(seg["checkpoints"]) == 1 and (Path(seg["checkpoints"][0]) / "bench_done").is_file()
     lmo = Path(res["datasets"]["lmo"]["path"])
     assert len(list(lmo.glob("predicted_masks-*.json"))) == 1
+    # the segmenter on the "real" images: every detection scored against their ground truth
+    real = res["real_segmentation"]
+    truth = io.load_json(root / "real" / "test" / "000000" / "scene_gt_info.json")
+    assert real["images"] == 2 and real["report"]["objects"]["1"]["n_gt"] == sum(
+        i["visib_fract"] >= 0.1 for infos in truth.values() for i in infos)
+    assert Path(real["detections"]).parent == root / "out" / "real"
+    assert (real["seconds_per_image"] > 0) if real["report"]["mean"]["n_det"] else real["seconds_per_image"] is None
+    assert 0 <= real["report"]["mean"]["ap50"] <= 1 and res["real_table"] in printed
     predicted = res["results"]["lmo-predicted"]
     assert set(predicted) == set(bench.METHODS) and predicted["3dpvnet"]["n_gt"] == res["results"]["lmo"]["3dpvnet"]["n_gt"]
     assert all(0 <= s["add"] <= 1 and s["timed_targets"] <= res["datasets"]["lmo"]["instances"] for s in predicted.values())
@@ -114,6 +124,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert bench.format_object_table(res, markdown=True) in text
     assert bench.format_stage_table(res, markdown=True) in text
     assert bench.format_score_table(res, markdown=True) in text and "with ground-truth masks on the same frames" in text
+    assert "\n## The segmenter on real images\n" in text and bench.format_real_table(res, markdown=True) in text
     head = res["training"]["main"]["1"]["objectness"]  # its objectness head, trained here for the whole scene
     assert head["steps"] > 0 and not head["reused"] and 0 <= head["auroc"] <= 1
     assert (Path(res["training"]["main"]["1"]["folder"]) / "objectness.safetensors").is_file()
@@ -134,7 +145,7 @@ def test_tiny_bench_resumes(tiny_run, capsys):
     stamps = [p.stat().st_mtime_ns for p in csvs]
     assert main(argv[:-3] + ["--methods", "fpfh", "--results-md", ""]) == 0
     out = capsys.readouterr().out
-    assert "generating" not in out and "data lmo: reusing" in out
+    assert "generating" not in out and "data lmo: reusing" in out and "[bench] segment " not in out
     assert [p.stat().st_mtime_ns for p in csvs] == stamps
     head = trained["1"]["objectness"]
     bench.training.ensure_objectness(trained, 5.0, workers=2)  # the head fits the network: reused, not trained

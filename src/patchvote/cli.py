@@ -876,6 +876,9 @@ def _add_bench(sub) -> None:
                                        "(`patchvote segment train`; CKPT,CKPT...: their ensemble), or 'train' to train "
                                        "one on synthetic frames first")
     p.add_argument("--segmenter-minutes", type=float, default=60.0, help="training budget of --segmenter train (default 60)")
+    p.add_argument("--real-images", help="a BOP dataset of real RGB images with ground truth (e.g. "
+                                         "../shared/data/lmo-real-rgb): the segmenter's detections there scored, "
+                                         "per object (with --segmenter)")
     p.add_argument("--objectness-minutes", type=float, default=3.0,
                    help="training budget of each 3DPVNet checkpoint's objectness head, used in the whole scene (default 3)")
     p.set_defaults(run=_run_bench)
@@ -890,7 +893,7 @@ def _run_bench(args) -> int:
                       tuple(m.strip() for m in args.methods.split(",") if m.strip()), args.ablations,
                       tuple(args.k_sweep) if args.k_sweep else None, args.ablation_object, args.tiny,
                       args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes,
-                      tuple(args.set), args.objectness_minutes)
+                      tuple(args.set), args.objectness_minutes, args.real_images)
     with _lock(args, args.out):
         run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
     return 0

@@ -432,6 +432,15 @@ def test_bench_names_the_segmenter_folder_that_is_no_checkpoint(part_models, tmp
     assert not (tmp_path / "out").exists()
 
 
+def test_bench_real_images_need_a_segmenter_and_a_bop_folder(part_models, tmp_path, capsys):
+    base = ["bench", "--models", str(part_models), "--out", str(tmp_path / "out"), "--tiny"]
+    fails(capsys, *base, "--real-images", str(tmp_path), says=("--real-images scores the segmenter's detections",
+                                                                "it needs --segmenter"))
+    fails(capsys, *base, "--segmenter", "train", "--real-images", str(tmp_path / "none"),
+          says=(f"--real-images {tmp_path / 'none'}: not a BOP dataset", "no test/ folder"))
+    assert not (tmp_path / "out").exists()
+
+
 # ------------------------------------------------------------------------------------- kill, resume
 def test_kill_workers_mid_run_then_resume(data24, tiny_checkpoints, tmp_path):
     ds = data24

@@ -19,7 +19,8 @@ Stages, each reused when its output is present and complete, so a killed run res
    ``workers`` objects at a time, then each one's objectness head (``objectness_minutes``; reused
    when it fits the network's weights), which weights the votes in the whole scene; with
    ``segmenter``, the Mask R-CNN of the ``lmo-predicted`` run
-   (:mod:`patchvote.bench.segmentation`) and its masks of the ``lmo`` frames.
+   (:mod:`patchvote.bench.segmentation`) and its masks of the ``lmo`` frames; with ``real_images``, its
+   detections on those real images, scored (AP50, top-1 recall, mask IoU per object).
 3. Estimation (``OUT/results/RUN/METHOD-HASH/METHOD_DATASET-test.csv``, GT visible masks but for
    ``bin-merged``, ``lmo-predicted`` and ``lmo-whole``, where each object is searched for in the whole
    frame, ``--masks none``), with the runner's per-target timings; HASH names the method's configuration.
@@ -27,8 +28,8 @@ Stages, each reused when its output is present and complete, so a killed run res
    each accuracy with its 95 % Wilson interval, and how well each method's score tells its right
    estimates from its wrong ones (AUROC, the threshold of precision 0.95).
 5. Report: the table pooled over every ground truth, the table per object, the score's table, the
-   stages' times, ``OUT/results.json`` (every number), PNG plots, and the page ``results_md`` when
-   asked for.
+   stages' times, the segmenter on real images, ``OUT/results.json`` (every number), PNG plots, and
+   the page ``results_md`` when asked for.
 
 Time per object: the wall time of one target (cutting its cloud from the mask and estimating it),
 seconds, from the runner's ``.timings.jsonl``.
@@ -46,17 +47,17 @@ from patchvote.bench.config import (BASELINES, BIN_INSTANCES, K_SWEEP, LM_MIN_VI
                                     TINY_OBJECTNESS_MINUTES, TINY_TRAIN, BenchConfig, config_hash, say, training_record)
 from patchvote.bench.data import chosen_objects, dataset_configs, make_datasets, merged_masks, model_ids, restrict_targets
 from patchvote.bench.evaluation import compare, estimate_and_evaluate, method_hash, summary
-from patchvote.bench.segmentation import ensure_segmenter, predicted_masks
-from patchvote.bench.report import (format_bench_table, format_object_table, format_score_table, format_stage_table,
-                                    machine_info, make_plots, write_results_md)
+from patchvote.bench.segmentation import ensure_segmenter, predicted_masks, real_segmentation
+from patchvote.bench.report import (format_bench_table, format_object_table, format_real_table, format_score_table,
+                                    format_stage_table, machine_info, make_plots, write_results_md)
 from patchvote.bench.training import ablation_configs, ensure_objectness, ensure_trained, train_config, train_seconds
 from patchvote.bop import io
 from patchvote.config import Config
 from patchvote.errors import ConfigError
 
 __all__ = ["BenchConfig", "TINY_TRAIN", "LM_MIN_VISIB", "BIN_INSTANCES", "PAPER_SUFFIX", "run_bench", "run_ablations",
-           "format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "dataset_configs",
-           "train_config", "ablation_configs", "restrict_targets", "train_seconds", "compare", "machine_info"]
+           "format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "format_real_table",
+           "dataset_configs", "train_config", "ablation_configs", "restrict_targets", "train_seconds", "compare", "machine_info"]
 
 
 def _settings(method: str, settings: tuple[str, ...]) -> tuple[str, ...]:
@@ -102,6 +103,9 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
 
     if cfg.segmenter:
         results["segmenter"] = ensure_segmenter(cfg, obj_ids, out)
+        if cfg.real_images:
+            results["real_segmentation"] = real_segmentation(Path(cfg.real_images), models,
+                                                             results["segmenter"]["checkpoints"], out)
 
     results["results"], results["comparison"], evals = {}, {}, {}
     for name, data, masks in RUNS:
@@ -133,11 +137,13 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     results["object_table"] = format_object_table(results)
     results["score_table"] = format_score_table(results)
     results["stage_table"] = format_stage_table(results)
+    results["real_table"] = format_real_table(results)
     plots = make_plots(results, out)
     results["plots"] = [str(p) for p in plots]
     results["results_md"] = str(write_results_md(results, plots, Path(cfg.results_md) if cfg.results_md else out / "RESULTS.md"))
     io.save_json(out / "results.json", results)
-    print("\n\n".join(results[k] for k in ("table", "object_table", "score_table", "stage_table")), flush=True)
+    print("\n\n".join(results[k] for k in ("table", "object_table", "score_table", "stage_table", "real_table") if results[k]),
+          flush=True)
     say(f"wrote {out / 'results.json'} and {results['results_md']}"
          + f"; {results['wall_seconds'] / 60:.1f} min")
     return results

@@ -81,7 +81,10 @@ class BenchConfig:
     (TINY_TRAIN); segmenter: Mask R-CNN checkpoint folders, comma-separated (several: their
     ensemble), or 'train' to train one (see
     patchvote.bench.segmentation), whose masks the ``lmo-predicted`` run uses (None: no such run);
-    segmenter_minutes: the training budget of 'train'; objectness_minutes: each 3DPVNet checkpoint's
+    segmenter_minutes: the training budget of 'train'; real_images: a BOP dataset of real RGB images
+    with ground truth of the benchmarked objects (e.g. 50 real LM-O test images), on which the
+    segmenter's detections are scored (AP50, top-1 recall, ...; with ``segmenter`` only; None: not
+    measured); objectness_minutes: each 3DPVNet checkpoint's
     objectness head's (``patchvote objectness``; the whole-scene run weights its votes by it); results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
     ``lmo`` layout (None: MODELS/../test/000002/scene_gt.json when it exists); workers: estimation
     processes; seed: data seed.
@@ -105,6 +108,7 @@ class BenchConfig:
     segmenter_minutes: float = 60.0
     settings: tuple[str, ...] = ()
     objectness_minutes: float = 3.0
+    real_images: str | None = None
 
     def check(self) -> None:
         if self.frames < 1:
@@ -119,6 +123,12 @@ class BenchConfig:
             if not (Path(folder) / "config.json").is_file():
                 raise ConfigError(f"bench: --segmenter {folder}: not a checkpoint folder of `patchvote segment train` "
                                   "(no config.json); or pass 'train'")
+        if self.real_images is not None:
+            if not self.segmenter:
+                raise ConfigError("bench: --real-images scores the segmenter's detections; it needs --segmenter")
+            if not (Path(self.real_images) / "test").is_dir():
+                raise ConfigError(f"bench: --real-images {self.real_images}: not a BOP dataset (no test/ folder of "
+                                  "scenes with rgb/ and scene_gt.json)")
         if self.segmenter_minutes <= 0:
             raise ConfigError(f"bench: --segmenter-minutes must be > 0, got {self.segmenter_minutes}")
         if self.objectness_minutes <= 0:

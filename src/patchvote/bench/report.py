@@ -13,8 +13,8 @@ import numpy as np
 from patchvote.bench.config import DATASET_TITLES, LM_MIN_VISIB, METHODS, PAPER_SUFFIX, PAPER_TABLE4
 from patchvote.bop import io
 
-__all__ = ["format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "machine_info",
-           "make_plots", "write_results_md"]
+__all__ = ["format_bench_table", "format_object_table", "format_score_table", "format_stage_table", "format_real_table",
+           "machine_info", "make_plots", "write_results_md"]
 
 
 def _pct(x) -> str:
@@ -137,6 +137,40 @@ def format_score_table(results: dict, markdown: bool = False) -> str:
     return _format(*_score_rows(results), markdown)
 
 
+def format_real_table(results: dict, markdown: bool = False) -> str:
+    """The segmenter on real images (``--real-images``): per object and their mean, the instances at
+    least 10 % visible, the detections (every score), AP50, AP 0.50:0.95, top-1 recall and mask IoU;
+    "" without such a run."""
+    real = results.get("real_segmentation")
+    if not real:
+        return ""
+    report = real["report"]
+    rows = [[name, str(r["n_gt"]), str(r["n_det"]), *(_num(r[k]) for k in ("ap50", "ap", "top1_recall", "mask_iou"))]
+            for name, r in [*report["objects"].items(), ("mean", report["mean"])]]
+    return _format(["object", "instances", "detections", "AP50", "AP 0.50:0.95", "top-1 recall", "mask IoU"], rows, markdown)
+
+
+def _real_words(results: dict) -> list[str]:
+    """The page's section on the segmenter on real images: what was scored, the table, the threshold."""
+    real = results.get("real_segmentation")
+    if not real:
+        return []
+    settings, d = real["report"]["settings"], real["report"]["default_threshold"]
+    secs = "-" if real["seconds_per_image"] is None else f"{real['seconds_per_image']:.1f}"
+    return ["## The segmenter on real images", "",
+            f"The masks of `lmo-predicted` come from the segmenter above, trained on renders of the CAD models alone. Here "
+            f"it runs on {real['images']} real images with ground truth (`{real['dataset']}`, never trained on), as "
+            f"`patchvote segment predict --score-threshold 0` and `patchvote segment evaluate` do: instances at least "
+            f"{100 * settings['min_visib']:.0f} % visible, matched at IoU >= 0.5 of the detection's box with "
+            f"`bbox_visib`; top-1 recall: the best-scored detection of each object in each image is right; mask IoU "
+            f"of the matches against masks rendered from the ground-truth poses. Prediction: {secs} s per image "
+            "(median).", "",
+            format_real_table(results, markdown=True), "",
+            f"Precision {settings['min_precision']:g} is kept from score "
+            + (f"{d['threshold']:.3f} on (recall {d['recall']:.3f}; the curve: bench_real_threshold.png)." if d
+               else "none: no threshold reaches it."), ""]
+
+
 def _whole_scene_words(results: dict) -> str:
     """Each method's accuracy in the whole scene as a share of its accuracy with GT masks, "" without the run."""
     whole, gt = results["results"].get("lmo-whole", {}), results["results"].get("lmo", {})
@@ -255,6 +289,11 @@ def make_plots(results: dict, folder: Path) -> list[Path]:
         ax.set_title(f"k sweep: object {abl['object']}, {DATASET_TITLES[abl['dataset']]}")
         out.append(folder / "bench_k_sweep.png")
         _savefig(fig, out[-1])
+    if results.get("real_segmentation"):
+        from patchvote.segment.evaluation import plot_threshold_curve
+
+        out.append(folder / "bench_real_threshold.png")
+        plot_threshold_curve(results["real_segmentation"]["report"], out[-1])
     return out
 
 
@@ -369,6 +408,7 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
             lines.append(f"| {o} | {minutes} | {_pct(v.get('within_15deg_0.1d'))} % | "
                          f"{_pct(v.get('any_within_15deg_0.1d'))} % | {v.get('rot_median_deg', float('nan')):.0f}° | {head} |")
         lines += [""]
+    lines += _real_words(results)
     abl = results.get("ablations")
     if abl:
         lines += ["## Ablations (paper Table 4 and Fig. 5)", "",

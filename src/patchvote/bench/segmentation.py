@@ -7,17 +7,21 @@ one here (EfficientNet-Lite0-FPN from ImageNet, RGB) on ``SEGMENTER_SCENES`` x 4
 synthetic frames of the benchmarked objects (``OUT/data/segment-train``, another seed than the test
 frames), for ``segmenter_minutes`` of wall time at most (``OUT/segmenter``, resumed when
 interrupted, reused once finished). Its masks for a dataset's frames are written once to
-``ROOT/predicted_masks-HASH.json`` (HASH: the checkpoints' weights).
+``ROOT/predicted_masks-HASH.json`` (HASH: the checkpoints' weights and templates, the score threshold).
+With ``--real-images``, its detections on real images with ground truth are scored as well
+(:func:`real_segmentation`).
 """
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from patchvote.bench.config import BenchConfig, config_hash, say
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
 
-__all__ = ["SEGMENTER_SCENES", "SEGMENTER_TRAIN", "ensure_segmenter", "predicted_masks"]
+__all__ = ["SEGMENTER_SCENES", "SEGMENTER_TRAIN", "ensure_segmenter", "predicted_masks", "real_segmentation"]
 
 SEGMENTER_SCENES = 200
 SEGMENTER_SEED = 11
@@ -62,18 +66,41 @@ def ensure_segmenter(cfg: BenchConfig, obj_ids: tuple[int, ...], out: Path) -> d
             "appearance": segmenter.templates is not None}
 
 
-def predicted_masks(root: Path, checkpoints: list[Path], flip: bool = True) -> Path:
-    """ROOT/predicted_masks-HASH.json, the checkpoints' (fused) detections on every frame of the dataset
-    (flip: of the mirror images too; checked against their templates if they have any; written once;
+def predicted_masks(root: Path, checkpoints: list[Path], flip: bool = True, folder: Path | None = None,
+                    score_threshold: float | None = None) -> Path:
+    """FOLDER/predicted_masks-HASH.json (FOLDER: ROOT), the checkpoints' (fused) detections on every frame
+    of the dataset ROOT scoring at least ``score_threshold`` (None: ``maskrcnn.SCORE_THRESHOLD``; flip:
+    of the mirror images too; checked against their templates if they have any; written once;
     atomically)."""
-    from patchvote.segment.maskrcnn import predict_dataset
+    from patchvote.segment.maskrcnn import SCORE_THRESHOLD, predict_dataset
     from patchvote.segment.templates import TEMPLATES_FILE
     from patchvote.train.checkpoint import file_sha256
 
+    threshold = SCORE_THRESHOLD if score_threshold is None else score_threshold
     weights = [file_sha256(Path(c) / "weights.safetensors") for c in checkpoints]
     templates = [file_sha256(Path(c) / TEMPLATES_FILE) if (Path(c) / TEMPLATES_FILE).is_file() else None for c in checkpoints]
-    path = root / f"predicted_masks-{config_hash({'weights': weights, 'flip': flip, 'templates': templates})}.json"
+    key = {"weights": weights, "flip": flip, "templates": templates, "score_threshold": threshold}
+    path = (folder or root) / f"predicted_masks-{config_hash(key)}.json"
     if not path.is_file():
         say(f"segment {root} with {', '.join(map(str, checkpoints))} -> {path}")
-        predict_dataset(BopDataset(root), checkpoints, path, flip=flip)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        predict_dataset(BopDataset(root), checkpoints, path, score_threshold=threshold, flip=flip)
     return path
+
+
+def real_segmentation(real: Path, models: Path, checkpoints: list[Path], out: Path) -> dict:
+    """The segmenter on REAL, a BOP dataset of real RGB images with ground truth: its detections at every
+    score (OUT/real/predicted_masks-HASH.json, written once) scored by
+    ``segment.evaluation.evaluate_segmentations`` against MODELS' objects. Returns {"dataset", "images",
+    "seconds_per_image" (median of the images' prediction times), "detections" (the file), "report"
+    (objects keyed by str(obj_id))}."""
+    from patchvote.segment.coco import read_segmentations
+    from patchvote.segment.evaluation import evaluate_segmentations
+
+    path = predicted_masks(real, checkpoints, folder=out / "real", score_threshold=0.0)
+    segs = read_segmentations(path)
+    report = evaluate_segmentations(BopDataset(real, models_dir=str(Path(models).resolve())), segs, source=path)
+    times = {(s.scene_id, s.image_id): s.time for s in segs if s.time >= 0}
+    return {"dataset": str(real), "images": report["settings"]["images"], "detections": str(path),
+            "seconds_per_image": float(np.median(list(times.values()))) if times else None,
+            "report": {**report, "objects": {str(o): r for o, r in report["objects"].items()}}}
