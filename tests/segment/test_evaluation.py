@@ -170,6 +170,18 @@ def test_top1_and_default_threshold(hand_made):
     assert report["mean"]["ap50"] == pytest.approx(1.0) and report["mean"]["n_det"] == 4
 
 
+def test_objects_score_those_alone(hand_made):
+    root, sil = hand_made
+    dets = _detections(sil, 0.95)
+    assert ev.evaluate_segmentations(BopDataset(root), dets, objects={1})["objects"] == \
+        ev.evaluate_segmentations(BopDataset(root), dets)["objects"]
+    none = ev.evaluate_segmentations(BopDataset(root), dets, objects={5})  # a segmenter of another object
+    assert none["objects"] == {} and none["mean"]["n_gt"] == 0 and none["mean"]["n_det"] == 0
+    nothing = ev.evaluate_segmentations(BopDataset(root), [])  # a segmenter that found nothing: AP 0
+    assert nothing["objects"][1]["ap50"] == 0 and nothing["objects"][1]["top1_recall"] == 0
+    assert nothing["curve"]["threshold"] == [] and nothing["default_threshold"] is None
+
+
 def test_a_range_of_images_scores_those_alone(hand_made, tmp_path, capsys):
     root, sil = hand_made
     report = ev.evaluate_segmentations(BopDataset(root), _detections(sil, 0.95), images=(1, 2))

@@ -104,8 +104,9 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     if cfg.segmenter:
         results["segmenter"] = ensure_segmenter(cfg, obj_ids, out)
         if cfg.real_images:
-            results["real_segmentation"] = real_segmentation(Path(cfg.real_images), models,
-                                                             results["segmenter"]["checkpoints"], out)
+            seg = results["segmenter"]
+            results["real_segmentation"] = real_segmentation(Path(cfg.real_images), models, seg["checkpoints"],
+                                                             seg["obj_ids"], out)
 
     results["results"], results["comparison"], evals = {}, {}, {}
     for name, data, masks in RUNS:

@@ -66,12 +66,11 @@ def ensure_segmenter(cfg: BenchConfig, obj_ids: tuple[int, ...], out: Path) -> d
             "appearance": segmenter.templates is not None}
 
 
-def predicted_masks(root: Path, checkpoints: list[Path], flip: bool = True, folder: Path | None = None,
+def predicted_masks(root: Path, checkpoints: list[Path], folder: Path | None = None,
                     score_threshold: float | None = None) -> Path:
-    """FOLDER/predicted_masks-HASH.json (FOLDER: ROOT), the checkpoints' (fused) detections on every frame
-    of the dataset ROOT scoring at least ``score_threshold`` (None: ``maskrcnn.SCORE_THRESHOLD``; flip:
-    of the mirror images too; checked against their templates if they have any; written once;
-    atomically)."""
+    """FOLDER/predicted_masks-HASH.json (FOLDER: ROOT), the checkpoints' detections on every frame of the
+    dataset ROOT, of the mirror images too, fused, checked against their templates if they have any,
+    scoring at least ``score_threshold`` (None: ``maskrcnn.SCORE_THRESHOLD``); written once, atomically."""
     from patchvote.segment.maskrcnn import SCORE_THRESHOLD, predict_dataset
     from patchvote.segment.templates import TEMPLATES_FILE
     from patchvote.train.checkpoint import file_sha256
@@ -79,19 +78,20 @@ def predicted_masks(root: Path, checkpoints: list[Path], flip: bool = True, fold
     threshold = SCORE_THRESHOLD if score_threshold is None else score_threshold
     weights = [file_sha256(Path(c) / "weights.safetensors") for c in checkpoints]
     templates = [file_sha256(Path(c) / TEMPLATES_FILE) if (Path(c) / TEMPLATES_FILE).is_file() else None for c in checkpoints]
-    key = {"weights": weights, "flip": flip, "templates": templates, "score_threshold": threshold}
+    key = {"weights": weights, "templates": templates, "score_threshold": threshold}
     path = (folder or root) / f"predicted_masks-{config_hash(key)}.json"
     if not path.is_file():
         say(f"segment {root} with {', '.join(map(str, checkpoints))} -> {path}")
         path.parent.mkdir(parents=True, exist_ok=True)
-        predict_dataset(BopDataset(root), checkpoints, path, score_threshold=threshold, flip=flip)
+        predict_dataset(BopDataset(root), checkpoints, path, score_threshold=threshold)
     return path
 
 
-def real_segmentation(real: Path, models: Path, checkpoints: list[Path], out: Path) -> dict:
+def real_segmentation(real: Path, models: Path, checkpoints: list[Path], obj_ids: list[int], out: Path) -> dict:
     """The segmenter on REAL, a BOP dataset of real RGB images with ground truth: its detections at every
     score (OUT/real/predicted_masks-HASH.json, written once) scored by
-    ``segment.evaluation.evaluate_segmentations`` against MODELS' objects. Returns {"dataset", "images",
+    ``segment.evaluation.evaluate_segmentations`` (MODELS: the objects' models; obj_ids: the objects
+    scored, those the segmenter knows). Returns {"dataset", "images",
     "seconds_per_image" (median of the images' prediction times), "detections" (the file), "report"
     (objects keyed by str(obj_id))}."""
     from patchvote.segment.coco import read_segmentations
@@ -99,7 +99,8 @@ def real_segmentation(real: Path, models: Path, checkpoints: list[Path], out: Pa
 
     path = predicted_masks(real, checkpoints, folder=out / "real", score_threshold=0.0)
     segs = read_segmentations(path)
-    report = evaluate_segmentations(BopDataset(real, models_dir=str(Path(models).resolve())), segs, source=path)
+    report = evaluate_segmentations(BopDataset(real, models_dir=str(Path(models).resolve())), segs, source=path,
+                                    objects=set(obj_ids))
     times = {(s.scene_id, s.image_id): s.time for s in segs if s.time >= 0}
     return {"dataset": str(real), "images": report["settings"]["images"], "detections": str(path),
             "seconds_per_image": float(np.median(list(times.values()))) if times else None,

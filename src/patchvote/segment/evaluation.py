@@ -120,7 +120,7 @@ def threshold_curve(scores: np.ndarray, true: np.ndarray, n_positive: int) -> di
     scores = np.asarray(scores, dtype=np.float64)
     order = np.argsort(-scores, kind="mergesort")
     s, tp = scores[order], np.cumsum(np.asarray(true, dtype=bool)[order])
-    last = np.flatnonzero(np.append(s[1:] != s[:-1], True))  # the last detection of each distinct score
+    last = np.flatnonzero(np.append(s[1:] != s[:-1], len(s) > 0))  # the last detection of each distinct score
     return {"threshold": s[last].tolist(), "precision": (tp[last] / (last + 1)).tolist(),
             "recall": (tp[last] / max(n_positive, 1)).tolist()}
 
@@ -179,10 +179,11 @@ def _check(path: Path, segs: list[Segmentation], truths: dict, obj_ids: set[int]
 
 def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_visib: float = 0.1,
                            min_precision: float = 0.9, source: str | Path = "detections",
-                           images: tuple[int, int] | None = None) -> dict:
+                           images: tuple[int, int] | None = None, objects: set[int] | None = None) -> dict:
     """Score ``segs`` against ``dataset`` (its camera.json, scene files and models). Args: source: the
     results file, named in errors; images: (first, last) im_id, inclusive: score these images alone
-    (e.g. one half of a sequence to choose settings on, the other to report on). Returns: {"settings",
+    (e.g. one half of a sequence to choose settings on, the other to report on); objects: score these
+    objects alone (None: every object of the dataset's models; e.g. those a segmenter knows). Returns: {"settings",
     "objects": {obj_id: {n_gt, n_det, ap50, ap, top1_recall, mask_iou, n_matched}}, "mean", "curve"
     (threshold_curve), "default_threshold"}. Raises BopFormatError for a detection of an unknown image
     or object or of the wrong size, ConfigError when no image is in ``images``."""
@@ -195,10 +196,12 @@ def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_vi
         if not truths:
             raise ConfigError(f"--images {images[0]}-{images[1]}: no image of {dataset.root} in that range")
         segs = [s for s in segs if (s.scene_id, s.image_id) in truths]
+    scored = obj_ids if objects is None else obj_ids & set(objects)
+    segs = [s for s in segs if s.obj_id in scored]
     by_image: dict[tuple[int, int], list[Segmentation]] = {}
     for s in segs:
         by_image.setdefault((s.scene_id, s.image_id), []).append(s)
-    seen = sorted(set(obj_ids) & ({int(o) for t in truths.values() for o in t.obj_ids} | {s.obj_id for s in segs}))
+    seen = sorted(scored & ({int(o) for t in truths.values() for o in t.obj_ids} | {s.obj_id for s in segs}))
     renderer = Renderer({o: dataset.model(o) for o in {int(o) for t in truths.values() for o in t.obj_ids}})
 
     # Per object: scores, outcome per IoU threshold, mask IoUs of the matches at 0.5, top-1 hits.
@@ -206,7 +209,7 @@ def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_vi
     for key, truth in sorted(truths.items()):
         dets = by_image.get(key, [])
         masks = rendered_masks(renderer, truth, cam.width, cam.height) if dets else None
-        for o in {int(x) for x in truth.obj_ids} | {d.obj_id for d in dets}:
+        for o in ({int(x) for x in truth.obj_ids} | {d.obj_id for d in dets}) & scored:
             row, gi = rows[o], np.flatnonzero(truth.obj_ids == o)
             mine = [d for d in dets if d.obj_id == o]
             pos = truth.positive[gi]
