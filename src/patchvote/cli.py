@@ -428,6 +428,7 @@ def _segment(sub) -> None:
     e.add_argument("--split", default="test")
     e.add_argument("--min-visib", type=float, default=0.1, help="ground truths less visible are ignore regions (default 0.1)")
     e.add_argument("--images", help="FIRST-LAST: score only the images whose im_id lies in this range (default: all)")
+    e.add_argument("--objects", type=_int_list, help="score only these objects, e.g. those the segmenter knows (default: every model)")
     e.add_argument("--out", help="report JSON to write")
     e.add_argument("--plot", help="PNG of precision and recall against the score threshold")
     e.set_defaults(run=_segment_evaluate)
@@ -511,7 +512,8 @@ def _segment_evaluate(args) -> int:
         images = (int(first), int(last))
     dataset = BopDataset(args.dataset, args.split, **({"models_dir": str(Path(args.models).resolve())} if args.models else {}))
     report = evaluation.evaluate_segmentations(dataset, read_segmentations(args.detections), args.min_visib,
-                                               source=args.detections, images=images)
+                                               source=args.detections, images=images,
+                                               objects=set(args.objects) if args.objects else None)
     print(evaluation.format_table(report))
     if args.out:
         io.save_json(args.out, {**report, "objects": {str(o): r for o, r in report["objects"].items()}})

@@ -170,13 +170,17 @@ def test_top1_and_default_threshold(hand_made):
     assert report["mean"]["ap50"] == pytest.approx(1.0) and report["mean"]["n_det"] == 4
 
 
-def test_objects_score_those_alone(hand_made):
+def test_objects_score_those_alone(hand_made, tmp_path, capsys):
     root, sil = hand_made
     dets = _detections(sil, 0.95)
     assert ev.evaluate_segmentations(BopDataset(root), dets, objects={1})["objects"] == \
         ev.evaluate_segmentations(BopDataset(root), dets)["objects"]
-    none = ev.evaluate_segmentations(BopDataset(root), dets, objects={5})  # a segmenter of another object
-    assert none["objects"] == {} and none["mean"]["n_gt"] == 0 and none["mean"]["n_det"] == 0
+    assert ev.evaluate_segmentations(BopDataset(root), dets, objects=set())["mean"] == \
+        {"ap50": None, "ap": None, "top1_recall": None, "mask_iou": None, "n_gt": 0, "n_det": 0, "n_matched": 0}
+    dets_file = tmp_path / "dets.json"
+    write_segmentations(dets_file, dets)
+    assert main(["segment", "evaluate", "--dataset", str(root), "--detections", str(dets_file), "--objects", "1,5"]) == 2
+    assert f"objects [5]: not models of {root} (known: [1])" in capsys.readouterr().err
     nothing = ev.evaluate_segmentations(BopDataset(root), [])  # a segmenter that found nothing: AP 0
     assert nothing["objects"][1]["ap50"] == 0 and nothing["objects"][1]["top1_recall"] == 0
     assert nothing["curve"]["threshold"] == [] and nothing["default_threshold"] is None

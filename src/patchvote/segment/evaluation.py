@@ -186,7 +186,8 @@ def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_vi
     objects alone (None: every object of the dataset's models; e.g. those a segmenter knows). Returns: {"settings",
     "objects": {obj_id: {n_gt, n_det, ap50, ap, top1_recall, mask_iou, n_matched}}, "mean", "curve"
     (threshold_curve), "default_threshold"}. Raises BopFormatError for a detection of an unknown image
-    or object or of the wrong size, ConfigError when no image is in ``images``."""
+    or object or of the wrong size, ConfigError when no image is in ``images`` or an object of ``objects``
+    has no model."""
     truths = load_truths(dataset, min_visib)
     cam = dataset.camera
     obj_ids = set(dataset.models_info)
@@ -196,7 +197,9 @@ def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_vi
         if not truths:
             raise ConfigError(f"--images {images[0]}-{images[1]}: no image of {dataset.root} in that range")
         segs = [s for s in segs if (s.scene_id, s.image_id) in truths]
-    scored = obj_ids if objects is None else obj_ids & set(objects)
+    if objects is not None and not set(objects) <= obj_ids:
+        raise ConfigError(f"objects {sorted(set(objects) - obj_ids)}: not models of {dataset.root} (known: {sorted(obj_ids)})")
+    scored = obj_ids if objects is None else set(objects)
     segs = [s for s in segs if s.obj_id in scored]
     by_image: dict[tuple[int, int], list[Segmentation]] = {}
     for s in segs:
