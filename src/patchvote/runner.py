@@ -365,17 +365,50 @@ def code_fingerprint() -> str:
     return h.hexdigest()[:12]
 
 
+INPUT_SUFFIXES = (".safetensors", ".json", ".ply", ".obj", ".stl")  # the files an input's content is
+SKIPPED_INPUTS = ("resume.safetensors", "optimizer.safetensors")  # training state, not what estimation reads
+
+
+def content_fingerprint(paths: list[str | Path]) -> str | None:
+    """12 hex digits of a SHA-256 over the files (a folder: its files of ``INPUT_SUFFIXES`` but
+    ``SKIPPED_INPUTS``, recursively) and their relative names; None without any file. Two runs of one
+    fingerprint read the same checkpoints, models or masks."""
+    h, seen = hashlib.sha256(), False
+    for root in map(Path, paths):
+        if root.is_file():
+            files, base = [root], root.parent
+        else:
+            files, base = sorted(f for f in root.rglob("*") if f.is_file() and f.suffix in INPUT_SUFFIXES
+                                 and f.name not in SKIPPED_INPUTS), root
+        for f in files:
+            h.update(f.relative_to(base).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+            seen = True
+    return h.hexdigest()[:12] if seen else None
+
+
+def _mask_files(masks_spec: str) -> list[str]:
+    """The files behind a --masks spec: a segmentation file, a Mask R-CNN's checkpoint folders; none for
+    'gt', 'none', 'plane'."""
+    if masks_spec.startswith("maskrcnn:"):
+        from patchvote.segment.sources import maskrcnn_options
+
+        return maskrcnn_options(masks_spec)[0]
+    return [masks_spec] if Path(masks_spec).is_file() else []
+
+
 def run_record(spec: MethodSpec, masks_spec: str, split: str, targets_file: str | Path | None,
                instances: int | None, config, min_score: float = 0.0) -> dict:
     """What produces a results CSV's rows, kept beside it (see ResultsAppender): the method, its
     source and objects, its settings (``config``, the estimator's whole configuration tree), the masks,
-    the split, the targets, the least score written and the code."""
+    the split, the targets, the least score written, the code, and the content of the source's and the
+    masks' files (so a network trained again in the same folder is another run)."""
     resolved = lambda p: str(Path(p).resolve()) if p is not None and Path(p).exists() else p  # noqa: E731
     return {"method": spec.method, "source": resolved(spec.source),
             "objects": list(spec.obj_ids) if spec.obj_ids is not None else None,
             "masks": resolved(masks_spec), "split": split, "targets": resolved(targets_file),
             "instances": instances, "settings": dataclasses.asdict(config), "min_score": min_score,
-            "code": code_fingerprint()}
+            "code": code_fingerprint(), "source_content": content_fingerprint([spec.source]),
+            "masks_content": content_fingerprint(_mask_files(masks_spec))}
 
 
 def timings_path(out_csv: str | Path) -> Path:

@@ -389,6 +389,26 @@ def test_results_csv_of_another_run_is_not_resumed(data, tiny_checkpoints, refer
     assert run_cli(capsys, *argv)[0] == 0 and rows(out) == reference  # the same run resumes
 
 
+def test_results_csv_of_a_network_trained_again_in_its_folder_is_not_resumed(data, tiny_checkpoints, tmp_path, capsys):
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    ckpts = tmp_path / "ckpts"
+    shutil.copytree(tiny_checkpoints, ckpts)
+    out = tmp_path / CSV
+    argv = estimate_args(data, ckpts, out)
+    assert run_cli(capsys, *argv)[0] == 0
+    before = json.loads(out.with_name(CSV + ".run.json").read_text())["source_content"]
+    out.write_text("".join(out.read_text().splitlines(keepends=True)[:4]))  # images left to do
+    weights = ckpts / "obj_000001" / "weights.safetensors"  # the same folder, other weights
+    with safe_open(str(weights), "pt") as f:
+        tensors, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+    first = sorted(tensors)[0]
+    tensors[first] = tensors[first] + 1e-3
+    save_file(tensors, str(weights), metadata=meta)
+    fails(capsys, *argv, says=(CSV, f"source_content {before} -> ", "move it away"))
+
+
 def test_out_where_a_file_is(data, tiny_checkpoints, tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     fails(capsys, *estimate_args(data, tiny_checkpoints, tmp_path / "file" / CSV), says=("file",))
