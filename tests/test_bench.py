@@ -12,8 +12,11 @@ import pytest
 from patchvote import bench
 from patchvote.bop import io
 from patchvote.cli import main
+from patchvote.bop.dataset import BopDataset
 from patchvote.config import Config
 from patchvote.runner import read_timings, timings_path
+from patchvote.segment.coco import read_segmentations
+from patchvote.segment.evaluation import evaluate_segmentations
 from patchvote.synth.objects import write_demo_models
 from patchvote.synth.scenes import SynthConfig, generate_dataset
 
@@ -55,6 +58,8 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert Path(real["detections"]).parent == root / "out" / "real"
     assert (real["seconds_per_image"] > 0) if real["report"]["mean"]["n_det"] else real["seconds_per_image"] is None
     assert 0 <= real["report"]["mean"]["ap50"] <= 1 and res["real_table"] in printed
+    again = evaluate_segmentations(BopDataset(root / "real", models_dir=str(models)), read_segmentations(real["detections"]))
+    assert real["report"]["mean"] == again["mean"]  # what `segment evaluate` says of the same file
     predicted = res["results"]["lmo-predicted"]
     assert set(predicted) == set(bench.METHODS) and predicted["3dpvnet"]["n_gt"] == res["results"]["lmo"]["3dpvnet"]["n_gt"]
     assert all(0 <= s["add"] <= 1 and s["timed_targets"] <= res["datasets"]["lmo"]["instances"] for s in predicted.values())
