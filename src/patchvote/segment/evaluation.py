@@ -183,11 +183,11 @@ def evaluate_segmentations(dataset: BopDataset, segs: list[Segmentation], min_vi
     """Score ``segs`` against ``dataset`` (its camera.json, scene files and models). Args: source: the
     results file, named in errors; images: (first, last) im_id, inclusive: score these images alone
     (e.g. one half of a sequence to choose settings on, the other to report on); objects: score these
-    objects alone (None: every object of the dataset's models; e.g. those a segmenter knows). Returns: {"settings",
-    "objects": {obj_id: {n_gt, n_det, ap50, ap, top1_recall, mask_iou, n_matched}}, "mean", "curve"
-    (threshold_curve), "default_threshold"}. Raises BopFormatError for a detection of an unknown image
-    or object or of the wrong size, ConfigError when no image is in ``images`` or an object of ``objects``
-    has no model."""
+    objects alone (e.g. those a segmenter knows; None: every object of the dataset's models).
+    Returns: {"settings", "objects": {obj_id: {n_gt, n_det, ap50, ap, top1_recall, mask_iou,
+    n_matched}}, "mean", "curve" (threshold_curve), "default_threshold"}. Raises BopFormatError for a
+    detection of an unknown image or object or of the wrong size, ConfigError when no image is in
+    ``images`` or an object of ``objects`` has no model."""
     truths = load_truths(dataset, min_visib)
     cam = dataset.camera
     obj_ids = set(dataset.models_info)
