@@ -33,7 +33,8 @@ from patchvote.geometry.camera import check_K
 from patchvote.workers import die_with_parent, use_threads
 
 __all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "estimate_frame", "classic_sections",
-           "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "run_record",
+           "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "content_fingerprint",
+           "input_content", "run_record",
            "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
@@ -354,15 +355,21 @@ def estimate_dataset(root: str | Path, spec: MethodSpec, masks_spec: str, out_cs
     return RunSummary(len(jobs), len(targets) - len(jobs), n_rows, skips, time.perf_counter() - start, failed, before)
 
 
+def _digest(files: list[Path], base: Path, h=None):
+    """The SHA-256 object ``h`` (a new one by default) updated with each file's name relative to
+    ``base`` and its bytes."""
+    h = h or hashlib.sha256()
+    for f in files:
+        h.update(f.relative_to(base).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h
+
+
 @functools.cache
 def code_fingerprint() -> str:
     """12 hex digits of a SHA-256 over patchvote's own source files: two runs of the same
     fingerprint ran the same code."""
     package = Path(__file__).parent
-    h = hashlib.sha256()
-    for f in sorted(package.rglob("*.py")):
-        h.update(f.relative_to(package).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()[:12]
+    return _digest(sorted(package.rglob("*.py")), package).hexdigest()[:12]
 
 
 INPUT_SUFFIXES = (".safetensors", ".json", ".ply", ".obj", ".stl")  # the files an input's content is
@@ -380,20 +387,22 @@ def content_fingerprint(paths: list[str | Path]) -> str | None:
         else:
             files, base = sorted(f for f in root.rglob("*") if f.is_file() and f.suffix in INPUT_SUFFIXES
                                  and f.name not in SKIPPED_INPUTS), root
-        for f in files:
-            h.update(f.relative_to(base).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
-            seen = True
+        _digest(files, base, h)
+        seen = seen or bool(files)
     return h.hexdigest()[:12] if seen else None
 
 
-def _mask_files(masks_spec: str) -> list[str]:
-    """The files behind a --masks spec: a segmentation file, a Mask R-CNN's checkpoint folders; none for
-    'gt', 'none', 'plane'."""
+def input_content(source: str | Path, masks_spec: str) -> dict[str, str | None]:
+    """What a run record holds of its inputs' content (content_fingerprint): the source's (checkpoints
+    or models) and the masks' files (a segmentation file, a Mask R-CNN's checkpoint folders; none for
+    'gt', 'none', 'plane'), so a network trained again in the same folder makes another run."""
     if masks_spec.startswith("maskrcnn:"):
         from patchvote.segment.sources import maskrcnn_options
 
-        return maskrcnn_options(masks_spec)[0]
-    return [masks_spec] if Path(masks_spec).is_file() else []
+        mask_files = maskrcnn_options(masks_spec)[0]
+    else:
+        mask_files = [masks_spec] if Path(masks_spec).is_file() else []
+    return {"source_content": content_fingerprint([source]), "masks_content": content_fingerprint(mask_files)}
 
 
 def run_record(spec: MethodSpec, masks_spec: str, split: str, targets_file: str | Path | None,
@@ -401,14 +410,13 @@ def run_record(spec: MethodSpec, masks_spec: str, split: str, targets_file: str 
     """What produces a results CSV's rows, kept beside it (see ResultsAppender): the method, its
     source and objects, its settings (``config``, the estimator's whole configuration tree), the masks,
     the split, the targets, the least score written, the code, and the content of the source's and the
-    masks' files (so a network trained again in the same folder is another run)."""
+    masks' files (input_content)."""
     resolved = lambda p: str(Path(p).resolve()) if p is not None and Path(p).exists() else p  # noqa: E731
     return {"method": spec.method, "source": resolved(spec.source),
             "objects": list(spec.obj_ids) if spec.obj_ids is not None else None,
             "masks": resolved(masks_spec), "split": split, "targets": resolved(targets_file),
             "instances": instances, "settings": dataclasses.asdict(config), "min_score": min_score,
-            "code": code_fingerprint(), "source_content": content_fingerprint([spec.source]),
-            "masks_content": content_fingerprint(_mask_files(masks_spec))}
+            "code": code_fingerprint(), **input_content(spec.source, masks_spec)}
 
 
 def timings_path(out_csv: str | Path) -> Path:

@@ -7,7 +7,8 @@ one here (EfficientNet-Lite0-FPN from ImageNet, RGB) on ``SEGMENTER_SCENES`` x 4
 synthetic frames of the benchmarked objects (``OUT/data/segment-train``, another seed than the test
 frames), for ``segmenter_minutes`` of wall time at most (``OUT/segmenter``, resumed when
 interrupted, reused once finished). Its masks for a dataset's frames are written once to
-``ROOT/predicted_masks-HASH.json`` (HASH: the checkpoints' weights and templates, the score threshold).
+``ROOT/predicted_masks-HASH.json`` (HASH: the checkpoints' content, templates included, and the score
+threshold).
 With ``--real-images``, its detections on real images with ground truth are scored as well
 (:func:`real_segmentation`).
 """
@@ -71,14 +72,11 @@ def predicted_masks(root: Path, checkpoints: list[Path], folder: Path | None = N
     """FOLDER/predicted_masks-HASH.json (FOLDER: ROOT), the checkpoints' detections on every frame of the
     dataset ROOT, of the mirror images too, fused, checked against their templates if they have any,
     scoring at least ``score_threshold`` (None: ``maskrcnn.SCORE_THRESHOLD``); written once, atomically."""
+    from patchvote.runner import content_fingerprint
     from patchvote.segment.maskrcnn import SCORE_THRESHOLD, predict_dataset
-    from patchvote.segment.templates import TEMPLATES_FILE
-    from patchvote.train.checkpoint import file_sha256
 
     threshold = SCORE_THRESHOLD if score_threshold is None else score_threshold
-    weights = [file_sha256(Path(c) / "weights.safetensors") for c in checkpoints]
-    templates = [file_sha256(Path(c) / TEMPLATES_FILE) if (Path(c) / TEMPLATES_FILE).is_file() else None for c in checkpoints]
-    key = {"weights": weights, "templates": templates, "score_threshold": threshold}
+    key = {"checkpoints": content_fingerprint(checkpoints), "score_threshold": threshold}
     path = (folder or root) / f"predicted_masks-{config_hash(key)}.json"
     if not path.is_file():
         say(f"segment {root} with {', '.join(map(str, checkpoints))} -> {path}")
