@@ -436,7 +436,7 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
     then OUT/bag (see the module's docstring) and, when ``rerun`` is given, a Rerun recording of every
     frame (patchvote.rerun_log). Resumes a killed run. Raises BagError / ConfigError before writing."""
     from patchvote.estimate import PatchVoteEstimator
-    from patchvote.runner import code_fingerprint, estimate_in_frame
+    from patchvote.runner import code_fingerprint, estimate_in_frame, input_content
     from patchvote.segment.sources import maskrcnn_options, open_mask_source
 
     start = time.perf_counter()
@@ -461,7 +461,8 @@ def estimate_bag(bag: str | Path, topics: Topics, checkpoints: str | Path, objec
         recorded = "maskrcnn:" + ",".join([*map(resolved, folders), *(f"{k}=0" for k, on in options.items() if not on)])
     run = {"bag": resolved(bag), "topics": [topics.depth, topics.camera_info, topics.rgb],
            "checkpoints": resolved(checkpoints), "objects": {str(o): n for o, n in sorted(objects.items())},
-           "masks": recorded, "sync_tolerance_s": tolerance_s, "code": code_fingerprint()}
+           "masks": recorded, "sync_tolerance_s": tolerance_s, "code": code_fingerprint(),
+           **input_content(checkpoints, masks_spec)}
     done = _resume(jsonl, out / "run.json", run, {f.index for f in frames.frames})
     todo = [f for f in frames.frames if f.index not in done]
     n_poses = 0

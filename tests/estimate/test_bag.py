@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -318,6 +319,28 @@ def test_a_killed_run_resumes_without_duplicate_frames(frames, tiny_checkpoints,
     (out / "poses.jsonl").write_text("\n".join(json.dumps(x) for x in lines[:2]) + "\n")
     code, _, err = run_cli(argv + ["--instances", "1"], capsys)
     assert code == 2 and "were estimated otherwise (objects {'1': 2} -> {'1': 1})" in err
+
+
+def test_a_network_trained_again_in_its_folder_is_not_resumed(frames, tiny_checkpoints, tmp_path, capsys):
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    ckpts = tmp_path / "ckpts"
+    shutil.copytree(tiny_checkpoints, ckpts)
+    out = tmp_path / "out"
+    argv = bag_args(write_bag(tmp_path / "bag", frames), out, ckpts)
+    assert run_cli(argv, capsys)[0] == 0
+    before = json.loads((out / "run.json").read_text())["source_content"]
+    jsonl = out / "poses.jsonl"
+    jsonl.write_text(jsonl.read_text().splitlines(keepends=True)[0])  # frames left to do
+    weights = ckpts / "obj_000001" / "weights.safetensors"  # the same folder, other weights
+    with safe_open(str(weights), "pt") as f:
+        tensors, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+    first = sorted(tensors)[0]
+    tensors[first] = tensors[first] + 1e-3
+    save_file(tensors, str(weights), metadata=meta)
+    code, _, err = run_cli(argv, capsys)
+    assert code == 2 and f"were estimated otherwise (source_content {before} -> " in err
 
 
 def test_maskrcnn_masks_segment_the_colour_images(frames, part_scenes, tiny_checkpoints, tmp_path, capsys):
