@@ -64,7 +64,8 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert set(predicted) == set(bench.METHODS) and predicted["3dpvnet"]["n_gt"] == res["results"]["lmo"]["3dpvnet"]["n_gt"]
     assert all(0 <= s["add"] <= 1 and s["timed_targets"] <= res["datasets"]["lmo"]["instances"] for s in predicted.values())
     for name, methods in ((n, m) for n, m in res["results"].items() if n != "lmo-predicted"):
-        assert set(methods) == set(bench.METHODS) == {"3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend"}
+        assert set(methods) == set(bench.METHODS) == {"3dpvnet", "3dpvnet-classic", "ppf", "fpfh", "ppf-backend",
+                                                      "fpfh-backend"}
         for m, s in methods.items():
             assert 0 <= s["add"] <= 1 and 0 <= s["ar"] <= 1, (name, m)
             assert s["ar"] == pytest.approx(np.mean([s["ar_vsd"], s["ar_mssd"], s["ar_mspd"]]))
@@ -121,6 +122,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert abl["k_sweep"][0]["checkpoint"] == abl["variants"]["k = 0 (no neighbouring patches)"]["checkpoint"]
     assert abl["variants"]["WNFF"]["checkpoint"] == res["training"]["main"]["1"]["folder"]
     assert all(v["train_seconds"] > 0 for v in abl["variants"].values())
+    assert all(0 <= r[key] <= 1 for r in [*abl["variants"].values(), *abl["k_sweep"]] for key in ("add", "add_classic"))
     # RESULTS.md with the command, machine, table and figures
     text = md.read_text()
     assert text.startswith("# Results: 3DPVNet against PPF and FPFH\n") and "\n## 3DPVNet against PPF and FPFH\n" in text
@@ -130,6 +132,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
     assert bench.format_stage_table(res, markdown=True) in text
     assert bench.format_score_table(res, markdown=True) in text and "with ground-truth masks on the same frames" in text
     assert "\n## The segmenter on real images\n" in text and bench.format_real_table(res, markdown=True) in text
+    assert "| variant | ADD(-S)@0.1d [95% CI] | classic | training s | paper ADD |" in text  # the ablations, both forms
     head = res["training"]["main"]["1"]["objectness"]  # its objectness head, trained here for the whole scene
     assert head["steps"] > 0 and not head["reused"] and 0 <= head["auroc"] <= 1
     assert (Path(res["training"]["main"]["1"]["folder"]) / "objectness.safetensors").is_file()
@@ -180,22 +183,24 @@ def test_a_noise_preset_retuned_under_its_name_names_another_training(monkeypatc
 
 
 def test_a_classic_baselines_results_do_not_depend_on_the_back_ends_stages(monkeypatch):
-    """Changing a back-end stage re-estimates the methods that run it, not the classic PPF and FPFH;
-    the score's settings concern them all."""
+    """Changing a back-end stage re-estimates the methods that run it, not the classic PPF, FPFH and
+    3DPVNet; the score's settings concern them all."""
     from patchvote import runner
     from patchvote.bench.evaluation import method_hash
 
-    methods = ("ppf", "ppf-backend", "fpfh", "fpfh-backend")
-    before = {m: method_hash(m, None) for m in methods}
+    methods = ("ppf", "ppf-backend", "fpfh", "fpfh-backend", "3dpvnet-classic", "3dpvnet")
+    tcfg = Config.preset("fast")
+    before = {m: method_hash(m, tcfg) for m in methods}
     real = runner.method_config
 
     def changed(section, **values):
         monkeypatch.setattr(runner, "method_config", lambda m, s=(): dataclasses.replace(
             real(m, s), **{section: dataclasses.replace(getattr(real(m, s), section), **values)}))
-        return {m: method_hash(m, None) for m in methods}
+        return {m: method_hash(m, tcfg) for m in methods}
 
     search = changed("search", rounds=5)
-    assert [search[m] == before[m] for m in methods] == [True, False, True, False]
+    assert [search[m] == before[m] for m in methods] == [True, False, True, False, True, False]
+    assert method_hash("3dpvnet-classic", tcfg.replace(train={"epochs": 7})) != before["3dpvnet-classic"]  # its network
     score = changed("verify", enabled=False)
     assert all(score[m] != before[m] for m in methods)
 

@@ -24,7 +24,9 @@ from patchvote.geometry.se3 import make_T
 from patchvote.model.net import PatchVoteNet
 from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
-from patchvote.pipeline import Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace
+from patchvote.refine import refine_icp, scene_cloud
+from patchvote.pipeline import (Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace,
+                                distinct_instances)
 from patchvote.segment.masks import UNITS_HINT, object_cloud, scale_mismatch
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.verify import VerifyConfig, verify
@@ -37,6 +39,7 @@ log = logging.getLogger(__name__)
 
 VOXEL = 0.25  # voxel size / r of the surface measure that sizes a segment's patch count
 SHARED = 0.5  # a whole-scene pose goes when more than this share of the cells it explains are a kept pose's
+CLASSIC_CLUSTERS = 5  # the classic form's hypotheses refined per expected instance, the most voted (as PPF's)
 
 
 @dataclass(frozen=True)
@@ -283,21 +286,22 @@ class TrainedObject:
 
 
 class PatchVoteEstimator(PoseEstimator):
-    """3DPVNet: patches -> votes -> clusters (the hypotheses) -> the shared back-end. Build with
-    ``PatchVoteEstimator.load``; ``trace`` as ``pipeline.Backend``'s."""
-
-    method = "3dpvnet"
+    """3DPVNet: patches -> votes -> clusters (the hypotheses) -> the shared back-end; ``classic``: the
+    paper's pipeline instead, the CLASSIC_CLUSTERS most voted clusters per expected instance refined by
+    ICP and the best distinct ones kept by ICP fitness, their score (the classic PPF's form, method
+    '3dpvnet-classic'). Build with ``PatchVoteEstimator.load``; ``trace`` as ``pipeline.Backend``'s."""
 
     def __init__(self, objects: dict[int, TrainedObject], config: EstimatorConfig = EstimatorConfig(),
-                 trace: Trace | None = None):
+                 trace: Trace | None = None, classic: bool = False):
         super().__init__({i: o.info.diameter for i, o in objects.items()}, config)
         self.objects = objects
-        self.backend = Backend(config, trace)
+        self.method = "3dpvnet-classic" if classic else "3dpvnet"
+        self.backend = None if classic else Backend(config, trace)
         self.min_points = min((o.cfg.patch.min_points * 4 for o in objects.values()), default=50)
 
     @classmethod
     def load(cls, checkpoints: str | Path, obj_ids: list[int] | None = None, config: EstimatorConfig = EstimatorConfig(),
-             trace: Trace | None = None) -> "PatchVoteEstimator":
+             trace: Trace | None = None, classic: bool = False) -> "PatchVoteEstimator":
         """Load ``checkpoints/obj_XXXXXX/`` folders (all of them, or those of ``obj_ids``)."""
         root = Path(checkpoints)
         if obj_ids is None:
@@ -314,7 +318,7 @@ class PatchVoteEstimator(PoseEstimator):
             voxel = VOXEL * cfg.patch.radius * info.diameter
             objects[info.obj_id] = TrainedObject(net, cfg, info, mesh, model, occupied_voxels(model.cloud.points, voxel) / 2,
                                                  load_objectness(folder, net))
-        return cls(objects, config, trace)
+        return cls(objects, config, trace, classic)
 
     def check_models(self, dataset) -> None:
         """Refuse a dataset whose model of an object is not the one its network was trained on: the
@@ -411,6 +415,14 @@ class PatchVoteEstimator(PoseEstimator):
         o = self.objects[obj_id]
         timings: dict[str, float] = {}
         hyps, scale = self.hypotheses(obj_id, cloud, max_instances, timings, whole_scene)
+        if self.backend is None:
+            start = time.perf_counter()
+            hyps = sorted(hyps, key=lambda h: -h.score)[: CLASSIC_CLUSTERS * max_instances]
+            refined = refine_icp(o.model.cloud, scene_cloud(cloud, o.info.diameter), np.stack([h.T_m2c for h in hyps]))
+            kept = distinct_instances(o.model, refined, max_instances)
+            timings["icp"] = time.perf_counter() - start
+            return [PoseEstimate(obj_id, refined.T_m2c[i], float(np.clip(refined.fitness[i], 0.0, 1.0)),
+                                 int(hyps[i].support), dict(timings)) for i in kept]
         segment = Segment(cloud, max_instances, frame, o.info.diameter, scale, self.config.seed, whole_scene)
         poses = self.backend.run(o.model, hyps, segment, timings)
         return [PoseEstimate(obj_id, h.T_m2c, h.score, int(h.support), dict(timings)) for h in poses]

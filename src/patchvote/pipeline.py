@@ -40,11 +40,11 @@ from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import invert, make_T, transform_points
 from patchvote.geometry.symmetry import near_symmetries
 from patchvote.pose_error import same_pose, same_surface
-from patchvote.refine import ModelCloud, refine_icp, scene_cloud
+from patchvote.refine import IcpResult, ModelCloud, refine_icp, scene_cloud
 from patchvote.verify import VerifyConfig, VerifyModel, verify
 
 __all__ = ["Hypothesis", "PoseModel", "Segment", "FrameContext", "RankConfig", "CoarseConfig", "SymmetryConfig",
-           "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES"]
+           "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES", "distinct_instances"]
 
 # Knobs nobody varies, as named constants (lengths / D).
 MODEL_POINTS = 3000           # dense model samples for ICP and scoring
@@ -457,3 +457,16 @@ class Backend:
             t = pivot - R @ pivot + rng.normal(size=(cfg.starts, 3)) * cfg.shift * model.diameter / np.sqrt(3)
             starts += [replace(h, T_m2c=U @ h.T_m2c) for U in make_T(R, t)]
         return starts
+
+
+def distinct_instances(model: PoseModel, refined: IcpResult, max_instances: int) -> list[int]:
+    """The classic forms' selection instead of the back-end's: the refined hypotheses of distinct
+    instances (``PoseModel.same_instance``), best (highest ICP fitness) first, at most
+    ``max_instances``. Returns: indices into ``refined``."""
+    kept: list[int] = []
+    for i in np.argsort(-refined.fitness, kind="stable"):
+        if not any(model.same_instance(refined.T_m2c[i], refined.T_m2c[k]) for k in kept):
+            kept.append(int(i))
+            if len(kept) == max_instances:
+                break
+    return kept

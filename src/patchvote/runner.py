@@ -32,21 +32,22 @@ from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
 from patchvote.workers import die_with_parent, use_threads
 
-__all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "estimate_frame", "classic_sections",
+__all__ = ["MethodSpec", "METHODS", "uses_checkpoints", "build_estimator", "image_targets", "load_frame", "estimate_frame", "classic_sections",
            "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "content_fingerprint",
            "input_content", "run_record",
            "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
-METHODS = ("3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
+METHODS = ("3dpvnet", "3dpvnet-classic", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
 RAY_RETRIES = 3  # restarts of a Ray worker that died, and retries of the image it was estimating
 
 
 @dataclass(frozen=True)
 class MethodSpec:
     """How to build an estimator in any process. method: one of METHODS ('ppf-backend': PPF's
-    hypotheses through 3DPVNet's back-end, ``patchvote.pipeline``); source: the checkpoints folder
-    (3dpvnet) or the BOP models folder (baselines); obj_ids: None for all; settings: ``section.key=value``
+    hypotheses through 3DPVNet's back-end, ``patchvote.pipeline``; '3dpvnet-classic': 3DPVNet without
+    it, the paper's ICP of the clusters); source: the checkpoints folder (``uses_checkpoints``) or the
+    BOP models folder (baselines); obj_ids: None for all; settings: ``section.key=value``
     changes of the method's configuration (``config.apply_settings``)."""
 
     method: str
@@ -55,11 +56,16 @@ class MethodSpec:
     settings: tuple[str, ...] = ()
 
 
+def uses_checkpoints(method: str) -> bool:
+    """Whether ``method`` runs 3DPVNet's networks (its source: a checkpoints folder)."""
+    return method in ("3dpvnet", "3dpvnet-classic")
+
+
 def classic_sections(method: str) -> frozenset[str]:
     """The back-end's sections of ``method``'s configuration that ``--set`` refuses: all of them for the
-    classic PPF and FPFH, which run none of its stages (their score takes ``verify``'s defaults), none
-    for the other methods."""
-    if method not in ("ppf", "fpfh"):
+    classic PPF, FPFH and 3DPVNet, which run none of its stages (their score takes ``verify``'s
+    defaults), none for the other methods."""
+    if method not in ("ppf", "fpfh", "3dpvnet-classic"):
         return frozenset()
     from patchvote.pipeline import BackendConfig
 
@@ -69,7 +75,7 @@ def classic_sections(method: str) -> frozenset[str]:
 def method_config(method: str, settings: tuple[str, ...] = ()):
     """The configuration tree of ``method`` with ``settings`` applied (EstimatorConfig, PPFConfig or
     FPFHConfig). Raises ConfigError for an unknown method or setting."""
-    if method == "3dpvnet":
+    if uses_checkpoints(method):
         from patchvote.estimate import EstimatorConfig as cls
     elif method in ("ppf", "ppf-backend"):
         from patchvote.baselines.ppf import PPFConfig as cls
@@ -86,10 +92,10 @@ def method_config(method: str, settings: tuple[str, ...] = ()):
 def build_estimator(spec: MethodSpec) -> PoseEstimator:
     ids = list(spec.obj_ids) if spec.obj_ids is not None else None
     config = method_config(spec.method, spec.settings)
-    if spec.method == "3dpvnet":
+    if uses_checkpoints(spec.method):
         from patchvote.estimate import PatchVoteEstimator
 
-        return PatchVoteEstimator.load(spec.source, ids, config)
+        return PatchVoteEstimator.load(spec.source, ids, config, classic=spec.method == "3dpvnet-classic")
     if spec.method.startswith("ppf"):
         from patchvote.baselines.ppf import PPFEstimator
 

@@ -46,6 +46,28 @@ def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
     assert right >= 0.35 * total, f"{right}/{total} poses within ADD < 0.1 d"
 
 
+def test_the_classic_form_refines_the_clusters_by_icp_alone(estimator, part_checkpoints, part_scenes):
+    """3dpvnet-classic: the paper's pipeline, no back-end stage; scored by ICP fitness; on the same
+    targets it finds right poses, and two distinct ones in a segment of two instances."""
+    classic = PatchVoteEstimator.load(part_checkpoints, classic=True)
+    assert classic.method == "3dpvnet-classic" and estimator.method == "3dpvnet"
+    ds = BopDataset(part_scenes)
+    d = estimator.objects[1].info.diameter
+    pts = estimator.objects[1].model.points
+    right, total = 0, 0
+    for fr, inst in _visible(ds):
+        total += 1
+        [e] = classic.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])
+        assert set(e.timings) == {"patches", "network", "clustering", "icp", "cloud"} and 0 <= e.score <= 1
+        right += add_or_adi(e.R, e.t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False) < 0.1 * d
+    assert right >= 0.25 * total, f"{right}/{total}"
+    fr = next(f for f in ds.frames() if sum(i.info.visib_fract > 0.7 for i in f.instances) >= 2)
+    both = [i for i in fr.instances if i.info.visib_fract > 0.7][:2]
+    two = classic.estimate(fr.depth, fr.K, [Target(1, mask=both[0].mask_visib | both[1].mask_visib, max_instances=2)])
+    assert len(two) == 2 and not classic.objects[1].model.same_instance(two[0].T_m2c, two[1].T_m2c)
+    assert two[0].score >= two[1].score
+
+
 def test_one_mask_holding_two_instances_gives_two_poses(estimator, part_scenes):
     ds = BopDataset(part_scenes)
     d = estimator.objects[1].info.diameter

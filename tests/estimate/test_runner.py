@@ -97,3 +97,13 @@ def test_estimate_refuses_another_model(part_checkpoints, part_scenes, tmp_path)
     with pytest.raises(CheckpointError, match="trained on another model"):
         estimate_dataset(other, spec, "gt", out, progress=False)
     assert not out.exists()
+
+
+def test_the_classic_forms_refuse_the_back_ends_settings():
+    from patchvote.runner import method_config
+
+    for method in ("3dpvnet-classic", "ppf", "fpfh"):
+        with pytest.raises(ConfigError, match=f"the classic {method} has no back-end stages"):
+            method_config(method, ("search.enabled=false",))
+    assert method_config("3dpvnet-classic", ("cluster.K=32",)).cluster.K == 32  # the generator's own settings stay
+    assert not method_config("3dpvnet", ("search.enabled=false",)).search.enabled

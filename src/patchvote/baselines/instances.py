@@ -1,6 +1,4 @@
-"""What both baselines share: the per-object model built once from a BOP models folder, and, in their
-classic form, the selection of distinct instances among refined hypotheses (by ICP fitness); with the
-back-end (``patchvote.pipeline``) they select as 3DPVNet does."""
+"""What both baselines share: the per-object model built once from a BOP models folder."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,9 +12,9 @@ from patchvote.bop.io import ModelInfo, load_model, load_models_info
 from patchvote.errors import BopFormatError
 from patchvote.geometry.mesh import Mesh, sample_surface
 from patchvote.pipeline import PoseModel
-from patchvote.refine import IcpResult, ModelCloud
+from patchvote.refine import ModelCloud
 
-__all__ = ["SampledModel", "sampled_model", "fit_models", "distinct_instances"]
+__all__ = ["SampledModel", "sampled_model", "fit_models"]
 
 F = TypeVar("F")
 
@@ -67,15 +65,3 @@ def fit_models(models_dir: str | Path, obj_ids: list[int] | None, dense_points: 
         model = sampled_model(obj_id, mesh, infos[obj_id], dense_points, seed)
         out[obj_id] = (model, fit(model))
     return out
-
-
-def distinct_instances(model: SampledModel, refined: IcpResult, max_instances: int) -> list[int]:
-    """The classic forms' selection: the refined hypotheses of distinct instances (``PoseModel.same_instance``),
-    best (highest ICP fitness) first, at most ``max_instances``. Returns: indices into ``refined``."""
-    kept: list[int] = []
-    for i in np.argsort(-refined.fitness, kind="stable"):
-        if not any(model.pose.same_instance(refined.T_m2c[i], refined.T_m2c[k]) for k in kept):
-            kept.append(int(i))
-            if len(kept) == max_instances:
-                break
-    return kept

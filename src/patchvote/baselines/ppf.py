@@ -16,12 +16,12 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from patchvote.baselines.instances import SampledModel, distinct_instances, fit_models
+from patchvote.baselines.instances import SampledModel, fit_models
 from patchvote.config import validate
 from patchvote.errors import ConfigError, EstimationError
 from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
 from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
-from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, Segment
+from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, Segment, distinct_instances
 from patchvote.refine import refine_icp, scene_cloud
 
 __all__ = ["PPFConfig", "PPFEstimator"]
@@ -123,7 +123,7 @@ class PPFEstimator(PoseEstimator):
         poses = poses[: cfg.hypotheses * max_instances]
         scene = scene_cloud(cloud, model.icp.diameter)
         refined = refine_icp(model.icp, scene, np.array([p.pose for p in poses], dtype=np.float64))
-        best = distinct_instances(model, refined, max_instances)
+        best = distinct_instances(model.pose, refined, max_instances)
         timings["icp"] = time.perf_counter() - start
         return [PoseEstimate(obj_id, refined.T_m2c[i], float(np.clip(refined.fitness[i], 0.0, 1.0)), int(poses[i].numVotes),
                              dict(timings)) for i in best]

@@ -75,7 +75,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     OUT/results.json; prints the table."""
     import time
 
-    from patchvote.runner import code_fingerprint
+    from patchvote.runner import code_fingerprint, uses_checkpoints
 
     cfg.check()
     start = time.perf_counter()
@@ -96,7 +96,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     tcfg = train_config(cfg)
     results["training"] = {"epochs": tcfg.train.epochs, "config": tcfg.to_dict()}
     main_root = out / "checkpoints" / config_hash(training_record(tcfg))
-    if "3dpvnet" in cfg.methods:
+    if any(uses_checkpoints(m) for m in cfg.methods):
         results["training"]["main"] = ensure_trained(models, obj_ids, {main_root: tcfg}, infos, cfg.workers)[main_root]
         ensure_objectness(results["training"]["main"], TINY_OBJECTNESS_MINUTES if cfg.tiny else cfg.objectness_minutes,
                           cfg.workers)
@@ -118,7 +118,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
                       "predicted": lambda: str(predicted_masks(root, results["segmenter"]["checkpoints"]))}[masks]()
         results["results"][name] = {}
         for method in (m for m in METHODS if m in cfg.methods):
-            source = str(main_root) if method == "3dpvnet" else str(root / "models")
+            source = str(main_root) if uses_checkpoints(method) else str(root / "models")
             settings = _settings(method, cfg.settings)
             folder = out / "results" / name / f"{method}-{method_hash(method, tcfg, settings)}"
             ev = estimate_and_evaluate(name, root, method, source, ids, folder / f"{method}_{data}-test.csv",
@@ -152,7 +152,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
 
 def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos: dict, obj_id: int, lmo: Path) -> dict:
     """Table 4's variants and the k sweep for one object on the occluded dataset: ADD(-S) accuracy
-    and training seconds of each."""
+    with the back-end and in the classic form (the paper's ICP of the clusters), and training seconds of each."""
     ks = cfg.k_sweep or ((0, base.patch.neighbours) if cfg.tiny else K_SWEEP)
     variants, sweep = ablation_configs(base, tuple(ks))
     roots = {out / "checkpoints" / config_hash(training_record(c)): c for c in (*variants.values(), *sweep.values())}
@@ -165,15 +165,16 @@ def run_ablations(cfg: BenchConfig, models: Path, out: Path, base: Config, infos
     def measure(tcfg: Config) -> dict:
         root = out / "checkpoints" / config_hash(training_record(tcfg))
         if root not in done:
-            settings = _settings("3dpvnet", cfg.settings)
-            folder = out / "ablations" / f"3dpvnet-{method_hash('3dpvnet', tcfg, settings)}"
-            ev = estimate_and_evaluate("lmo", lmo, "3dpvnet", str(root), (obj_id,), folder / "3dpvnet_lmo-test.csv",
-                                       ("add",), cfg.workers, settings=settings)
-            add = ev["objects"].get(str(obj_id), {}).get("add") or {}
             t = trained[root][str(obj_id)]
-            done[root] = {"add": add.get("accuracy"), "add_ci": add.get("ci95"), "train_seconds": t["seconds"],
-                          "fusion": tcfg.net.fusion, "k": tcfg.patch.neighbours, "checkpoint": t["folder"],
-                          "code": ev["code"]}
+            done[root] = {"train_seconds": t["seconds"], "fusion": tcfg.net.fusion, "k": tcfg.patch.neighbours,
+                          "checkpoint": t["folder"]}
+            for method, key in (("3dpvnet", "add"), ("3dpvnet-classic", "add_classic")):
+                settings = _settings(method, cfg.settings)
+                folder = out / "ablations" / f"{method}-{method_hash(method, tcfg, settings)}"
+                ev = estimate_and_evaluate("lmo", lmo, method, str(root), (obj_id,), folder / f"{method}_lmo-test.csv",
+                                           ("add",), cfg.workers, settings=settings)
+                add = ev["objects"].get(str(obj_id), {}).get("add") or {}
+                done[root].update({key: add.get("accuracy"), f"{key}_ci": add.get("ci95"), "code": ev["code"]})
         return done[root]
 
     return {"object": obj_id, "dataset": "lmo", "variants": {n: measure(c) for n, c in variants.items()},

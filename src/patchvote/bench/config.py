@@ -25,12 +25,13 @@ DATASET_TITLES = {"lm": "LM-style (unoccluded)", "lmo": "LM-O-style (occluded)",
                   "lmo-predicted": "LM-O-style, predicted masks", "lmo-whole": "LM-O-style, no masks (whole scene)"}
 
 
-# The baselines in their classic form and with 3DPVNet's back-end (patchvote.pipeline): the latter say
-# what the network adds over PPF and FPFH under equal verification.
-METHODS = ("3dpvnet", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
+# 3DPVNet and the baselines in their classic form (the paper's: ICP of the hypotheses, ranked by its
+# fitness) and with 3DPVNet's back-end (patchvote.pipeline): the latter say what the network adds over
+# PPF and FPFH under equal verification, 3dpvnet-classic what the back-end adds to the network.
+METHODS = ("3dpvnet", "3dpvnet-classic", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
 
 
-BASELINES = ("ppf", "fpfh", "ppf-backend", "fpfh-backend")
+BASELINES = METHODS[1:]  # the rows compared with 3DPVNet's
 
 
 LM_MIN_VISIB = 0.9

@@ -21,14 +21,14 @@ EVAL_FORMAT = 3  # what an evaluation file holds; one of another format is evalu
 
 def method_hash(method: str, tcfg: Config | None, settings: tuple[str, ...] = ()) -> str:
     """What names a method's results in the bench's caches: the configuration it runs (``settings``
-    applied; the classic PPF and FPFH run none of the back-end's stages, only its score) and, for
-    3DPVNet, its training."""
-    from patchvote.runner import classic_sections, method_config
+    applied; the classic forms run none of the back-end's stages, only its score) and, for 3DPVNet's,
+    the training."""
+    from patchvote.runner import classic_sections, method_config, uses_checkpoints
 
     config = dataclasses.asdict(method_config(method, settings))
     for name in classic_sections(method) - {"verify"}:
         config.pop(name)
-    return config_hash({"train": training_record(tcfg), "estimator": config} if method == "3dpvnet" else config)
+    return config_hash({"train": training_record(tcfg), "estimator": config} if uses_checkpoints(method) else config)
 
 
 def _percentile(x: list[float], q: float) -> float | None:

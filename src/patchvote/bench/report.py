@@ -336,7 +336,7 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
         links.append(f"![{p.stem}](img/{path.stem}/{p.name})")
     m, c = results["machine"], results["config"]
     # each baseline named once, classic or through the back-end; "" when 3DPVNet ran alone
-    baselines = " and ".join(dict.fromkeys(b.split("-")[0].upper() for b in c["methods"] if b != "3dpvnet"))
+    baselines = " and ".join(dict.fromkeys(b.split("-")[0].upper() for b in c["methods"] if not b.startswith("3dpvnet")))
     title = ("Ablations: the paper's Table 4 and Fig. 5, and this project's additions" if results.get("ablations") and not baselines
              else f"Results: 3DPVNet against {baselines}" if baselines else "Results: 3DPVNet")
     lines = [
@@ -415,14 +415,17 @@ def write_results_md(results: dict, plots: list[Path], path: Path) -> Path:
                   f"Object {abl['object']} on the {DATASET_TITLES[abl['dataset']]} dataset; each variant trained as above. "
                   "Table 4's three variants on this project's default network and on the paper's network (no neighbour "
                   "geometry, one axis-angle vote per patch, at the same sizes and training budget), and the default "
-                  "without each of its additions. ADD(-S) with its 95 % Wilson interval. "
+                  "without each of its additions. ADD(-S) with its 95 % Wilson interval, with the back-end and in the "
+                  "classic form (`3dpvnet-classic`: the paper's ICP of the most voted clusters, ranked by its fitness). "
                   "The paper's figures (Table 4) are the mean ADD over the 13 LineMOD objects on real images after 600 "
                   "epochs: a different dataset, object set and training budget, given for the trend only.", "",
-                  "| variant | ADD(-S)@0.1d [95% CI] | training s | paper ADD |", "|---|---|---|---|"]
-        lines += [f"| {n} | {_ci(v['add'], v.get('add_ci'))} | {_secs(v['train_seconds'])} | "
-                  f"{_pct(PAPER_TABLE4.get(n.removesuffix(PAPER_SUFFIX)))} |" for n, v in abl["variants"].items()]
-        lines += ["", "| k | ADD(-S)@0.1d | training s |", "|---|---|---|"]
-        lines += [f"| {r['k']} | {_ci(r['add'], r.get('add_ci'))} | {_secs(r['train_seconds'])} |" for r in abl["k_sweep"]]
+                  "| variant | ADD(-S)@0.1d [95% CI] | classic | training s | paper ADD |", "|---|---|---|---|---|"]
+        lines += [f"| {n} | {_ci(v['add'], v.get('add_ci'))} | {_ci(v.get('add_classic'), v.get('add_classic_ci'))} | "
+                  f"{_secs(v['train_seconds'])} | {_pct(PAPER_TABLE4.get(n.removesuffix(PAPER_SUFFIX)))} |"
+                  for n, v in abl["variants"].items()]
+        lines += ["", "| k | ADD(-S)@0.1d | classic | training s |", "|---|---|---|---|"]
+        lines += [f"| {r['k']} | {_ci(r['add'], r.get('add_ci'))} | {_ci(r.get('add_classic'), r.get('add_classic_ci'))} | "
+                  f"{_secs(r['train_seconds'])} |" for r in abl["k_sweep"]]
         lines += [""]
     lines += ["## Figures", ""] + [f"{link}\n" for link in links]
     lines += ["Every number is in `results.json` of the bench output folder.", ""]
