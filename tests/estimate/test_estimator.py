@@ -25,25 +25,30 @@ def _visible(ds):
                 yield fr, inst
 
 
-def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
-    ds = BopDataset(part_scenes)
+def _right_on_visible(estimator, part_scenes):
+    """Each instance more than half visible estimated from its mask. Returns: the best estimate of each
+    (None: none), how many lie within ADD < 0.1 d of the truth."""
     d = estimator.objects[1].info.diameter
     pts = estimator.objects[1].model.points
-    right, total = 0, 0
-    for fr, inst in _visible(ds):
-        total += 1
+    best, right = [], 0
+    for fr, inst in _visible(BopDataset(part_scenes)):
         est = estimator.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])
-        if est:
-            e = add_or_adi(est[0].R, est[0].t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False)
-            right += e < 0.1 * d
-            # a mask's segment is not searched (``search.masks``)
-            assert set(est[0].timings) == {"patches", "network", "clustering", *STAGES, "cloud"} - {"search"}
-            assert 0 <= est[0].score <= 1
-    assert total >= 6
+        best.append(est[0] if est else None)
+        right += bool(est) and add_or_adi(est[0].R, est[0].t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False) < 0.1 * d
+    return best, right
+
+
+def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
+    best, right = _right_on_visible(estimator, part_scenes)
+    for e in filter(None, best):
+        # a mask's segment is not searched (``search.masks``)
+        assert set(e.timings) == {"patches", "network", "clustering", *STAGES, "cloud"} - {"search"}
+        assert 0 <= e.score <= 1
+    assert len(best) >= 6
     # this small, mostly flat part trained for a few minutes: well above chance (which is ~0), not the
     # "large majority" asked of real models (tests/estimate/test_lm_models.py, -m slow). Trainings in
     # separate processes gave 5 to 8 of these 12 (and 28 of 36 on 36 targets).
-    assert right >= 0.35 * total, f"{right}/{total} poses within ADD < 0.1 d"
+    assert right >= 0.35 * len(best), f"{right}/{len(best)} poses within ADD < 0.1 d"
 
 
 def test_the_classic_form_refines_the_clusters_by_icp_alone(estimator, part_checkpoints, part_scenes):
@@ -51,16 +56,12 @@ def test_the_classic_form_refines_the_clusters_by_icp_alone(estimator, part_chec
     targets it finds right poses, and two distinct ones in a segment of two instances."""
     classic = PatchVoteEstimator.load(part_checkpoints, classic=True)
     assert classic.method == "3dpvnet-classic" and estimator.method == "3dpvnet"
-    ds = BopDataset(part_scenes)
-    d = estimator.objects[1].info.diameter
-    pts = estimator.objects[1].model.points
-    right, total = 0, 0
-    for fr, inst in _visible(ds):
-        total += 1
-        [e] = classic.estimate(fr.depth, fr.K, [Target(1, mask=inst.mask_visib)])
+    best, right = _right_on_visible(classic, part_scenes)
+    assert all(best)  # a pose for every mask
+    for e in best:
         assert set(e.timings) == {"patches", "network", "clustering", "icp", "cloud"} and 0 <= e.score <= 1
-        right += add_or_adi(e.R, e.t, inst.T_m2c[:3, :3], inst.T_m2c[:3, 3], pts, False) < 0.1 * d
-    assert right >= 0.25 * total, f"{right}/{total}"
+    assert right >= 0.25 * len(best), f"{right}/{len(best)}"
+    ds = BopDataset(part_scenes)
     fr = next(f for f in ds.frames() if sum(i.info.visib_fract > 0.7 for i in f.instances) >= 2)
     both = [i for i in fr.instances if i.info.visib_fract > 0.7][:2]
     two = classic.estimate(fr.depth, fr.K, [Target(1, mask=both[0].mask_visib | both[1].mask_visib, max_instances=2)])
