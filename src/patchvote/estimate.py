@@ -24,9 +24,9 @@ from patchvote.geometry.se3 import make_T
 from patchvote.model.net import PatchVoteNet
 from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
-from patchvote.refine import refine_icp, scene_cloud
 from patchvote.pipeline import (Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace,
                                 distinct_instances)
+from patchvote.refine import refine_icp, scene_cloud
 from patchvote.segment.masks import UNITS_HINT, object_cloud, scale_mismatch
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
 from patchvote.verify import VerifyConfig, verify
