@@ -15,3 +15,17 @@ TINY = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours": 4},
 def tiny(**over) -> Config:
     """The fast preset with TINY's sizes, then ``over`` (as Config.replace)."""
     return Config.preset("fast").replace(**TINY).replace(**over)
+
+
+def train_again_in_place(checkpoints, obj_id: int = 1) -> None:
+    """Change one weight of ``checkpoints/obj_XXXXXX/weights.safetensors``: the same folder, another
+    network, as a training run again into it would leave."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    weights = f"{checkpoints}/obj_{obj_id:06d}/weights.safetensors"
+    with safe_open(weights, "pt") as f:
+        tensors, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+    first = sorted(tensors)[0]
+    tensors[first] = tensors[first] + 1e-3
+    save_file(tensors, weights, metadata=meta)

@@ -22,6 +22,7 @@ from patchvote import cli
 from patchvote.bop import io
 from patchvote.bop.dataset import BopDataset
 from patchvote.rosbag import DETECTIONS_TOPIC, POSES_TOPIC, BagFrames, Topics, pose_typestore
+from tests.tiny import train_again_in_place
 
 DEPTH, INFO, RGB = "/camera/aligned_depth_to_color/image_raw", "/camera/aligned_depth_to_color/camera_info", \
     "/camera/color/image_raw"
@@ -322,9 +323,6 @@ def test_a_killed_run_resumes_without_duplicate_frames(frames, tiny_checkpoints,
 
 
 def test_a_network_trained_again_in_its_folder_is_not_resumed(frames, tiny_checkpoints, tmp_path, capsys):
-    from safetensors import safe_open
-    from safetensors.torch import save_file
-
     ckpts = tmp_path / "ckpts"
     shutil.copytree(tiny_checkpoints, ckpts)
     out = tmp_path / "out"
@@ -333,12 +331,7 @@ def test_a_network_trained_again_in_its_folder_is_not_resumed(frames, tiny_check
     before = json.loads((out / "run.json").read_text())["source_content"]
     jsonl = out / "poses.jsonl"
     jsonl.write_text(jsonl.read_text().splitlines(keepends=True)[0])  # frames left to do
-    weights = ckpts / "obj_000001" / "weights.safetensors"  # the same folder, other weights
-    with safe_open(str(weights), "pt") as f:
-        tensors, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
-    first = sorted(tensors)[0]
-    tensors[first] = tensors[first] + 1e-3
-    save_file(tensors, str(weights), metadata=meta)
+    train_again_in_place(ckpts)  # the same folder, other weights
     code, _, err = run_cli(argv, capsys)
     assert code == 2 and f"were estimated otherwise (source_content {before} -> " in err
 

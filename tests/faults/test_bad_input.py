@@ -29,6 +29,7 @@ from patchvote.runner import image_targets
 from tests.faults.cli import CSV, ENV, REPO, estimate_args, fails, rows
 from tests.faults.cli import run as run_cli
 from tests.procs import alive, children
+from tests.tiny import train_again_in_place
 
 # --------------------------------------------------------------------------------------- exceptions
 @pytest.mark.parametrize("cls", [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, Exception)])
@@ -390,9 +391,6 @@ def test_results_csv_of_another_run_is_not_resumed(data, tiny_checkpoints, refer
 
 
 def test_results_csv_of_a_network_trained_again_in_its_folder_is_not_resumed(data, tiny_checkpoints, tmp_path, capsys):
-    from safetensors import safe_open
-    from safetensors.torch import save_file
-
     ckpts = tmp_path / "ckpts"
     shutil.copytree(tiny_checkpoints, ckpts)
     out = tmp_path / CSV
@@ -400,12 +398,7 @@ def test_results_csv_of_a_network_trained_again_in_its_folder_is_not_resumed(dat
     assert run_cli(capsys, *argv)[0] == 0
     before = json.loads(out.with_name(CSV + ".run.json").read_text())["source_content"]
     out.write_text("".join(out.read_text().splitlines(keepends=True)[:4]))  # images left to do
-    weights = ckpts / "obj_000001" / "weights.safetensors"  # the same folder, other weights
-    with safe_open(str(weights), "pt") as f:
-        tensors, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
-    first = sorted(tensors)[0]
-    tensors[first] = tensors[first] + 1e-3
-    save_file(tensors, str(weights), metadata=meta)
+    train_again_in_place(ckpts)  # the same folder, other weights
     fails(capsys, *argv, says=(CSV, f"source_content {before} -> ", "move it away"))
 
 
