@@ -25,7 +25,7 @@ from patchvote.model.net import PatchVoteNet
 from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
 from patchvote.pipeline import (Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace,
-                                distinct_instances)
+                                distinct_instances, verified_score)
 from patchvote.refine import refine_icp, scene_cloud
 from patchvote.segment.masks import UNITS_HINT, object_cloud, scale_mismatch
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
@@ -33,7 +33,7 @@ from patchvote.verify import VerifyConfig, verify
 from patchvote.voting import ClusterConfig, cluster_votes, votes
 
 __all__ = ["Target", "PoseEstimate", "Skip", "FrameContext", "PoseEstimator", "VoteConfig", "EstimatorConfig",
-           "PatchVoteEstimator"]
+           "PatchVoteEstimator", "verified_estimates"]
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,19 @@ class PoseEstimate:
     @property
     def t(self) -> np.ndarray:
         return self.T_m2c[:3, 3]
+
+
+def verified_estimates(estimates: list[PoseEstimate], model: PoseModel, frame: FrameContext) -> list[PoseEstimate]:
+    """The classic forms' ``estimates`` of ``model``'s object, scored by their ICP fitness (their
+    ``score``), scored instead by ``pipeline.verified_score`` with it (every method's score), best
+    first; the seconds it took added to each one's timings under 'verify'."""
+    if not estimates:
+        return []
+    start = time.perf_counter()
+    scores = verified_score(model, np.array([e.T_m2c for e in estimates]), np.array([e.score for e in estimates]), frame)
+    seconds = time.perf_counter() - start
+    return [replace(estimates[i], score=float(scores[i]), timings={**estimates[i].timings, "verify": seconds})
+            for i in np.argsort(-scores, kind="stable")]
 
 
 @dataclass(frozen=True)
@@ -288,8 +301,8 @@ class TrainedObject:
 class PatchVoteEstimator(PoseEstimator):
     """3DPVNet: patches -> votes -> clusters (the hypotheses) -> the shared back-end; ``classic``: the
     paper's pipeline instead, the CLASSIC_CLUSTERS most voted clusters per expected instance refined by
-    ICP and the best distinct ones kept by ICP fitness, their score (the classic PPF's form, method
-    '3dpvnet-classic'). Build with ``PatchVoteEstimator.load``; ``trace`` as ``pipeline.Backend``'s."""
+    ICP and the best distinct ones kept by ICP fitness, scored by it times the verification (the classic
+    PPF's form, method '3dpvnet-classic'). Build with ``PatchVoteEstimator.load``; ``trace`` as ``pipeline.Backend``'s."""
 
     def __init__(self, objects: dict[int, TrainedObject], config: EstimatorConfig = EstimatorConfig(),
                  trace: Trace | None = None, classic: bool = False):
@@ -421,8 +434,8 @@ class PatchVoteEstimator(PoseEstimator):
             refined = refine_icp(o.model.cloud, scene_cloud(cloud, o.info.diameter), np.stack([h.T_m2c for h in hyps]))
             kept = distinct_instances(o.model, refined, max_instances)
             timings["icp"] = time.perf_counter() - start
-            return [PoseEstimate(obj_id, refined.T_m2c[i], float(np.clip(refined.fitness[i], 0.0, 1.0)),
-                                 int(hyps[i].support), dict(timings)) for i in kept]
+            return verified_estimates([PoseEstimate(obj_id, refined.T_m2c[i], float(refined.fitness[i]),
+                                                    int(hyps[i].support), dict(timings)) for i in kept], o.model, frame)
         segment = Segment(cloud, max_instances, frame, o.info.diameter, scale, self.config.seed, whole_scene)
         poses = self.backend.run(o.model, hyps, segment, timings)
         return [PoseEstimate(obj_id, h.T_m2c, h.score, int(h.support), dict(timings)) for h in poses]

@@ -18,9 +18,11 @@ through rank and coarse; the ``REFINED_PLACES`` best-scoring then through symmet
 best ``max_instances`` of those through the search; their poses are ranked as one segment's
 (``PoseEstimator.estimate`` shares the places among the objects of a frame).
 
-A pose's score is its soft fit to the segment times its consistency with the whole depth image (both
-in [0, 1]): the share of its visible samples the observed depth does not lie behind, or with
-``verify.enabled`` the verification of ``patchvote.verify`` (surface explained, free space violated).
+A pose's score (``verified_score``) is its soft fit to the segment times its consistency with the whole
+depth image (both in [0, 1]): the verification of ``patchvote.verify`` (surface explained, free space
+violated), or with ``verify.enabled`` off the share of its visible samples the observed depth does not
+lie behind. The classic forms (which run none of the stages) score their poses so too, with their ICP
+fitness as the fit.
 Every stage's seconds are recorded and a trace hook sees each stage's output.
 """
 from __future__ import annotations
@@ -44,7 +46,7 @@ from patchvote.refine import IcpResult, ModelCloud, refine_icp, scene_cloud
 from patchvote.verify import VerifyConfig, VerifyModel, verify
 
 __all__ = ["Hypothesis", "PoseModel", "Segment", "FrameContext", "RankConfig", "CoarseConfig", "SymmetryConfig",
-           "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES", "distinct_instances"]
+           "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES", "verified_score", "distinct_instances"]
 
 # Knobs nobody varies, as named constants (lengths / D).
 MODEL_POINTS = 3000           # dense model samples for ICP and scoring
@@ -385,10 +387,7 @@ class Backend:
         ``tolerance`` (/ D; 0: ICP's ``fitness`` (H,)) times their consistency with the whole depth image
         (the depth consistency, or the verification with ``verify.enabled``). Returns: (H,) in [0, 1]."""
         fit = model.soft_fit(seg.scene, T_m2c, tolerance) if tolerance > 0 else fitness
-        cfg, frame = self.config.verify, seg.frame
-        whole = verify(model.verify, T_m2c, frame.depth, frame.K, frame.rgb, cfg).score if cfg.enabled else \
-            model.depth_consistency(T_m2c, frame)
-        return fit * whole
+        return verified_score(model, T_m2c, fit, seg.frame, self.config.verify)
 
     def refined(self, model: PoseModel, hyps: list[Hypothesis], seg: Segment, coarse: bool = False) -> list[Hypothesis]:
         """``hyps`` after the full ICP, or with ``coarse`` the coarse one, scored on the segment."""
@@ -457,6 +456,16 @@ class Backend:
             t = pivot - R @ pivot + rng.normal(size=(cfg.starts, 3)) * cfg.shift * model.diameter / np.sqrt(3)
             starts += [replace(h, T_m2c=U @ h.T_m2c) for U in make_T(R, t)]
         return starts
+
+
+def verified_score(model: PoseModel, T_m2c: np.ndarray, fit: np.ndarray, frame: FrameContext,
+                   config: VerifyConfig = VerifyConfig()) -> np.ndarray:
+    """Every method's score of poses T_m2c (H, 4, 4) mm: their ``fit`` (H,) in [0, 1] to the segment (the
+    classic forms: their ICP fitness) times their consistency with the whole depth image, the verification
+    of ``patchvote.verify`` at ``config`` (with it disabled, the depth consistency). Returns: (H,) in [0, 1]."""
+    whole = verify(model.verify, T_m2c, frame.depth, frame.K, frame.rgb, config).score if config.enabled else \
+        model.depth_consistency(T_m2c, frame)
+    return np.clip(fit, 0.0, 1.0) * whole
 
 
 def distinct_instances(model: PoseModel, refined: IcpResult, max_instances: int) -> list[int]:

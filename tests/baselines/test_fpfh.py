@@ -25,7 +25,9 @@ def test_block_pose_within_add_01d(block):
     assert len(poses) == 1 and not est.skips
     assert add(poses[0].T_m2c, T, mesh) < 0.1 * d
     assert 0.5 < poses[0].score <= 1.0
-    assert set(poses[0].timings) == {"features", "ransac", "icp", "cloud"}
+    assert set(poses[0].timings) == {"features", "ransac", "icp", "verify", "cloud"}
+    behind = est.estimate(np.where(depth > 0, depth + 0.3 * d, 0), K, [Target(BLOCK_ID, cloud=cloud)])
+    assert np.allclose(behind[0].T_m2c, poses[0].T_m2c) and behind[0].score < 0.1 * poses[0].score  # as PPF's
 
 
 def test_real_lm_model_pose_within_add_01d(lmo_models):

@@ -10,6 +10,7 @@ from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator
 from patchvote.pipeline import STAGES, Backend, Hypothesis, Segment, SymmetryConfig
 from patchvote.verify import VerifyConfig
 from patchvote.pose_error import add_or_adi
+from patchvote.segment.masks import object_cloud
 from patchvote.voting import ClusterConfig
 
 
@@ -52,16 +53,22 @@ def test_poses_are_right_for_most_visible_instances(estimator, part_scenes):
 
 
 def test_the_classic_form_refines_the_clusters_by_icp_alone(estimator, part_checkpoints, part_scenes):
-    """3dpvnet-classic: the paper's pipeline, no back-end stage; scored by ICP fitness; on the same
-    targets it finds right poses, and two distinct ones in a segment of two instances."""
+    """3dpvnet-classic: the paper's pipeline, no back-end stage; kept by ICP fitness, scored by it times
+    the verification; on the same targets it finds right poses, and two distinct ones in a segment of
+    two instances."""
     classic = PatchVoteEstimator.load(part_checkpoints, classic=True)
     assert classic.method == "3dpvnet-classic" and estimator.method == "3dpvnet"
     best, right = _right_on_visible(classic, part_scenes)
     assert all(best)  # a pose for every mask
     for e in best:
-        assert set(e.timings) == {"patches", "network", "clustering", "icp", "cloud"} and 0 <= e.score <= 1
+        assert set(e.timings) == {"patches", "network", "clustering", "icp", "verify", "cloud"} and 0 <= e.score <= 1
     assert right >= 0.25 * len(best), f"{right}/{len(best)}"
     ds = BopDataset(part_scenes)
+    fr, inst = next(_visible(ds))  # its cloud before a depth image that lies behind it: the same pose, scored 0
+    cloud, d = object_cloud(fr.depth, fr.K, inst.mask_visib), classic.objects[1].info.diameter
+    seen, behind = (classic.estimate(depth, fr.K, [Target(1, cloud=cloud)])[0]
+                    for depth in (fr.depth, np.where(fr.depth > 0, fr.depth + 0.3 * d, 0)))
+    assert np.allclose(behind.T_m2c, seen.T_m2c) and behind.score < 0.1 * seen.score
     fr = next(f for f in ds.frames() if sum(i.info.visib_fract > 0.7 for i in f.instances) >= 2)
     both = [i for i in fr.instances if i.info.visib_fract > 0.7][:2]
     two = classic.estimate(fr.depth, fr.K, [Target(1, mask=both[0].mask_visib | both[1].mask_visib, max_instances=2)])

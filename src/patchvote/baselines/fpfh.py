@@ -3,7 +3,7 @@ voxel-sampled model and scene, RANSAC global registration on feature matches (Op
 registered to the model, so the RANSAC fitness counts scene points explained). Several instances:
 after each one, its inlier scene points are removed and the search repeats on the rest.
 Classic form ('fpfh'): each instance's RANSAC poses refined by the project's ICP, the best by ICP
-fitness kept. With the back-end ('fpfh-backend'): every RANSAC pose goes through the stages 3DPVNet's
+fitness kept, scored by it times the verification (``pipeline.verified_score``). With the back-end ('fpfh-backend'): every RANSAC pose goes through the stages 3DPVNet's
 hypotheses go through (``patchvote.pipeline``), the search's next instance after the best RANSAC pose.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from patchvote.baselines.instances import SampledModel, fit_models
 from patchvote.config import validate
 from patchvote.errors import ConfigError, EstimationError
-from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
+from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator, verified_estimates
 from patchvote.geometry.sampling import estimate_normals
 from patchvote.geometry.se3 import invert, transform_points
 from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, SearchConfig, Segment
@@ -140,7 +140,7 @@ class FPFHEstimator(PoseEstimator):
                         whole_scene: bool = False) -> list[PoseEstimate]:
         """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; classic score:
         share of the cloud's points within the final ICP distance of the instance (its ICP fitness on
-        the points left by earlier instances, times their share of the cloud)."""
+        the points left by earlier instances, times their share of the cloud) times the verification."""
         (model, (model_pcd, model_fpfh)), cfg = self.models[obj_id], self.config
         voxel = cfg.voxel * model.diameter
         start = time.perf_counter()
@@ -192,7 +192,7 @@ class FPFHEstimator(PoseEstimator):
             keep &= tree.query(points, distance_upper_bound=taken)[0] > taken
             rest = rest[tree.query(rest, distance_upper_bound=taken)[0] > taken]
         if self.backend is None:
-            return sorted(out, key=lambda e: -e.score)
+            return verified_estimates(out, model.pose, frame)
         timings = {"features": features, "ransac": ransac_seconds}
         found = self.backend.run(model.pose, hyps, Segment(cloud, max_instances, frame, model.diameter, seed=cfg.seed,
                                                        whole_scene=whole_scene), timings)

@@ -1,6 +1,7 @@
 """The PPF baseline: OpenCV's point-pair-feature detector (Drost et al. 2010, ``cv2.ppf_match_3d``).
 Classic form ('ppf'): its best hypotheses refined with the project's ICP (``patchvote.refine``; OpenCV's
-own ICP diverges on partial views) and scored by the ICP fitness. With the back-end ('ppf-backend'): its
+own ICP diverges on partial views), kept by the ICP fitness and scored by it times the verification
+(``pipeline.verified_score``, every method's score). With the back-end ('ppf-backend'): its
 hypotheses go through the stages 3DPVNet's go through (``patchvote.pipeline``).
 
 The detector is trained on the model subsampled (farthest points) to a few hundred points with their
@@ -19,7 +20,7 @@ import open3d as o3d
 from patchvote.baselines.instances import SampledModel, fit_models
 from patchvote.config import validate
 from patchvote.errors import ConfigError, EstimationError
-from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator
+from patchvote.estimate import FrameContext, PoseEstimate, PoseEstimator, verified_estimates
 from patchvote.geometry.sampling import estimate_normals, farthest_point_sampling
 from patchvote.pipeline import Backend, BackendConfig, Hypothesis, PoseModel, Segment, distinct_instances
 from patchvote.refine import refine_icp, scene_cloud
@@ -98,8 +99,8 @@ class PPFEstimator(PoseEstimator):
     def estimate_object(self, obj_id: int, cloud: np.ndarray, max_instances: int, frame: FrameContext,
                         whole_scene: bool = False) -> list[PoseEstimate]:
         """Up to ``max_instances`` poses in ``cloud`` (N, 3) mm, camera frame, best first; classic score:
-        ICP fitness (share of the cloud within the final ICP distance); votes: the detector's votes for
-        the hypothesis."""
+        the ICP fitness (share of the cloud within the final ICP distance) times the verification; votes:
+        the detector's votes for the hypothesis."""
         model, detector = self.models[obj_id]
         cfg, d = self.config, model.diameter
         start = time.perf_counter()
@@ -125,5 +126,5 @@ class PPFEstimator(PoseEstimator):
         refined = refine_icp(model.icp, scene, np.array([p.pose for p in poses], dtype=np.float64))
         best = distinct_instances(model.pose, refined, max_instances)
         timings["icp"] = time.perf_counter() - start
-        return [PoseEstimate(obj_id, refined.T_m2c[i], float(np.clip(refined.fitness[i], 0.0, 1.0)), int(poses[i].numVotes),
-                             dict(timings)) for i in best]
+        return verified_estimates([PoseEstimate(obj_id, refined.T_m2c[i], float(refined.fitness[i]), int(poses[i].numVotes),
+                                                dict(timings)) for i in best], model.pose, frame)
