@@ -24,8 +24,8 @@ from patchvote.geometry.se3 import make_T
 from patchvote.model.net import PatchVoteNet
 from patchvote.objectness import ObjectnessHead, load_objectness
 from patchvote.patches import Patches, cut_patches, occupied_voxels
-from patchvote.pipeline import (Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment, Trace,
-                                distinct_instances, verified_score)
+from patchvote.pipeline import (CHECK_POINTS, Backend, BackendConfig, FrameContext, Hypothesis, PoseModel, Segment,
+                                Trace, distinct_instances, instance_scores, verified_score)
 from patchvote.refine import refine_icp, scene_cloud
 from patchvote.segment.masks import UNITS_HINT, object_cloud, scale_mismatch
 from patchvote.train.checkpoint import CheckpointInfo, checkpoint_dir, file_sha256, load_checkpoint
@@ -83,14 +83,18 @@ class PoseEstimate:
         return self.T_m2c[:3, 3]
 
 
-def verified_estimates(estimates: list[PoseEstimate], model: PoseModel, frame: FrameContext) -> list[PoseEstimate]:
-    """The classic forms' ``estimates`` of ``model``'s object, scored by their ICP fitness (their
-    ``score``), scored instead by ``pipeline.verified_score`` with it (every method's score), best
-    first; the seconds it took added to each one's timings under 'verify'."""
+def verified_estimates(estimates: list[PoseEstimate], model: PoseModel, cloud: np.ndarray,
+                       frame: FrameContext) -> list[PoseEstimate]:
+    """The classic forms' ``estimates`` of ``model``'s object in ``cloud`` (N, 3) mm, scored by their ICP
+    fitness (their ``score``), scored instead by ``pipeline.verified_score`` with it and, several,
+    ``pipeline.instance_scores`` (every method's score), best first; the seconds it took added to each
+    one's timings under 'verify'."""
     if not estimates:
         return []
     start = time.perf_counter()
-    scores = verified_score(model, np.array([e.T_m2c for e in estimates]), np.array([e.score for e in estimates]), frame)
+    T = np.array([e.T_m2c for e in estimates])
+    check = cloud[:: max(1, len(cloud) // (CHECK_POINTS * len(T)))]
+    scores = instance_scores(model, T, verified_score(model, T, np.array([e.score for e in estimates]), frame), check)
     seconds = time.perf_counter() - start
     return [replace(estimates[i], score=float(scores[i]), timings={**estimates[i].timings, "verify": seconds})
             for i in np.argsort(-scores, kind="stable")]
@@ -435,7 +439,8 @@ class PatchVoteEstimator(PoseEstimator):
             kept = distinct_instances(o.model, refined, max_instances)
             timings["icp"] = time.perf_counter() - start
             return verified_estimates([PoseEstimate(obj_id, refined.T_m2c[i], float(refined.fitness[i]),
-                                                    int(hyps[i].support), dict(timings)) for i in kept], o.model, frame)
+                                                    int(hyps[i].support), dict(timings)) for i in kept], o.model, cloud,
+                                      frame)
         segment = Segment(cloud, max_instances, frame, o.info.diameter, scale, self.config.seed, whole_scene)
         poses = self.backend.run(o.model, hyps, segment, timings)
         return [PoseEstimate(obj_id, h.T_m2c, h.score, int(h.support), dict(timings)) for h in poses]

@@ -9,7 +9,8 @@ by these named stages, run in this order, each switched and set by its section o
     refine      the full ICP of each instance's best hypothesis and its alternatives, scored
     search      a local search around the refined poses of a place whose best pose scores low (a whole
                 scene's; a mask's segment too with ``search.masks``)
-    select      the best poses of distinct instances, at most the segment's expected count
+    select      the best poses of distinct instances, at most the segment's expected count, each
+                scored on the segment less the points the others explain (``instance_scores``)
 
 A whole scene (``Segment.whole_scene``: no mask, the object searched for everywhere) is first split into
 places: its hypotheses grouped by where they put the object. The best-supported ``PLACES`` per expected
@@ -22,7 +23,7 @@ A pose's score (``verified_score``) is its soft fit to the segment times its con
 depth image (both in [0, 1]): the verification of ``patchvote.verify`` (surface explained, free space
 violated), or with ``verify.enabled`` off the share of its visible samples the observed depth does not
 lie behind. The classic forms (which run none of the stages) score their poses so too, with their ICP
-fitness as the fit.
+fitness as the fit, and several instances of a segment as ``select`` does.
 Every stage's seconds are recorded and a trace hook sees each stage's output.
 """
 from __future__ import annotations
@@ -46,7 +47,8 @@ from patchvote.refine import IcpResult, ModelCloud, refine_icp, scene_cloud
 from patchvote.verify import VerifyConfig, VerifyModel, verify
 
 __all__ = ["Hypothesis", "PoseModel", "Segment", "FrameContext", "RankConfig", "CoarseConfig", "SymmetryConfig",
-           "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES", "verified_score", "distinct_instances"]
+           "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES", "verified_score", "instance_scores",
+           "distinct_instances"]
 
 # Knobs nobody varies, as named constants (lengths / D).
 MODEL_POINTS = 3000           # dense model samples for ICP and scoring
@@ -378,7 +380,10 @@ class Backend:
         return hyps
 
     def select(self, model: PoseModel, hyps: list[Hypothesis], seg: Segment) -> list[Hypothesis]:
-        return self.distinct(model, hyps, seg.max_instances, seg.check)
+        chosen = self.distinct(model, hyps, seg.max_instances, seg.check)
+        scores = instance_scores(model, np.array([h.T_m2c for h in chosen]).reshape(-1, 4, 4),
+                                 np.array([h.score for h in chosen]), seg.check)
+        return [replace(chosen[i], score=float(scores[i])) for i in np.argsort(-scores, kind="stable")]
 
     # ------------------------------------------------------------------------------------- helpers
     def score(self, model: PoseModel, T_m2c: np.ndarray, fitness: np.ndarray, seg: Segment,
@@ -466,6 +471,18 @@ def verified_score(model: PoseModel, T_m2c: np.ndarray, fit: np.ndarray, frame: 
     whole = verify(model.verify, T_m2c, frame.depth, frame.K, frame.rgb, config).score if config.enabled else \
         model.depth_consistency(T_m2c, frame)
     return np.clip(fit, 0.0, 1.0) * whole
+
+
+def instance_scores(model: PoseModel, T_m2c: np.ndarray, scores: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The scores (n,) of n distinct instances at poses T_m2c (n, 4, 4) found in one segment, sampled
+    as ``points`` (S, 3) mm, each divided by the share of the points that none of the others explains
+    (INLIER), at most 1: its fit is a mean over the segment, and the others' points are not its to
+    explain. One instance: its score. Returns: (n,) in [0, 1]."""
+    if len(T_m2c) < 2:
+        return np.asarray(scores, dtype=np.float64)
+    inl = model.inliers(points, T_m2c)
+    left = 1 - ((inl.sum(axis=0)[None] - inl) > 0).mean(axis=1)
+    return np.minimum(1.0, scores / np.maximum(left, 1e-9))
 
 
 def distinct_instances(model: PoseModel, refined: IcpResult, max_instances: int) -> list[int]:

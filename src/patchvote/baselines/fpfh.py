@@ -192,7 +192,7 @@ class FPFHEstimator(PoseEstimator):
             keep &= tree.query(points, distance_upper_bound=taken)[0] > taken
             rest = rest[tree.query(rest, distance_upper_bound=taken)[0] > taken]
         if self.backend is None:
-            return verified_estimates(out, model.pose, frame)
+            return verified_estimates(out, model.pose, cloud, frame)
         timings = {"features": features, "ransac": ransac_seconds}
         found = self.backend.run(model.pose, hyps, Segment(cloud, max_instances, frame, model.diameter, seed=cfg.seed,
                                                        whole_scene=whole_scene), timings)

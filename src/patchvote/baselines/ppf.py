@@ -127,4 +127,4 @@ class PPFEstimator(PoseEstimator):
         best = distinct_instances(model.pose, refined, max_instances)
         timings["icp"] = time.perf_counter() - start
         return verified_estimates([PoseEstimate(obj_id, refined.T_m2c[i], float(refined.fitness[i]), int(poses[i].numVotes),
-                                                dict(timings)) for i in best], model.pose, frame)
+                                                dict(timings)) for i in best], model.pose, cloud, frame)
