@@ -51,6 +51,7 @@ def _agree(path_a, path_b):
     assert np.mean(same) >= 0.75
 
 
+@pytest.mark.slow  # a local Ray cluster takes its time to start on two cores (about 100 s)
 def test_ray_local_cluster(part_checkpoints, part_scenes, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "3dpvnet_part-test.csv"
