@@ -306,7 +306,8 @@ class PatchVoteEstimator(PoseEstimator):
     """3DPVNet: patches -> votes -> clusters (the hypotheses) -> the shared back-end; ``classic``: the
     paper's pipeline instead, the CLASSIC_CLUSTERS most voted clusters per expected instance refined by
     ICP and the best distinct ones kept by ICP fitness, scored by it times the verification (the classic
-    PPF's form, method '3dpvnet-classic'). Build with ``PatchVoteEstimator.load``; ``trace`` as ``pipeline.Backend``'s."""
+    PPF's form, method '3dpvnet-classic'). Build with ``PatchVoteEstimator.load``; ``trace`` as
+    ``pipeline.Backend``'s."""
 
     def __init__(self, objects: dict[int, TrainedObject], config: EstimatorConfig = EstimatorConfig(),
                  trace: Trace | None = None, classic: bool = False):

@@ -11,8 +11,10 @@ from tests.baselines.views import BLOCK_ID, K, add, pose, render_cloud
 @pytest.mark.parametrize("method", ["ppf", "fpfh", "fpfh-backend"])
 def test_an_instance_beside_another_scores_as_alone(block_models, method):
     models_dir, mesh, d = block_models
-    est = PPFEstimator.from_models(models_dir, None, PPFConfig(model_points=300, dense_points=5000)) \
-        if method == "ppf" else FPFHEstimator.from_models(models_dir, None, FPFHConfig(), backend=method == "fpfh-backend")
+    if method == "ppf":
+        est = PPFEstimator.from_models(models_dir, None, PPFConfig(model_points=300, dense_points=5000))
+    else:
+        est = FPFHEstimator.from_models(models_dir, None, FPFHConfig(), backend=method == "fpfh-backend")
     Ts = [pose((20, 30, 0), (-90, 0, 800)), pose((-40, 10, 60), (90, 10, 850))]
     depth, cloud = render_cloud(mesh, Ts)
     both = est.estimate(depth, K, [Target(BLOCK_ID, cloud=cloud, max_instances=2)])

@@ -3,8 +3,9 @@ voxel-sampled model and scene, RANSAC global registration on feature matches (Op
 registered to the model, so the RANSAC fitness counts scene points explained). Several instances:
 after each one, its inlier scene points are removed and the search repeats on the rest.
 Classic form ('fpfh'): each instance's RANSAC poses refined by the project's ICP, the best by ICP
-fitness kept, scored by it times the verification (``pipeline.verified_score``). With the back-end ('fpfh-backend'): every RANSAC pose goes through the stages 3DPVNet's
-hypotheses go through (``patchvote.pipeline``), the search's next instance after the best RANSAC pose.
+fitness kept, scored by it times the verification (``pipeline.verified_score``). With the back-end
+('fpfh-backend'): every RANSAC pose goes through the stages 3DPVNet's hypotheses go through
+(``patchvote.pipeline``), the search's next instance after the best RANSAC pose.
 """
 from __future__ import annotations
 

@@ -126,5 +126,6 @@ class PPFEstimator(PoseEstimator):
         refined = refine_icp(model.icp, scene, np.array([p.pose for p in poses], dtype=np.float64))
         best = distinct_instances(model.pose, refined, max_instances)
         timings["icp"] = time.perf_counter() - start
-        return verified_estimates([PoseEstimate(obj_id, refined.T_m2c[i], float(refined.fitness[i]), int(poses[i].numVotes),
-                                                dict(timings)) for i in best], model.pose, cloud, frame)
+        return verified_estimates([PoseEstimate(obj_id, refined.T_m2c[i], float(refined.fitness[i]),
+                                                int(poses[i].numVotes), dict(timings)) for i in best],
+                                  model.pose, cloud, frame)
