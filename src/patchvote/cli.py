@@ -10,6 +10,7 @@ import sys
 
 from patchvote import __version__
 from patchvote.errors import PatchvoteError
+from patchvote.methods import METHODS
 
 
 def _int_list(text: str) -> list[int]:
@@ -532,7 +533,7 @@ def _add_estimate(sub) -> None:
                                    "RESULTS.csv (METHOD_DATASET-SPLIT.csv); a re-run skips the images already done.")
     p.add_argument("--dataset", required=True, help="BOP dataset folder")
     p.add_argument("--checkpoints", help="3DPVNet checkpoints folder (obj_XXXXXX/ subfolders); for --method 3dpvnet(-classic)")
-    p.add_argument("--method", choices=["3dpvnet", "3dpvnet-classic", "ppf", "fpfh", "ppf-backend", "fpfh-backend"],
+    p.add_argument("--method", choices=METHODS,
                    default="3dpvnet", help="ppf-backend, fpfh-backend: the baseline's hypotheses through 3DPVNet's "
                                            "back-end; 3dpvnet-classic: 3DPVNet without it (the paper's ICP of its "
                                            "clusters, the classic PPF's form)")
@@ -561,7 +562,8 @@ def _run_estimate(args) -> int:
     from pathlib import Path
 
     from patchvote.errors import ConfigError
-    from patchvote.runner import MethodSpec, estimate_dataset, uses_checkpoints
+    from patchvote.methods import uses_checkpoints
+    from patchvote.runner import MethodSpec, estimate_dataset
 
     if uses_checkpoints(args.method):
         if not args.checkpoints:
@@ -863,8 +865,7 @@ def _add_bench(sub) -> None:
     p.add_argument("--objects", type=_int_list, help="object ids (default: 1,6,10 when present)")
     p.add_argument("--frames", type=int, default=50, help="images per dataset (default 50)")
     p.add_argument("--epochs", type=int, help="3DPVNet training epochs (default: the fast preset's)")
-    p.add_argument("--methods", default="3dpvnet,3dpvnet-classic,ppf,fpfh,ppf-backend,fpfh-backend",
-                   help="comma-separated (default 3dpvnet,3dpvnet-classic,ppf,fpfh,ppf-backend,fpfh-backend)")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated (default {','.join(METHODS)})")
     _set_arg(p)
     p.add_argument("--ablations", action="store_true", help="also Table 4 (k=0, concat, WNFF) and the k sweep")
     p.add_argument("--k-sweep", type=_int_list, help="k values of the sweep (default 0,4,8,16,24)")

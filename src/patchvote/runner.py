@@ -30,15 +30,15 @@ from patchvote.config import apply_settings, setting_section
 from patchvote.errors import BopFormatError, ConfigError, EstimationError, PatchvoteError
 from patchvote.estimate import PoseEstimate, PoseEstimator, Skip, Target
 from patchvote.geometry.camera import check_K
+from patchvote.methods import CLASSIC, METHODS, uses_checkpoints
 from patchvote.workers import die_with_parent, use_threads
 
-__all__ = ["MethodSpec", "METHODS", "uses_checkpoints", "build_estimator", "image_targets", "load_frame", "estimate_frame", "classic_sections",
+__all__ = ["MethodSpec", "build_estimator", "image_targets", "load_frame", "estimate_frame", "classic_sections",
            "estimate_in_frame", "estimate_depth", "estimate_dataset", "RunSummary", "code_fingerprint", "content_fingerprint",
            "input_content", "run_record",
            "timings_path", "read_timings"]
 
 log = logging.getLogger(__name__)
-METHODS = ("3dpvnet", "3dpvnet-classic", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
 RAY_RETRIES = 3  # restarts of a Ray worker that died, and retries of the image it was estimating
 
 
@@ -56,16 +56,11 @@ class MethodSpec:
     settings: tuple[str, ...] = ()
 
 
-def uses_checkpoints(method: str) -> bool:
-    """Whether ``method`` runs 3DPVNet's networks (its source: a checkpoints folder)."""
-    return method in ("3dpvnet", "3dpvnet-classic")
-
-
 def classic_sections(method: str) -> frozenset[str]:
     """The back-end's sections of ``method``'s configuration that ``--set`` refuses: all of them for the
     classic PPF, FPFH and 3DPVNet, which run none of its stages (their score takes ``verify``'s
     defaults), none for the other methods."""
-    if method not in ("ppf", "fpfh", "3dpvnet-classic"):
+    if method not in CLASSIC:
         return frozenset()
     from patchvote.pipeline import BackendConfig
 

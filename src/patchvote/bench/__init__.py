@@ -75,7 +75,8 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     OUT/results.json; prints the table."""
     import time
 
-    from patchvote.runner import code_fingerprint, uses_checkpoints
+    from patchvote.methods import uses_checkpoints
+    from patchvote.runner import code_fingerprint
 
     cfg.check()
     start = time.perf_counter()

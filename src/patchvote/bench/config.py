@@ -10,6 +10,7 @@ from pathlib import Path
 
 from patchvote.config import Config
 from patchvote.errors import ConfigError
+from patchvote.methods import METHODS
 
 __all__ = ["RUNS", "DATASET_TITLES", "METHODS", "BASELINES", "LM_MIN_VISIB", "BIN_INSTANCES", "K_SWEEP", "PAPER_TABLE4",
            "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "TINY_OBJECTNESS_MINUTES", "BenchConfig", "say", "training_record", "config_hash"]
@@ -25,12 +26,8 @@ DATASET_TITLES = {"lm": "LM-style (unoccluded)", "lmo": "LM-O-style (occluded)",
                   "lmo-predicted": "LM-O-style, predicted masks", "lmo-whole": "LM-O-style, no masks (whole scene)"}
 
 
-# 3DPVNet and the baselines in their classic form (the paper's: ICP of the hypotheses, ranked by its
-# fitness) and with 3DPVNet's back-end (patchvote.pipeline): the latter say what the network adds over
-# PPF and FPFH under equal verification, 3dpvnet-classic what the back-end adds to the network.
-METHODS = ("3dpvnet", "3dpvnet-classic", "ppf", "fpfh", "ppf-backend", "fpfh-backend")
-
-
+# Every method (patchvote.methods) is benched. The back-end forms of PPF and FPFH say what the network
+# adds over them under equal verification, 3dpvnet-classic what the back-end adds to the network.
 BASELINES = METHODS[1:]  # the rows compared with 3DPVNet's
 
 

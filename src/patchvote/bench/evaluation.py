@@ -23,7 +23,8 @@ def method_hash(method: str, tcfg: Config | None, settings: tuple[str, ...] = ()
     """What names a method's results in the bench's caches: the configuration it runs (``settings``
     applied; the classic forms run none of the back-end's stages, only its score) and, for 3DPVNet's,
     the training."""
-    from patchvote.runner import classic_sections, method_config, uses_checkpoints
+    from patchvote.methods import uses_checkpoints
+    from patchvote.runner import classic_sections, method_config
 
     config = dataclasses.asdict(method_config(method, settings))
     for name in classic_sections(method) - {"verify"}:
