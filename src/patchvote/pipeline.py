@@ -5,8 +5,10 @@ by these named stages, run in this order, each switched and set by its section o
 
     rank        keep the hypotheses that explain most of the segment (``rank.hypotheses`` per instance)
     coarse      a short ICP (one stage at 0.1 D) of each, scored
-    symmetries  the model's near-symmetries of each instance's best hypothesis, each one more
-    refine      the full ICP of each instance's best hypothesis and its alternatives, scored
+    symmetries  the model's near-symmetries of each instance's best hypothesis, each one more (where
+                that scores below ``symmetries.below``)
+    refine      the full ICP of each instance's best hypothesis and, where that scores below
+                ``refine.below``, its alternatives, scored
     search      a local search around the refined poses of a place whose best pose scores low (a whole
                 scene's; a mask's segment too with ``search.masks``)
     select      the best poses of distinct instances, at most the segment's expected count, each
@@ -211,31 +213,39 @@ class CoarseConfig:
 @dataclass(frozen=True)
 class SymmetryConfig:
     """enabled; count: near-symmetries tried on each instance's best hypothesis (at most 8, those the
-    model has)."""
+    model has); below: only on a best hypothesis whose coarse score is below this (1: every one short of a
+    perfect fit; 0.9: faster, D55)."""
 
     enabled: bool = True
     count: int = 8
+    below: float = 1.0
 
     def __post_init__(self):
         validate(self)
         if self.count > SymmetryConfig.count:
             raise ConfigError(f"symmetries.count: expected at most {SymmetryConfig.count}, got {self.count}")
+        if self.below > 1:
+            raise ConfigError(f"symmetries.below: expected a score in [0, 1], got {self.below}")
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     """enabled; poses: fully refined per expected instance, its best hypothesis and the best
     alternatives (hypotheses explaining the same points with another pose); fit_tolerance: / D, of the
-    soft fit that scores them (0: ICP's share of inliers)."""
+    soft fit that scores them (0: ICP's share of inliers); below: alternatives only for a best
+    hypothesis whose coarse score is below this (1: every one short of a perfect fit; 0.9: faster, D55)."""
 
     enabled: bool = True
     poses: int = 3
     fit_tolerance: float = 0.025
+    below: float = 1.0
 
     def __post_init__(self):
         validate(self)
         if self.poses < 1:
             raise ConfigError(f"refine.poses: expected at least 1, got {self.poses}")
+        if self.below > 1:
+            raise ConfigError(f"refine.below: expected a score in [0, 1], got {self.below}")
 
 
 @dataclass(frozen=True)
@@ -361,9 +371,10 @@ class Backend:
         return self.refined(model, hyps, seg, coarse=True)
 
     def symmetries(self, model: PoseModel, hyps: list[Hypothesis], seg: Segment) -> list[Hypothesis]:
-        near = model.near_symmetries[: self.config.symmetries.count]
+        cfg = self.config.symmetries
+        near = model.near_symmetries[: cfg.count]
         turned = [replace(h, T_m2c=h.T_m2c @ S) for h in self.distinct(model, hyps, seg.max_instances, seg.check)
-                  for S in near]
+                  if h.score < cfg.below for S in near]
         return hyps + self.refined(model, turned, seg, coarse=True)
 
     def refine(self, model: PoseModel, hyps: list[Hypothesis], seg: Segment) -> list[Hypothesis]:
@@ -431,12 +442,15 @@ class Backend:
         """Each chosen hypothesis followed by the best-scoring others that explain the same points of
         ``check`` (S, 3) mm (ALTERNATIVE_OVERLAP) with a pose that differs from those already taken (a
         flat part upside down, or a pose slid along a face the view shows): ``refine.poses`` per
-        instance at most."""
+        instance at most, none for one scoring ``refine.below`` or more."""
         ranked = sorted(hyps, key=lambda h: -h.score)
         inl = model.inliers(check, np.array([h.T_m2c for h in ranked]).reshape(-1, 4, 4))
         out = []
         for c in chosen:
             taken = [c]
+            if c.score >= self.config.refine.below:
+                out += taken
+                continue
             mine = model.inliers(check, c.T_m2c[None])[0]
             both = (inl & mine).sum(axis=1)
             fewer = np.maximum(np.minimum(inl.sum(axis=1), mine.sum()), 1)

@@ -7,7 +7,7 @@ import pytest
 from patchvote.bop.dataset import BopDataset
 from patchvote.errors import ConfigError
 from patchvote.estimate import EstimatorConfig, FrameContext, PatchVoteEstimator, Target, VoteConfig
-from patchvote.pipeline import STAGES, Backend, Hypothesis, Segment, SymmetryConfig
+from patchvote.pipeline import STAGES, Backend, Hypothesis, RefineConfig, Segment, SymmetryConfig
 from patchvote.verify import VerifyConfig
 from patchvote.pose_error import add_or_adi
 from patchvote.segment.masks import object_cloud
@@ -274,9 +274,32 @@ def test_alternatives_are_the_hypotheses_that_explain_the_same_points(estimator)
     check = transform_points(chosen, m.cloud.points[on_both])
     assert len(check) > 100
     hyps = [Hypothesis(far, 0.9, 10), Hypothesis(same, 0.8, 10), Hypothesis(slid, 0.7, 10)]
-    taken = estimator.backend.alternatives(m, hyps, [Hypothesis(chosen, 1.0, 10)], check)  # refine.poses = 3: room for all
+    below = estimator.config.refine.below
+    taken = estimator.backend.alternatives(m, hyps, [Hypothesis(chosen, below - 0.1, 10)], check)  # 3 poses: room for all
     assert len(taken) == 2 and taken[0].T_m2c is chosen and taken[1].T_m2c is slid
     assert not m.same_instance(chosen, slid)  # what the models' overlap alone would say
+    # a chosen pose that scores refine.below or more is refined alone
+    [alone] = estimator.backend.alternatives(m, hyps, [Hypothesis(chosen, below, 10)], check)
+    assert alone.T_m2c is chosen
+
+
+def test_the_near_symmetries_are_tried_only_on_a_best_hypothesis_that_scores_low(estimator):
+    """Each instance's best coarse hypothesis that scores below ``symmetries.below`` gets one more
+    hypothesis per near-symmetry; one that scores that or more, none."""
+    from patchvote.geometry.se3 import make_T
+
+    o = estimator.objects[1]
+    d = o.info.diameter
+    truth = make_T(np.eye(3), np.array([0.0, 0.0, 8 * d]))
+    segment = Segment(_view(o, truth, np.random.default_rng(0)), 1, FAR_OCCLUDER, d)
+    below, near = estimator.config.symmetries.below, len(o.model.near_symmetries)
+    assert near > 0
+    for score, added in ((below - 0.1, near), (below, 0)):
+        out = SEGMENT_ONLY.symmetries(o.model, [Hypothesis(truth, score, 1)], segment)
+        assert len(out) == 1 + added, (score, len(out))
+    for section in (SymmetryConfig, RefineConfig):
+        with pytest.raises(ConfigError, match=r"\.below: expected a score in \[0, 1\], got 1.5"):
+            section(below=1.5)
 
 
 def test_the_search_starts_are_random_moves_about_the_points_each_pose_explains(estimator):
