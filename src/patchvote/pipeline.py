@@ -447,10 +447,10 @@ class Backend:
         inl = model.inliers(check, np.array([h.T_m2c for h in ranked]).reshape(-1, 4, 4))
         out = []
         for c in chosen:
-            taken = [c]
             if c.score >= self.config.refine.below:
-                out += taken
+                out.append(c)
                 continue
+            taken = [c]
             mine = model.inliers(check, c.T_m2c[None])[0]
             both = (inl & mine).sum(axis=1)
             fewer = np.maximum(np.minimum(inl.sum(axis=1), mine.sum()), 1)
