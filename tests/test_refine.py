@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 from patchvote.geometry.mesh import load_mesh, sample_surface
 from patchvote.geometry.rotations import axis_angle_to_matrix
 from patchvote.geometry.se3 import make_T, transform_points
+from patchvote import refine
 from patchvote.refine import CELL, SCHEDULE, ModelCloud, refine_icp, scene_cloud
 
 
@@ -67,6 +68,17 @@ def test_each_pose_is_refined_as_if_alone(model, view):
     for i, T in enumerate(starts):
         alone = refine_icp(model, scene, T[None], schedule=(0.1,))
         assert np.allclose(alone.T_m2c[0], batch.T_m2c[i], atol=1e-9) and alone.fitness[0] == batch.fitness[i]
+
+
+def test_stopping_converged_poses_early_keeps_them_where_every_step_would(model, view, monkeypatch):
+    truth, scene = view
+    starts = _perturbed(truth, 8, 10.0, 0.05 * model.diameter, seed=6)
+    early = refine_icp(model, scene, starts)
+    monkeypatch.setattr(refine, "CONVERGED", 0.0)
+    every = refine_icp(model, scene, starts)
+    d = np.linalg.norm(transform_points(early.T_m2c, model.points) - transform_points(every.T_m2c, model.points), axis=-1)
+    assert np.all(d.mean(axis=1) < 0.002 * model.diameter), d.mean(axis=1) / model.diameter
+    assert np.allclose(early.fitness, every.fitness, atol=0.02)
 
 
 def test_a_refined_pose_moves_with_the_object(model, view):

@@ -6,7 +6,9 @@ true counterpart and the model's hidden side cannot attract it; the pose is the 
 A scene point's counterpart is looked up, not searched: the model sample nearest to the centre of the
 grid cell it falls in (cells of ``CELL`` x D, a table built once per model, out to the schedule's
 largest distance around it). Each step is Open3D's point-to-plane step (the linearised least squares,
-its solution applied as Z-Y-X angles), for every hypothesis in one set of array operations.
+its solution applied as Z-Y-X angles), for every hypothesis in one set of array operations; a
+hypothesis whose step moved it less than ``CONVERGED`` leaves its stage (the table's lookups make later
+steps wander by about 1e-3 rad rather than settle).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ __all__ = ["ModelCloud", "IcpResult", "scene_cloud", "refine_icp"]
 
 # Correspondence distances of the coarse-to-fine schedule, as fractions of the object diameter.
 SCHEDULE = (0.1, 0.05, 0.025)
+CONVERGED = 1e-2  # a step's largest angle (rad) and shift (/ D) below which a hypothesis leaves its stage
 CELL = 1 / 64  # closest-sample table cell, / D: its lookups miss the nearest sample by < 0.014 D
 
 
@@ -80,6 +83,15 @@ def _zyx(x: np.ndarray) -> np.ndarray:
                      -sb, cb * sa, cb * ca], axis=-1).reshape(-1, 3, 3)
 
 
+def _correspondences(model: ModelCloud, scene: np.ndarray, T_c2m: np.ndarray, limit: float):
+    """The scene (M, 3) mm in the model frame under each of T_c2m (H, 4, 4), each point's table sample
+    and whether it lies within sqrt(limit) mm of it. Returns: p (H, M, 3) mm, i (H, M), near (H, M)."""
+    p = transform_points(T_c2m, scene)
+    i = model.closest(p)
+    e = p - model.points[i]
+    return p, i, np.einsum("hmi,hmi->hm", e, e) < limit
+
+
 def refine_icp(model: ModelCloud, scene: np.ndarray, T_m2c: np.ndarray,
                schedule: tuple[float, ...] = SCHEDULE, iterations: int = 10) -> IcpResult:
     """Refine poses.
@@ -93,20 +105,22 @@ def refine_icp(model: ModelCloud, scene: np.ndarray, T_m2c: np.ndarray,
     T_c2m = invert(np.asarray(T_m2c, dtype=np.float64).reshape(-1, 4, 4))
     for frac in schedule:
         limit = (frac * model.diameter) ** 2
-        for step in range(iterations + 1):
-            p = transform_points(T_c2m, scene)  # (H, M, 3), model frame
-            i = model.closest(p)
-            e = p - model.points[i]
-            near = np.einsum("hmi,hmi->hm", e, e) < limit
-            if step == iterations:
+        active = np.arange(len(T_c2m))  # the hypotheses still moving in this stage
+        for _ in range(iterations):
+            if not len(active):
                 break
+            p, i, near = _correspondences(model, scene, T_c2m[active], limit)
+            e = p - model.points[i]
             n = model.normals[i] * near[..., None]  # a point without counterpart adds nothing
             J = np.concatenate([np.cross(p, n), n], axis=-1)  # (H, M, 6): d residual / (angles, translation)
             JTJ, JTr = np.swapaxes(J, 1, 2) @ J, np.einsum("hmk,hm->hk", J, np.einsum("hmi,hmi->hm", e, n))
             solvable = (near.sum(axis=1) >= 6) & (np.abs(np.linalg.det(JTJ)) > np.finfo(float).eps)
-            x = np.zeros((len(T_c2m), 6))
+            x = np.zeros((len(active), 6))
             x[solvable] = -np.linalg.solve(JTJ[solvable], JTr[solvable][..., None])[..., 0]
-            U = np.zeros_like(T_c2m)
+            U = np.zeros((len(active), 4, 4))
             U[:, :3, :3], U[:, :3, 3], U[:, 3, 3] = _zyx(x[:, :3]), x[:, 3:], 1.0
-            T_c2m = U @ T_c2m
+            T_c2m[active] = U @ T_c2m[active]
+            moving = np.maximum(np.abs(x[:, :3]).max(axis=1), np.abs(x[:, 3:]).max(axis=1) / model.diameter) >= CONVERGED
+            active = active[moving]
+    _, _, near = _correspondences(model, scene, T_c2m, (schedule[-1] * model.diameter) ** 2)
     return IcpResult(invert(T_c2m), near.mean(axis=1))
