@@ -96,7 +96,7 @@ def timing(objects: dict[int, Object], view, depth: np.ndarray, rng: np.random.G
     for H in (1, 10, 100, 500):
         Ts = perturb(T, rng, 30, 0.1 * o.info.diameter, H)
         row = []
-        for fn in (lambda: verify(o.verify, Ts, depth, view.K), lambda: current_score(o, Ts, segment, frame)):
+        for fn in (lambda: verify(o.verify, Ts, frame), lambda: current_score(o, Ts, segment, frame)):
             fn()
             runs = []
             while sum(runs) < 1.0 or len(runs) < 3:
@@ -148,7 +148,7 @@ def main() -> None:
         depth = apply_depth_noise(view.depth, view.normals, view.K, DepthNoise(), np.random.default_rng([args.seed, k]))
         if k == 0:
             timing(objects, view, depth, rng)
-        frame = FrameContext(depth, view.K)
+        frame, coloured = FrameContext(depth, view.K), FrameContext(depth, view.K, view.rgb)
         segments = {}
         for i in range(len(view.placements)):
             try:
@@ -181,9 +181,9 @@ def main() -> None:
                 kinds.append(("elsewhere", refine_icp(o.cloud, scene_cloud(segments[j], D), S[None]).T_m2c, scene_cloud(segments[j], D)))
             for kind, Ts, seg in kinds:
                 add_s, add_sym = o.errors(Ts, T)
-                res = verify(o.verify, Ts, depth, view.K)
+                res = verify(o.verify, Ts, frame)
                 v = res.score
-                vc = verify(o.verify, Ts, depth, view.K, view.rgb, colour).score
+                vc = verify(o.verify, Ts, coloured, colour).score
                 c, fit = current_score(o, Ts, seg, frame)
                 rows[p.key] += list(zip([kind] * len(Ts), add_s < 0.1, add_sym < 0.1, v, vc, c, v * fit,
                                         res.explained, res.violation, res.agree))

@@ -14,7 +14,7 @@ from patchvote.geometry.se3 import make_T
 from patchvote.synth.noise import DepthNoise, apply_depth_noise
 from patchvote.synth.objects import compute_model_info, demo_objects
 from patchvote.synth.render import Renderer
-from patchvote.verify import VerifyConfig, VerifyModel, verify
+from patchvote.verify import FrameContext, VerifyConfig, VerifyModel, verify
 
 W, H = LM_SIZE
 DISTANCE = 700.0
@@ -61,7 +61,7 @@ def _along_ray(T: np.ndarray, shift: float) -> np.ndarray:
 def test_the_true_pose_scores_high_and_poses_off_the_surface_low(part):
     _, D, model, _, T = part
     depth = _frame(part).depth
-    res = verify(model, np.stack([T, _along_ray(T, -0.2 * D), _along_ray(T, 0.2 * D)]), depth, LM_K)
+    res = verify(model, np.stack([T, _along_ray(T, -0.2 * D), _along_ray(T, 0.2 * D)]), FrameContext(depth, LM_K))
     right, toward, behind = (res.score[i] for i in range(3))
     assert right > 0.9 and res.agree[0] > 0.9 and res.violation[0] < 0.05
     # in front of the surface: the model would hide the part the camera sees
@@ -75,15 +75,15 @@ def test_the_true_pose_scores_high_and_poses_off_the_surface_low(part):
 
 def test_an_occluded_right_pose_keeps_its_score(part):
     _, D, model, _, T = part
-    clean = verify(model, T[None], _frame(part).depth, LM_K)
+    clean = verify(model, T[None], FrameContext(_frame(part).depth, LM_K))
     occ = _frame(part, occluder=24)  # over about half of the part
     seen = ((occ.visible == 0).sum() / occ.masks[0].sum())
     assert 0.3 < seen < 0.7
-    res = verify(model, T[None], occ.depth, LM_K)
+    res = verify(model, T[None], FrameContext(occ.depth, LM_K))
     assert res.occluded[0] > 0.3
     assert abs(res.score[0] - clean.score[0]) < 0.05 and res.score[0] > 0.9
     # moved toward the camera it is still rejected, occluder or not
-    assert verify(model, _along_ray(T, -0.2 * D)[None], occ.depth, LM_K).score[0] < 0.1
+    assert verify(model, _along_ray(T, -0.2 * D)[None], FrameContext(occ.depth, LM_K)).score[0] < 0.1
 
 
 def test_the_cells_a_pose_explains(part):
@@ -91,7 +91,7 @@ def test_the_cells_a_pose_explains(part):
     depth = _frame(part).depth
     aside = T.copy()
     aside[0, 3] += 2 * D
-    res = verify(model, np.stack([T, _along_ray(T, 0.01 * D), aside]), depth, LM_K)
+    res = verify(model, np.stack([T, _along_ray(T, 0.01 * D), aside]), FrameContext(depth, LM_K))
     # in view and unoccluded, the agreeing cells are the explained share of the visible ones
     assert len(res.agreeing[0]) == round(res.explained[0] * res.cells[0]) > 50
     assert len(np.unique(res.agreeing[0])) == len(res.agreeing[0])
@@ -106,17 +106,17 @@ def test_a_pose_in_free_space_is_rejected(part):
     no_table = _frame(part, table=False).depth
     aside = T.copy()
     aside[0, 3] += 2 * D
-    res = verify(model, aside[None], no_table, LM_K)
+    res = verify(model, aside[None], FrameContext(no_table, LM_K))
     assert res.score[0] == 0 and res.explained[0] == 0 and res.cells[0] > 50
     # in front of the table, where the camera sees the table far behind: free space violated
-    res = verify(model, aside[None], _frame(part).depth, LM_K)
+    res = verify(model, aside[None], FrameContext(_frame(part).depth, LM_K))
     assert res.score[0] < 0.01 and res.violation[0] > 0.95
     # behind the camera, or outside the image: no cell at all
     away = T.copy()
     away[2, 3] = -DISTANCE
     off = T.copy()
     off[0, 3] += 5 * DISTANCE
-    res = verify(model, np.stack([away, off]), no_table, LM_K)
+    res = verify(model, np.stack([away, off]), FrameContext(no_table, LM_K))
     assert np.all(res.cells == 0) and np.all(res.score == 0)
 
 
@@ -138,9 +138,9 @@ def test_batched_equals_one_by_one(part):
     depth = _frame(part, occluder=-40).depth
     rng = np.random.default_rng(3)
     Ts = np.concatenate([_perturbed(T, rng, a, s * D, 4) for a, s in ((2, 0.01), (20, 0.05), (60, 0.2))])
-    batch = verify(model, Ts, depth, LM_K)
+    batch = verify(model, Ts, FrameContext(depth, LM_K))
     for i, Ti in enumerate(Ts):
-        one = verify(model, Ti[None], depth, LM_K)
+        one = verify(model, Ti[None], FrameContext(depth, LM_K))
         for name in ("score", "agree", "violation", "occluded", "explained", "cells"):
             assert getattr(one, name)[0] == pytest.approx(getattr(batch, name)[i], abs=1e-12), name
         assert np.array_equal(one.agreeing[0], batch.agreeing[i])
@@ -154,8 +154,8 @@ def test_half_the_resolution_changes_the_scores_little(part):
     K2 = LM_K.copy()
     K2[:2, :2] /= 2
     K2[:2, 2] = (LM_K[:2, 2] + 0.5) / 2 - 0.5  # pixel centres at integer coordinates
-    full = verify(model, Ts, _frame(part, occluder=24).depth, LM_K)
-    half = verify(model, Ts, _frame(part, occluder=24, K=K2, size=(W // 2, H // 2)).depth, K2)
+    full = verify(model, Ts, FrameContext(_frame(part, occluder=24).depth, LM_K))
+    half = verify(model, Ts, FrameContext(_frame(part, occluder=24, K=K2, size=(W // 2, H // 2)).depth, K2))
     assert np.all(half.cells < full.cells / 3)  # a quarter of the cells
     # the right poses keep their scores; the wrong ones, between right and rejected, move a little
     assert np.abs(full.score[:4] - half.score[:4]).max() < 0.05
@@ -172,7 +172,7 @@ def test_rotated_poses_score_below_right_ones_on_noisy_depth(part):
     rng = np.random.default_rng(6)
     right = _perturbed(T, rng, 1.0, 0.01 * D, 10)
     wrong = np.concatenate([_perturbed(T, rng, a, 0.0, 5) for a in (30, 45, 60, 90)])
-    res = verify(model, np.concatenate([right, wrong]), depth, LM_K)
+    res = verify(model, np.concatenate([right, wrong]), FrameContext(depth, LM_K))
     assert res.score[:10].min() > 0.8
     assert res.score[10:].max() < res.score[:10].min()
 
@@ -182,25 +182,25 @@ def test_the_colour_factor(part):
     r = _frame(part)
     config = VerifyConfig(colour_tolerance=15)
     shaded = r.colors * (0.5 + 0.5 * np.abs(r.normals[..., 2:]))  # brightness varies, hue does not
-    res = verify(model, T[None], r.depth, LM_K, (shaded * 255).astype(np.uint8), config)
-    plain = verify(model, T[None], r.depth, LM_K)
+    res = verify(model, T[None], FrameContext(r.depth, LM_K, (shaded * 255).astype(np.uint8)), config)
+    plain = verify(model, T[None], FrameContext(r.depth, LM_K))
     assert res.colour[0] > 0.9 and res.score[0] == pytest.approx(plain.score[0] * res.colour[0])
     recoloured = np.where((r.visible == 0)[..., None], shaded[..., ::-1], shaded)  # the part's blue turned red
-    res = verify(model, T[None], r.depth, LM_K, recoloured, config)
+    res = verify(model, T[None], FrameContext(r.depth, LM_K, recoloured), config)
     assert res.colour[0] < 0.1 and res.score[0] < 0.1
     # off with no tolerance, and without model colours
-    assert verify(model, T[None], r.depth, LM_K, shaded, VerifyConfig(colour_tolerance=0)).colour is None
+    assert verify(model, T[None], FrameContext(r.depth, LM_K, shaded), VerifyConfig(colour_tolerance=0)).colour is None
     grey = VerifyModel(model.points, model.normals, D)
-    assert verify(grey, T[None], r.depth, LM_K, shaded, config).colour is None
+    assert verify(grey, T[None], FrameContext(r.depth, LM_K, shaded), config).colour is None
 
 
 def test_a_pose_half_beyond_the_border_explains_half(part):
     """The same right pose in the image cut at the part's centre column: half the surface to show for it."""
     _, D, model, _, T = part
     r = _frame(part)
-    full = verify(model, T[None], r.depth, LM_K)
+    full = verify(model, T[None], FrameContext(r.depth, LM_K))
     centre = int(round(LM_K[0, 0] * T[0, 3] / T[2, 3] + LM_K[0, 2]))
-    cut = verify(model, T[None], np.ascontiguousarray(r.depth[:, :centre]), LM_K)
+    cut = verify(model, T[None], FrameContext(np.ascontiguousarray(r.depth[:, :centre]), LM_K))
     assert full.explained[0] > 0.8 and full.agree[0] > 0.9
     assert cut.agree[0] > 0.9  # what is inside still agrees...
     assert 0.25 * full.explained[0] < cut.explained[0] < 0.75 * full.explained[0]  # ...but shows half of it
@@ -210,17 +210,17 @@ def test_bad_input_is_refused_clearly(part):
     _, D, model, _, T = part
     depth = _frame(part).depth
     with pytest.raises(PatchvoteError, match=r"T_m2c must be \(H, 4, 4\)"):
-        verify(model, T, depth, LM_K)
+        verify(model, T, FrameContext(depth, LM_K))
     with pytest.raises(PatchvoteError, match="depth must be an"):
-        verify(model, T[None], depth[None], LM_K)
+        verify(model, T[None], FrameContext(depth[None], LM_K))
     with pytest.raises(PatchvoteError, match="rgb must be"):
-        verify(model, T[None], depth, LM_K, np.zeros((10, 10, 3)))
-    with pytest.raises(PatchvoteError, match="verify: K"):
-        verify(model, T[None], depth, np.eye(2))
+        verify(model, T[None], FrameContext(depth, LM_K, np.zeros((10, 10, 3))))
+    with pytest.raises(PatchvoteError, match="frame: K"):
+        verify(model, T[None], FrameContext(depth, np.eye(2)))
     with pytest.raises(PatchvoteError, match="points and normals"):
         VerifyModel(model.points, model.normals[:10], D)
     with pytest.raises(ConfigError, match="tolerance"):
         VerifyConfig(tolerance=0)
     with pytest.raises(ConfigError, match="cell_px"):
         VerifyConfig(cell_px=0)
-    assert verify(model, np.zeros((0, 4, 4)), depth, LM_K).score.shape == (0,)
+    assert verify(model, np.zeros((0, 4, 4)), FrameContext(depth, LM_K)).score.shape == (0,)

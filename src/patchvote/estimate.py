@@ -229,7 +229,7 @@ class PoseEstimator(abc.ABC):
         for obj_id in {e.obj_id for e, _ in candidates}:
             mine = [i for i, (e, _) in enumerate(candidates) if e.obj_id == obj_id]
             poses = np.stack([candidates[i][0].T_m2c for i in mine])
-            agreeing.update(zip(mine, verify(self.pose_model(obj_id).verify, poses, frame.depth, frame.K, config=config).agreeing))
+            agreeing.update(zip(mine, verify(self.pose_model(obj_id).verify, poses, frame, config).agreeing))
         kept: list[tuple[PoseEstimate, Target]] = []
         claimed = np.zeros(0, dtype=np.int64)
         for i, (e, t) in sorted(enumerate(candidates), key=lambda c: -c[1][0].score):

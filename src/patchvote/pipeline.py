@@ -46,7 +46,7 @@ from patchvote.geometry.se3 import invert, make_T, transform_points
 from patchvote.geometry.symmetry import near_symmetries
 from patchvote.pose_error import same_pose, same_surface
 from patchvote.refine import IcpResult, ModelCloud, refine_icp, scene_cloud
-from patchvote.verify import VerifyConfig, VerifyModel, verify
+from patchvote.verify import FrameContext, VerifyConfig, VerifyModel, verify
 
 __all__ = ["Hypothesis", "PoseModel", "Segment", "FrameContext", "RankConfig", "CoarseConfig", "SymmetryConfig",
            "RefineConfig", "SearchConfig", "BackendConfig", "Backend", "STAGES", "verified_score", "instance_scores",
@@ -79,16 +79,6 @@ class Hypothesis:
     T_m2c: np.ndarray
     score: float = 0.0
     support: float = 0.0
-
-
-@dataclass(frozen=True)
-class FrameContext:
-    """The whole frame, for scoring hypotheses against it. depth (H, W) mm; K (3, 3); rgb (H, W, 3)
-    uint8 or None (only the verification's colour factor uses it)."""
-
-    depth: np.ndarray
-    K: np.ndarray
-    rgb: np.ndarray | None = None
 
 
 class PoseModel:
@@ -482,7 +472,7 @@ def verified_score(model: PoseModel, T_m2c: np.ndarray, fit: np.ndarray, frame: 
     """Every method's score of poses T_m2c (H, 4, 4) mm: their ``fit`` (H,) in [0, 1] to the segment (the
     classic forms: their ICP fitness) times their consistency with the whole depth image, the verification
     of ``patchvote.verify`` at ``config`` (with it disabled, the depth consistency). Returns: (H,) in [0, 1]."""
-    whole = verify(model.verify, T_m2c, frame.depth, frame.K, frame.rgb, config).score if config.enabled else \
+    whole = verify(model.verify, T_m2c, frame, config).score if config.enabled else \
         model.depth_consistency(T_m2c, frame)
     return np.clip(fit, 0.0, 1.0) * whole
 

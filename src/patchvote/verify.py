@@ -31,6 +31,7 @@ within that angle of the model's colour (RGB vectors: the angle ignores brightne
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -40,7 +41,7 @@ from patchvote.errors import ConfigError, PatchvoteError
 from patchvote.geometry.camera import check_K
 from patchvote.geometry.mesh import Mesh, sample_surface
 
-__all__ = ["VerifyConfig", "VerifyModel", "Verification", "verify"]
+__all__ = ["FrameContext", "VerifyConfig", "VerifyModel", "Verification", "verify"]
 
 
 @dataclass(frozen=True)
@@ -126,33 +127,44 @@ class Verification:
     agreeing: tuple[np.ndarray, ...]
 
 
-def _observed(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The depth image (H, W) mm, 0 or non-finite = missing, padded by a missing pixel all round (H + 2,
-    W + 2) float32 with NaN where missing; and the least valid depth of each pixel's 3 x 3 neighbourhood
-    (H, W) float32 mm, +inf where none."""
-    z = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
-    padded = np.pad(z, 1, constant_values=np.nan)
-    lo = np.where(np.isnan(padded), np.float32(np.inf), padded)
-    lo = np.minimum(np.minimum(lo[:, :-2], lo[:, 1:-1]), lo[:, 2:])  # separable: rows, then columns
-    return padded, np.minimum(np.minimum(lo[:-2], lo[1:-1]), lo[2:])
+@dataclass(frozen=True)
+class FrameContext:
+    """The whole frame, for scoring hypotheses against it, checked when made and prepared once for every
+    verification on it. depth (H, W) mm, 0 or non-finite = missing; K (3, 3); rgb (H, W, 3) uint8 or
+    float in [0, 1], or None (only the colour factor uses it). Raises PatchvoteError for inputs of the
+    wrong shape."""
 
+    depth: np.ndarray
+    K: np.ndarray
+    rgb: np.ndarray | None = None
 
-def _check_frame(T_m2c, depth, K, rgb):
-    T = np.asarray(T_m2c, dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise PatchvoteError(f"verify: T_m2c must be (H, 4, 4) poses, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise PatchvoteError("verify: T_m2c has non-finite entries")
-    depth = np.asarray(depth)
-    if depth.ndim != 2:
-        raise PatchvoteError(f"verify: depth must be an (H, W) image in mm, got shape {depth.shape}")
-    K = check_K(K, depth.shape, where="verify: K")
-    if rgb is not None:
-        rgb = np.asarray(rgb)
-        if rgb.shape != depth.shape + (3,):
-            raise PatchvoteError(f"verify: rgb must be (H, W, 3) like the depth image {depth.shape}, got {rgb.shape}")
-        rgb = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
-    return T, depth, K, rgb
+    def __post_init__(self):
+        depth = np.asarray(self.depth)
+        if depth.ndim != 2:
+            raise PatchvoteError(f"frame: depth must be an (H, W) image in mm, got shape {depth.shape}")
+        object.__setattr__(self, "depth", depth)
+        object.__setattr__(self, "K", check_K(self.K, depth.shape, where="frame: K"))
+        if self.rgb is not None and np.shape(self.rgb) != depth.shape + (3,):
+            raise PatchvoteError(f"frame: rgb must be (H, W, 3) like the depth image {depth.shape}, got {np.shape(self.rgb)}")
+
+    @cached_property
+    def observed(self) -> tuple[np.ndarray, np.ndarray]:
+        """The depth image padded by a missing pixel all round (H + 2, W + 2) float32 with NaN where
+        missing; and the least valid depth of each pixel's 3 x 3 neighbourhood (H, W) float32 mm, +inf
+        where none."""
+        z = np.where(np.isfinite(self.depth) & (self.depth > 0), self.depth, np.nan).astype(np.float32)
+        padded = np.pad(z, 1, constant_values=np.nan)
+        lo = np.where(np.isnan(padded), np.float32(np.inf), padded)
+        lo = np.minimum(np.minimum(lo[:, :-2], lo[:, 1:-1]), lo[:, 2:])  # separable: rows, then columns
+        return padded, np.minimum(np.minimum(lo[:-2], lo[1:-1]), lo[2:])
+
+    @cached_property
+    def colours(self) -> np.ndarray | None:
+        """rgb as (H, W, 3) float32 in [0, 1], or None."""
+        if self.rgb is None:
+            return None
+        rgb = np.asarray(self.rgb)
+        return rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
 
 
 def _zbuffer(h: np.ndarray, row: np.ndarray, col: np.ndarray, z: np.ndarray, H: int) -> np.ndarray:
@@ -174,17 +186,19 @@ def _zbuffer(h: np.ndarray, row: np.ndarray, col: np.ndarray, z: np.ndarray, H: 
     return best[best != big] & 0xFFFFFFFF
 
 
-def verify(model: VerifyModel, T_m2c: np.ndarray, depth: np.ndarray, K: np.ndarray, rgb: np.ndarray | None = None,
-           config: VerifyConfig = VerifyConfig()) -> Verification:
+def verify(model: VerifyModel, T_m2c: np.ndarray, frame: FrameContext, config: VerifyConfig = VerifyConfig()) -> Verification:
     """Verify H pose hypotheses of one object against the whole frame (the module docstring says how).
 
-    Args: model; T_m2c (H, 4, 4) mm; depth (H_img, W_img) mm, 0 or non-finite = missing; K (3, 3);
-    rgb (H_img, W_img, 3) uint8 or float in [0, 1], used only for the colour factor; config.
-    Returns: Verification, each term (H,). Raises PatchvoteError for inputs of the wrong shape.
+    Args: model; T_m2c (H, 4, 4) mm; frame; config. Returns: Verification, each term (H,). Raises
+    PatchvoteError for poses of the wrong shape.
     """
-    T, depth, K, rgb = _check_frame(T_m2c, depth, K, rgb)
-    H = len(T)
-    padded, lo_px = _observed(depth)
+    T = np.asarray(T_m2c, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise PatchvoteError(f"verify: T_m2c must be (H, 4, 4) poses, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise PatchvoteError("verify: T_m2c has non-finite entries")
+    H, depth, K, rgb = len(T), frame.depth, frame.K, frame.colours
+    padded, lo_px = frame.observed
     R, t = T[:, :3, :3].astype(np.float32), T[:, :3, 3].astype(np.float32)
 
     # Camera-facing samples, n_c . p_c = n . p + n . (R^T t) < 0, and their camera coordinates, all
