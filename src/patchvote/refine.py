@@ -54,8 +54,8 @@ class ModelCloud:
     def closest(self, p: np.ndarray) -> np.ndarray:
         """The table's sample for each point p (..., 3) mm, model frame: the nearest sample to within
         a cell where one lies within reach. Returns: (...) indices into ``points``."""
-        ijk = np.clip(((p - self.origin) / self.cell).astype(np.int64), 0, self.shape - 1)
-        return self.nearest[ijk @ self.strides]
+        ijk = np.minimum(np.maximum((p - self.origin) / self.cell, 0), self.shape - 1).astype(np.int64)
+        return self.nearest[ijk[..., 0] * self.strides[0] + ijk[..., 1] * self.strides[1] + ijk[..., 2]]
 
 
 @dataclass(frozen=True)
@@ -84,12 +84,13 @@ def _zyx(x: np.ndarray) -> np.ndarray:
 
 
 def _correspondences(model: ModelCloud, scene: np.ndarray, T_c2m: np.ndarray, limit: float):
-    """The scene (M, 3) mm in the model frame under each of T_c2m (H, 4, 4), each point's table sample
-    and whether it lies within sqrt(limit) mm of it. Returns: p (H, M, 3) mm, i (H, M), near (H, M)."""
+    """The scene (M, 3) mm in the model frame under each of T_c2m (H, 4, 4), each point's table sample,
+    its offset from it and whether that is below sqrt(limit) mm. Returns: p (H, M, 3) mm, i (H, M), e
+    (H, M, 3) mm, near (H, M)."""
     p = transform_points(T_c2m, scene)
     i = model.closest(p)
     e = p - model.points[i]
-    return p, i, np.einsum("hmi,hmi->hm", e, e) < limit
+    return p, i, e, np.einsum("hmi,hmi->hm", e, e) < limit
 
 
 def refine_icp(model: ModelCloud, scene: np.ndarray, T_m2c: np.ndarray,
@@ -109,11 +110,16 @@ def refine_icp(model: ModelCloud, scene: np.ndarray, T_m2c: np.ndarray,
         for _ in range(iterations):
             if not len(active):
                 break
-            p, i, near = _correspondences(model, scene, T_c2m[active], limit)
-            e = p - model.points[i]
+            p, i, e, near = _correspondences(model, scene, T_c2m[active], limit)
             n = model.normals[i] * near[..., None]  # a point without counterpart adds nothing
-            J = np.concatenate([np.cross(p, n), n], axis=-1)  # (H, M, 6): d residual / (angles, translation)
-            JTJ, JTr = np.swapaxes(J, 1, 2) @ J, np.einsum("hmk,hm->hk", J, np.einsum("hmi,hmi->hm", e, n))
+            A = np.empty(p.shape[:2] + (7,))  # d residual / (angles, translation) = (p x n, n), and the residual
+            A[..., 0] = p[..., 1] * n[..., 2] - p[..., 2] * n[..., 1]
+            A[..., 1] = p[..., 2] * n[..., 0] - p[..., 0] * n[..., 2]
+            A[..., 2] = p[..., 0] * n[..., 1] - p[..., 1] * n[..., 0]
+            A[..., 3:6] = n
+            A[..., 6] = np.einsum("hmi,hmi->hm", e, n)
+            ATA = np.swapaxes(A, 1, 2) @ A  # J^T J and J^T r in one product
+            JTJ, JTr = ATA[:, :6, :6], ATA[:, :6, 6]
             solvable = (near.sum(axis=1) >= 6) & (np.abs(np.linalg.det(JTJ)) > np.finfo(float).eps)
             x = np.zeros((len(active), 6))
             x[solvable] = -np.linalg.solve(JTJ[solvable], JTr[solvable][..., None])[..., 0]
@@ -122,5 +128,5 @@ def refine_icp(model: ModelCloud, scene: np.ndarray, T_m2c: np.ndarray,
             T_c2m[active] = U @ T_c2m[active]
             moving = np.maximum(np.abs(x[:, :3]).max(axis=1), np.abs(x[:, 3:]).max(axis=1) / model.diameter) >= CONVERGED
             active = active[moving]
-    _, _, near = _correspondences(model, scene, T_c2m, (schedule[-1] * model.diameter) ** 2)
+    *_, near = _correspondences(model, scene, T_c2m, (schedule[-1] * model.diameter) ** 2)
     return IcpResult(invert(T_c2m), near.mean(axis=1))
