@@ -104,3 +104,14 @@ def test_a_schedule_beyond_the_table_is_refused(model, view):
     truth, scene = view
     with pytest.raises(ValueError, match="beyond the model table"):
         refine_icp(model, scene, truth[None], schedule=(2 * max(SCHEDULE),))
+
+
+def test_within_a_distance_is_exact_where_the_table_decides(model):
+    rng = np.random.default_rng(7)
+    p = model.points[rng.choice(len(model.points), 4000)] + rng.normal(0, 0.04, (4000, 3)) * model.diameter
+    p = np.concatenate([p, model.points.max(axis=0) + rng.uniform(0, 0.3, (500, 3)) * model.diameter])  # off the table
+    exact, _ = cKDTree(model.points).query(p)
+    for radius in (0.02, 0.05, 0.2):
+        within = model.within(p.reshape(9, 500, 3), radius * model.diameter)
+        assert within.shape == (9, 500)
+        assert np.array_equal(within.reshape(-1), exact < radius * model.diameter)

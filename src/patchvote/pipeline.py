@@ -84,7 +84,7 @@ class Hypothesis:
 class PoseModel:
     """One object as the back-end uses it, seeded by the object alone (its estimates do not depend on
     the objects loaded beside it): the dense surface samples with normals and their ICP table
-    (``cloud``), verification view (``verify``) and KD-tree, a subset for comparing poses (``points``), the declared symmetries
+    (``cloud``, with its KD-tree), verification view (``verify``), a subset for comparing poses (``points``), the declared symmetries
     (S, 4, 4, identity first) and the near-symmetries (K, 4, 4, ``geometry.symmetry``).
 
     Args: obj_id; mesh (mm); diameter mm; symmetries (S, 4, 4) or None; seed.
@@ -97,7 +97,6 @@ class PoseModel:
         self.cloud = ModelCloud(pts, nrm, diameter)
         colours = None if mesh.vertex_colors is None else mesh.vertex_colors[cKDTree(mesh.vertices).query(pts)[1]]
         self.verify = VerifyModel(pts, nrm, diameter, colours)
-        self.tree = cKDTree(pts)
         self.points = pts[:COMPARE_POINTS]
         self.symmetries = np.eye(4)[None] if symmetries is None or not len(symmetries) else \
             np.asarray(symmetries, dtype=np.float64).reshape(-1, 4, 4)
@@ -111,9 +110,7 @@ class PoseModel:
     def inliers(self, points: np.ndarray, T_m2c: np.ndarray, tolerance: float = INLIER) -> np.ndarray:
         """Which of ``points`` (S, 3) mm lie within ``tolerance`` x D of the model at each pose T_m2c
         (H, 4, 4). Returns: (H, S) bool."""
-        tol = tolerance * self.diameter
-        d, _ = self.tree.query(transform_points(invert(T_m2c), points[None]), distance_upper_bound=tol)
-        return d < tol
+        return self.cloud.within(transform_points(invert(T_m2c), points[None]), tolerance * self.diameter)
 
     def soft_fit(self, points: np.ndarray, T_m2c: np.ndarray, tolerance: float) -> np.ndarray:
         """How closely the model at each pose T_m2c (H, 4, 4) fits ``points`` (S, 3) mm: the mean over the
@@ -121,7 +118,7 @@ class PoseModel:
         distance to the nearest model sample, tol = ``tolerance`` x D. Returns: (H,) in [0, 1]."""
         tol = tolerance * self.diameter
         p = transform_points(invert(T_m2c), points[None])
-        d, i = self.tree.query(p, distance_upper_bound=3 * tol)  # a point farther from every sample fits not at all
+        d, i = self.cloud.tree.query(p, distance_upper_bound=3 * tol)  # a point farther from every sample fits not at all
         near = np.isfinite(d)
         i = np.where(near, i, 0)
         e = np.einsum("hsi,hsi->hs", p - self.cloud.points[i], self.normals[i])

@@ -29,8 +29,8 @@ CELL = 1 / 64  # closest-sample table cell, / D: its lookups miss the nearest sa
 
 
 class ModelCloud:
-    """A dense model cloud with normals in the model frame and its closest-sample table, prepared once
-    per object for ICP.
+    """A dense model cloud with normals in the model frame, its KD-tree (``tree``) and its closest-sample
+    table, prepared once per object for ICP and for inlier tests.
 
     Args: points (N, 3) mm and normals (N, 3) unit, model frame; diameter mm; reach: the largest
     correspondence distance / D the table serves.
@@ -47,9 +47,27 @@ class ModelCloud:
         centres = np.stack(np.meshgrid(*(self.origin[k] + (np.arange(self.shape[k]) + 0.5) * cell for k in range(3)),
                                        indexing="ij"), axis=-1).reshape(-1, 3)
         # A cell farther than reach from every sample keeps sample 0: any point in it is beyond reach of all.
-        _, nearest = cKDTree(self.points).query(centres, distance_upper_bound=self.reach + cell)
+        self.tree = cKDTree(self.points)
+        distance, nearest = self.tree.query(centres, distance_upper_bound=self.reach + cell)
         self.nearest = np.where(nearest < len(self.points), nearest, 0).astype(np.int32)
+        self.distance = distance  # (cells,) mm from each cell's centre to its nearest sample, inf beyond reach + cell
         self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
+
+    def within(self, p: np.ndarray, radius: float) -> np.ndarray:
+        """Whether each point p (..., 3) mm, model frame, lies within ``radius`` mm of a sample, exactly: the
+        table decides where a point's whole cell lies nearer or farther than that, the KD-tree elsewhere.
+        Returns: (...) bool."""
+        f = (p - self.origin) / self.cell
+        if radius >= self.reach:
+            return self.tree.query(p, distance_upper_bound=radius)[0] < radius
+        inside = np.all((f >= 0) & (f < self.shape), axis=-1)  # outside: farther than reach from every sample
+        ijk = np.minimum(np.maximum(f, 0), self.shape - 1).astype(np.int64)
+        d = self.distance[ijk[..., 0] * self.strides[0] + ijk[..., 1] * self.strides[1] + ijk[..., 2]]
+        slack = np.sqrt(3) / 2 * self.cell * (1 + 1e-9)  # a point lies at most half a cell's diagonal from its centre
+        near = (inside & (d + slack < radius)).reshape(-1)
+        unsure = np.flatnonzero((inside & (d + slack >= radius) & (d - slack < radius)).reshape(-1))
+        near[unsure] = self.tree.query(p.reshape(-1, 3)[unsure], distance_upper_bound=radius)[0] < radius
+        return near.reshape(p.shape[:-1])
 
     def closest(self, p: np.ndarray) -> np.ndarray:
         """The table's sample for each point p (..., 3) mm, model frame: the nearest sample to within
