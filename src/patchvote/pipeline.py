@@ -430,6 +430,8 @@ class Backend:
         ``check`` (S, 3) mm (ALTERNATIVE_OVERLAP) with a pose that differs from those already taken (a
         flat part upside down, or a pose slid along a face the view shows): ``refine.poses`` per
         instance at most, none for one scoring ``refine.below`` or more."""
+        if all(c.score >= self.config.refine.below for c in chosen):
+            return list(chosen)
         ranked = sorted(hyps, key=lambda h: -h.score)
         inl = model.inliers(check, np.array([h.T_m2c for h in ranked]).reshape(-1, 4, 4))
         out = []

@@ -57,12 +57,11 @@ class ModelCloud:
         """Whether each point p (..., 3) mm, model frame, lies within ``radius`` mm of a sample, exactly: the
         table decides where a point's whole cell lies nearer or farther than that, the KD-tree elsewhere.
         Returns: (...) bool."""
-        f = (p - self.origin) / self.cell
         if radius >= self.reach:
             return self.tree.query(p, distance_upper_bound=radius)[0] < radius
+        f = (p - self.origin) / self.cell
         inside = np.all((f >= 0) & (f < self.shape), axis=-1)  # outside: farther than reach from every sample
-        ijk = np.minimum(np.maximum(f, 0), self.shape - 1).astype(np.int64)
-        d = self.distance[ijk[..., 0] * self.strides[0] + ijk[..., 1] * self.strides[1] + ijk[..., 2]]
+        d = self.distance[self._cell(f)]
         slack = np.sqrt(3) / 2 * self.cell * (1 + 1e-9)  # a point lies at most half a cell's diagonal from its centre
         near = (inside & (d + slack < radius)).reshape(-1)
         unsure = np.flatnonzero((inside & (d + slack >= radius) & (d - slack < radius)).reshape(-1))
@@ -72,8 +71,13 @@ class ModelCloud:
     def closest(self, p: np.ndarray) -> np.ndarray:
         """The table's sample for each point p (..., 3) mm, model frame: the nearest sample to within
         a cell where one lies within reach. Returns: (...) indices into ``points``."""
-        ijk = np.minimum(np.maximum((p - self.origin) / self.cell, 0), self.shape - 1).astype(np.int64)
-        return self.nearest[ijk[..., 0] * self.strides[0] + ijk[..., 1] * self.strides[1] + ijk[..., 2]]
+        return self.nearest[self._cell((p - self.origin) / self.cell)]
+
+    def _cell(self, f: np.ndarray) -> np.ndarray:
+        """The flat table index (...) int64 of each point at f (..., 3), its offset from ``origin`` in
+        cells; the nearest border cell for one outside the table."""
+        ijk = np.minimum(np.maximum(f, 0), self.shape - 1).astype(np.int64)
+        return ijk[..., 0] * self.strides[0] + ijk[..., 1] * self.strides[1] + ijk[..., 2]
 
 
 @dataclass(frozen=True)
