@@ -13,10 +13,10 @@ def _cloud(rng, n=3000):
 def test_ball_samples_are_the_balls_of_a_kd_tree():
     rng = np.random.default_rng(0)
     points = _cloud(rng)
-    centres = points[rng.choice(len(points), 40, replace=False)]
+    centres = points[rng.choice(len(points), 150, replace=False)]  # blocks of centres, each against its x-slab
     index, size = ball_samples(points, centres, 12.0, 64, rng)
     balls = cKDTree(points).query_ball_point(centres, 12.0)
-    assert index.shape == (40, 64) and np.array_equal(size, [len(b) for b in balls])
+    assert index.shape == (150, 64) and np.array_equal(size, [len(b) for b in balls])
     assert (size < 64).any() and (size > 64).any()
     for row, s, ball in zip(index, size, balls):
         got = row[: min(s, 64)]

@@ -24,8 +24,9 @@ __all__ = ["Patches", "cut_patches", "ball_samples", "occupied_voxels", "PCA_POI
 
 # At most this many points of a ball enter its PCA frame (a random subset beyond).
 PCA_POINTS = 256
-# Centres x cloud points in one block of the ball search (float64 distances: 32 MB).
+# Centres x cloud points in one block of the ball search (float64 distances: 32 MB), at most this many centres.
 _BLOCK = 1 << 22
+_SLAB_CENTRES = 64
 
 
 @dataclass(frozen=True)
@@ -66,16 +67,22 @@ def ball_samples(points: np.ndarray, centres: np.ndarray, r: float, limit: int,
     C = np.concatenate([-2.0 * c, np.ones((len(c), 1))], axis=1)
     bound = r * r - (c * c).sum(axis=1)
     index, size = np.zeros((len(c), limit), np.int64), np.zeros(len(c), np.int64)
-    rows = max(1, _BLOCK // max(1, len(p)))
+    # A block of centres near one another in x meets only the points of an x-slab of the cloud.
+    by_x, centres_by_x = np.argsort(p[:, 0], kind="stable"), np.argsort(c[:, 0], kind="stable")
+    x = p[by_x, 0]
+    rows = max(1, min(_SLAB_CENTRES, _BLOCK // max(1, len(p))))
     slot = np.arange(limit)
     for s in range(0, len(c), rows):
-        inside = (C[s:s + rows] @ P.T) <= bound[s:s + rows, None]
+        block = centres_by_x[s:s + rows]
+        lo, hi = np.searchsorted(x, c[block, 0].min() - r, "left"), np.searchsorted(x, c[block, 0].max() + r, "right")
+        slab = np.sort(by_x[lo:hi])  # in the cloud's random order
+        inside = (C[block] @ P[slab].T) <= bound[block, None]
         flat = np.flatnonzero(inside)  # row-major: each ball's points in the cloud's random order
         n_in = inside.sum(axis=1)
         valid = slot < np.minimum(n_in, limit)[:, None]
         pos = np.where(valid, (np.cumsum(n_in) - n_in)[:, None] + slot, 0)
-        index[s:s + rows] = np.where(valid, order[flat[pos] % len(p)] if len(flat) else 0, 0)
-        size[s:s + rows] = n_in
+        index[block] = np.where(valid, order[slab[flat[pos] % len(slab)]] if len(flat) else 0, 0)
+        size[block] = n_in
     return index, size
 
 

@@ -94,7 +94,7 @@ class PoseModel:
                  seed: int = 0, model_points: int = MODEL_POINTS):
         self.obj_id, self.diameter = int(obj_id), float(diameter)
         pts, nrm = sample_surface(mesh, model_points, np.random.default_rng([seed, obj_id]))
-        self.cloud = ModelCloud(pts, nrm, diameter)
+        self.cloud = ModelCloud(pts, nrm, diameter, reach=CROP)  # the table serves ICP and the places' crop
         colours = None if mesh.vertex_colors is None else mesh.vertex_colors[cKDTree(mesh.vertices).query(pts)[1]]
         self.verify = VerifyModel(pts, nrm, diameter, colours)
         self.points = pts[:COMPARE_POINTS]

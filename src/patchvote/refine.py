@@ -42,7 +42,9 @@ class ModelCloud:
         self.diameter = float(diameter)
         self.reach = reach * self.diameter
         self.cell = cell = CELL * self.diameter
-        self.origin = self.points.min(axis=0) - self.reach
+        # The cells' lattice is the one of ICP's reach, extended by whole cells: a larger reach changes no lookup.
+        icp = max(SCHEDULE) * self.diameter
+        self.origin = self.points.min(axis=0) - icp - max(0.0, np.ceil((self.reach - icp) / cell)) * cell
         self.shape = (np.ceil((self.points.max(axis=0) + self.reach - self.origin) / cell) + 1).astype(np.int64)
         centres = np.stack(np.meshgrid(*(self.origin[k] + (np.arange(self.shape[k]) + 0.5) * cell for k in range(3)),
                                        indexing="ij"), axis=-1).reshape(-1, 3)
@@ -57,7 +59,7 @@ class ModelCloud:
         """Whether each point p (..., 3) mm, model frame, lies within ``radius`` mm of a sample, exactly: the
         table decides where a point's whole cell lies nearer or farther than that, the KD-tree elsewhere.
         Returns: (...) bool."""
-        if radius >= self.reach:
+        if radius > self.reach:
             return self.tree.query(p, distance_upper_bound=radius)[0] < radius
         f = (p - self.origin) / self.cell
         inside = np.all((f >= 0) & (f < self.shape), axis=-1)  # outside: farther than reach from every sample

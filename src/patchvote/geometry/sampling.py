@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 
 __all__ = ["farthest_point_sampling", "voxel_cells", "estimate_normals"]
 
@@ -21,9 +20,10 @@ def farthest_point_sampling(points: np.ndarray, m: int, start: int = 0) -> np.nd
     n = len(points)
     if m >= n:
         return np.arange(n)
-    sampled = np.asarray(_cloud(points).farthest_point_down_sample(m, start).points)
-    # Open3D returns coordinates, exact copies of cloud points: each one's nearest cloud point is its index.
-    return np.sort(cKDTree(points).query(sampled)[1]).astype(np.int64)
+    cloud = _cloud(points)
+    # Each point carries its index as its colour, which Open3D's selection keeps.
+    cloud.colors = o3d.utility.Vector3dVector(np.repeat(np.arange(n, dtype=np.float64)[:, None], 3, axis=1))
+    return np.asarray(cloud.farthest_point_down_sample(m, start).colors)[:, 0].astype(np.int64)
 
 
 def voxel_cells(points: np.ndarray, size: float) -> tuple[np.ndarray, int]:
