@@ -84,3 +84,18 @@ def test_weights_decide_which_cluster_wins_and_unit_weights_change_nothing():
     # votes of zero weight support nothing
     only_b = cluster_votes(P, D, ClusterConfig(), np.random.default_rng(0), np.r_[np.zeros(12), np.ones(8)])
     assert all(np.linalg.norm(c.T_m2c[:3, 3] - a[:3, 3]) > 5 for c in only_b)
+
+
+def test_weighted_seeds_find_the_few_heavy_votes_among_many_light_ones():
+    rng = np.random.default_rng(6)
+    truth = _random(1, rng)[0]
+    clutter = np.concatenate([_noisy(T, 40, rng) for T in _random(30, rng)])  # 30 places agreeing a little each
+    P = np.concatenate([_noisy(truth, 6, rng), clutter])  # an object's 6 confident votes in a scene's clutter
+    w = np.r_[np.full(6, 2.0), np.full(len(clutter), 0.05)]
+
+    def found(weighted: bool) -> int:
+        cfg = ClusterConfig(K=16, weighted_seeds=weighted)
+        return sum(any(np.linalg.norm(c.T_m2c[:3, 3] - truth[:3, 3]) < 5 for c in
+                       cluster_votes(P, D, cfg, np.random.default_rng(seed), w)) for seed in range(20))
+
+    assert found(True) >= 10 and found(False) <= 2  # of 20 draws; uniform: 16 seeds of 1206 votes rarely fall on the 6

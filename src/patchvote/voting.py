@@ -11,7 +11,9 @@ mean-shift steps, so that the many outlying votes do not drag it); centres close
 merged; clusters with fewer than ``min_votes`` supporting votes are dropped. A centre's rotation is
 the chordal mean (the nearest rotation to the mean matrix), never a component-wise average.
 Votes may carry weights (a patch's M hypotheses share its unit weight by confidence): every mean is
-then weighted and a cluster's support is the sum of its votes' weights.
+then weighted, a cluster's support is the sum of its votes' weights, and the K seeds are drawn in
+proportion to the weights (``weighted_seeds``; the paper draws them uniformly), so that in a whole scene
+the few votes of an object's patches get seeds of their own rather than the clutter's many.
 """
 from __future__ import annotations
 
@@ -36,7 +38,8 @@ def votes(T_g2l: np.ndarray, T_l2o: np.ndarray) -> np.ndarray:
 class ClusterConfig:
     """K: K-means seeds; iterations: Lloyd steps; tau_t: translation unit / D; tau_R: rotation unit,
     degrees; delta: merge distance (pose units); min_votes: smallest support (summed vote weight) of
-    a cluster kept; shift_steps: mean-shift steps refining each centre."""
+    a cluster kept; shift_steps: mean-shift steps refining each centre; weighted_seeds: the K-means
+    seeds drawn in proportion to the votes' weights (off: uniformly, as the paper)."""
 
     K: int = 24
     iterations: int = 6
@@ -45,6 +48,7 @@ class ClusterConfig:
     delta: float = 1.0
     min_votes: float = 1.0
     shift_steps: int = 3
+    weighted_seeds: bool = True
 
     def __post_init__(self):
         validate(self)
@@ -95,7 +99,8 @@ def cluster_votes(P: np.ndarray, diameter: float, cfg: ClusterConfig, rng: np.ra
     w = np.ones(m) if weights is None else np.asarray(weights, dtype=np.float64)
     x = _embed(P, diameter, cfg)
     seeds = np.nonzero(w > 0)[0]
-    centres = x[rng.choice(seeds, size=min(K or cfg.K, len(seeds)), replace=False)]
+    p = w[seeds] / w[seeds].sum() if cfg.weighted_seeds else None
+    centres = x[rng.choice(seeds, size=min(K or cfg.K, len(seeds)), replace=False, p=p)]
     for _ in range(cfg.iterations):  # Lloyd
         label = _sq_dist(x, centres).argmin(1)
         onehot = np.eye(len(centres))[label] * w[:, None]  # (m, K)
