@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -143,7 +144,7 @@ def test_tiny_bench_end_to_end(tiny_run, capsys):
         assert (md.parent / "img" / md.stem / Path(p).name).exists() and f"img/{md.stem}/{Path(p).name}" in text
 
 
-def test_tiny_bench_resumes(tiny_run, capsys):
+def test_tiny_bench_resumes(tiny_run, capsys, tmp_path):
     """A second run reuses every stage: nothing is generated, trained or estimated again."""
     root, models, md, argv = tiny_run
     if not (root / "out" / "results.json").exists():
@@ -156,8 +157,15 @@ def test_tiny_bench_resumes(tiny_run, capsys):
     assert "generating" not in out and "data lmo: reusing" in out and "[bench] segment " not in out
     assert [p.stat().st_mtime_ns for p in csvs] == stamps
     head = trained["1"]["objectness"]
-    bench.training.ensure_objectness(trained, 5.0, workers=2)  # the head fits the network: reused, not trained
+    assert head["budget"] == f"{bench.config.TINY_OBJECTNESS_SCENES} scenes"
+    bench.training.ensure_objectness(trained, bench.config.TINY_OBJECTNESS_SCENES, workers=2)  # the head fits: reused
     assert trained["1"]["objectness"] == {**head, "reused": True}
+    copy = tmp_path / "obj_000001"  # another number of scenes: trained again
+    shutil.copytree(trained["1"]["folder"], copy)
+    other = {"1": {**trained["1"], "folder": str(copy)}}
+    bench.training.ensure_objectness(other, bench.config.TINY_OBJECTNESS_SCENES + 1)
+    assert other["1"]["objectness"]["budget"] == f"{bench.config.TINY_OBJECTNESS_SCENES + 1} scenes"
+    assert not other["1"]["objectness"]["reused"] and other["1"]["objectness"]["steps"] == bench.config.TINY_OBJECTNESS_SCENES + 1
 
 
 def test_train_seconds_adds_resumed_segments(tmp_path):

@@ -209,7 +209,10 @@ def _add_objectness(sub) -> None:
                                    "by it (votes.objectness).")
     p.add_argument("--checkpoints", required=True, help="checkpoints root folder (obj_XXXXXX/ from patchvote train)")
     p.add_argument("--obj-id", type=_int_list, help="object ids (default: every checkpoint of the folder)")
-    p.add_argument("--minutes", type=float, default=3.0, help="wall-clock budget per object (default 3)")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--scenes", type=int, help="rendered scenes per object (default 1000: the same head on any "
+                                                   "machine)")
+    budget.add_argument("--minutes", type=float, help="a wall-clock budget per object instead (the scenes it fits)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_objectness)
@@ -231,7 +234,7 @@ def _run_objectness(args) -> int:
             raise CheckpointError(f"{root}: no checkpoint folders obj_XXXXXX/ with a config.json")
     with _lock(args, root):
         for folder in folders:
-            r = train_objectness(folder, args.minutes, args.seed, progress=not args.quiet)
+            r = train_objectness(folder, args.scenes, args.minutes, args.seed, progress=not args.quiet)
             print(f"{folder}: objectness head, {r['steps']} scenes in {r['seconds']:.0f} s; AUROC on held-out "
                   f"scenes {r['auroc']:.3f}")
     return 0
@@ -884,8 +887,9 @@ def _add_bench(sub) -> None:
     p.add_argument("--real-images", help="a BOP dataset of real RGB images with ground truth (e.g. "
                                          "../shared/data/lmo-real-rgb): the segmenter's detections there scored, "
                                          "per object (with --segmenter)")
-    p.add_argument("--objectness-minutes", type=float, default=3.0,
-                   help="training budget of each 3DPVNet checkpoint's objectness head, used in the whole scene (default 3)")
+    p.add_argument("--objectness-scenes", type=int,
+                   help="rendered scenes each 3DPVNet checkpoint's objectness head trains on, used in the whole scene "
+                        "(default 1000)")
     p.set_defaults(run=_run_bench)
 
 
@@ -893,12 +897,14 @@ def _run_bench(args) -> int:
     import shlex
 
     from patchvote.bench import BenchConfig, run_bench
+    from patchvote.objectness import SCENES
 
     cfg = BenchConfig(args.models, args.out, tuple(args.objects) if args.objects else None, args.frames, args.epochs,
                       tuple(m.strip() for m in args.methods.split(",") if m.strip()), args.ablations,
                       tuple(args.k_sweep) if args.k_sweep else None, args.ablation_object, args.tiny,
                       args.results_md or None, args.scene_gt, args.workers, args.seed, args.segmenter, args.segmenter_minutes,
-                      tuple(args.set), args.objectness_minutes, args.real_images)
+                      tuple(args.set), SCENES if args.objectness_scenes is None else args.objectness_scenes,
+                      args.real_images)
     with _lock(args, args.out):
         run_bench(cfg, " ".join(shlex.quote(a) for a in ["patchvote", *args.argv]))
     return 0

@@ -46,6 +46,7 @@ CLUTTER = (2, 6)       # clutter shapes per rendered scene (at least, at most)
 SCENE_PATCHES = 4      # patches cut from a rendered scene, x m
 HELD_OUT = 8           # rendered scenes the head is checked on (AUROC), not trained on
 PLANE_LEFT = 0.7       # the plane's points kept within this x D of the object (what a support plane's removal leaves)
+SCENES = 1000          # the default training: this many rendered scenes, the same head on any machine
 
 
 class ObjectnessHead(nn.Module):
@@ -111,12 +112,23 @@ def _fused(net: PatchVoteNet, p: Patches) -> torch.Tensor:
         return net.fused(f(p.inputs), torch.arange(len(p)), f(p.neighbours), f(p.omega), f(p.geometry))
 
 
-def train_objectness(folder: str | Path, minutes: float = 3.0, seed: int = 0, progress: bool = True) -> dict:
-    """Train the objectness head of the checkpoint in ``folder`` (obj_XXXXXX/) for ``minutes`` of wall
-    time and write FOLDER/objectness.safetensors (atomically). Returns: {"steps", "seconds",
-    "auroc"} (the head's AUROC on HELD_OUT rendered scenes). Raises CheckpointError, ConfigError."""
-    if not minutes > 0:
+def train_objectness(folder: str | Path, scenes: int | None = None, minutes: float | None = None, seed: int = 0,
+                     progress: bool = True) -> dict:
+    """Train the objectness head of the checkpoint in ``folder`` (obj_XXXXXX/) on ``scenes`` rendered
+    scenes (the same head on any machine, under any load; neither given: SCENES), or for ``minutes`` of
+    wall time instead (as many scenes as fit), and write FOLDER/objectness.safetensors (atomically), its
+    budget recorded. Returns: {"steps", "seconds", "auroc", "budget"} (the head's AUROC on HELD_OUT
+    rendered scenes). Raises CheckpointError, ConfigError."""
+    if scenes is not None and minutes is not None:
+        raise ConfigError(f"objectness: give a number of scenes or a number of minutes, not both "
+                          f"(got scenes={scenes}, minutes={minutes})")
+    if minutes is None and scenes is None:
+        scenes = SCENES
+    if scenes is not None and not (isinstance(scenes, (int, np.integer)) and scenes >= 1):
+        raise ConfigError(f"objectness: --scenes must be an integer >= 1, got {scenes!r}")
+    if minutes is not None and not minutes > 0:
         raise ConfigError(f"objectness: --minutes must be > 0, got {minutes}")
+    budget = f"{scenes} scenes" if scenes is not None else f"{minutes:g} min"
     folder = Path(folder)
     net, cfg, info = load_checkpoint(folder)
     for q in net.parameters():
@@ -134,8 +146,9 @@ def train_objectness(folder: str | Path, minutes: float = 3.0, seed: int = 0, pr
     head = ObjectnessHead(net.pv.in_dim)
     opt = torch.optim.Adam(head.parameters(), lr=1e-3)
     start, steps = time.perf_counter(), 0
-    bar = tqdm(desc=f"objectness obj {info.obj_id}", unit="scene", disable=not progress)
-    while time.perf_counter() - start < 60 * minutes:
+    bar = tqdm(desc=f"objectness obj {info.obj_id}", unit="scene", total=scenes, disable=not progress)
+    more = (lambda: steps < scenes) if scenes is not None else (lambda: time.perf_counter() - start < 60 * minutes)
+    while more():
         p, label = scene()
         y = torch.from_numpy(label.astype(np.float32))
         weight = torch.tensor((len(label) - label.sum()) / label.sum(), dtype=torch.float32)  # balance the classes
@@ -153,14 +166,15 @@ def train_objectness(folder: str | Path, minutes: float = 3.0, seed: int = 0, pr
     state = {k: v.contiguous() for k, v in head.state_dict().items()}
     seconds = time.perf_counter() - start
     meta = {"weights_sha256": file_sha256(folder / "weights.safetensors"), "hidden": str(HIDDEN), "auroc": f"{auroc:.4f}",
-            "steps": str(steps), "seconds": f"{seconds:.1f}"}
+            "steps": str(steps), "seconds": f"{seconds:.1f}", "budget": budget}
     atomic_write(folder / FILE, lambda tmp: save_file(state, str(tmp), metadata=meta))
-    return {"steps": steps, "seconds": seconds, "auroc": auroc}
+    return {"steps": steps, "seconds": seconds, "auroc": auroc, "budget": budget}
 
 
 def trained_head(folder: str | Path) -> dict | None:
     """What the objectness head of the checkpoint in ``folder`` was trained as, {"steps", "seconds",
-    "auroc"} (None where unrecorded), when it has one trained on its current weights; else None."""
+    "auroc", "budget"} (None where unrecorded; budget: "N scenes" or "M min"), when it has one trained
+    on its current weights; else None."""
     path = Path(folder) / FILE
     try:
         with safe_open(str(path), "pt") as fh:
@@ -170,7 +184,8 @@ def trained_head(folder: str | Path) -> dict | None:
     if meta.get("weights_sha256") != file_sha256(Path(folder) / "weights.safetensors"):
         return None
     number = lambda k, kind: kind(meta[k]) if k in meta else None  # noqa: E731
-    return {"steps": number("steps", int), "seconds": number("seconds", float), "auroc": number("auroc", float)}
+    return {"steps": number("steps", int), "seconds": number("seconds", float), "auroc": number("auroc", float),
+            "budget": meta.get("budget")}
 
 
 def load_objectness(folder: str | Path, net: PatchVoteNet) -> ObjectnessHead | None:

@@ -1,5 +1,6 @@
 """The objectness head: trained on rendered scenes of the object among clutter, it tells the object's
-patches from the clutter's; saved beside the network, refused when the network changed."""
+patches from the clutter's; trained on a number of scenes, the same head every time; saved beside the
+network, refused when the network changed."""
 from __future__ import annotations
 
 import shutil
@@ -12,12 +13,12 @@ import torch
 import trimesh
 from safetensors.torch import load_file, save_file
 
-from patchvote.errors import CheckpointError
+from patchvote.errors import CheckpointError, ConfigError
 from patchvote.estimate import EstimatorConfig, PatchVoteEstimator, VoteConfig
 from patchvote.geometry.camera import LM_K, depth_to_cloud
 from patchvote.geometry.mesh import Mesh
 from patchvote.geometry.se3 import make_T
-from patchvote.objectness import FILE
+from patchvote.objectness import FILE, train_objectness, trained_head
 from patchvote.patches import cut_patches
 from patchvote.synth.render import Renderer
 from patchvote.train.data import IMAGE_SIZE
@@ -25,14 +26,18 @@ from patchvote.train.data import IMAGE_SIZE
 
 @pytest.fixture(scope="module")
 def with_head(part_checkpoints, tmp_path_factory):
-    """A copy of the part's checkpoint with an objectness head trained for 40 s, through the CLI."""
+    """A copy of the part's checkpoint with an objectness head trained on 200 scenes, through the CLI."""
     root = tmp_path_factory.mktemp("objectness")
     shutil.copytree(part_checkpoints / "obj_000001", root / "obj_000001")
-    res = subprocess.run([sys.executable, "-m", "patchvote", "objectness", "--checkpoints", str(root), "--minutes",
-                          "0.67", "--quiet"], capture_output=True, text=True, timeout=600)
+    res = _objectness_cli(root, "--scenes", "200")
     assert res.returncode == 0, res.stderr
     assert "AUROC on held-out scenes" in res.stdout and (root / "obj_000001" / FILE).is_file()
     return root
+
+
+def _objectness_cli(root, *budget: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "patchvote", "objectness", "--checkpoints", str(root), *budget, "--quiet"],
+                          capture_output=True, text=True, timeout=600)
 
 
 def _box(extents) -> Mesh:
@@ -92,11 +97,33 @@ def test_whole_scene_votes_carry_the_objectness_and_it_can_be_switched_off(with_
     assert (per_patch_on > 1 - 1e-9).any() and (per_patch_on < 0.5).any()  # the distractors' patches
 
 
-def test_trained_head_records_its_training_and_goes_stale_with_the_weights(with_head, tmp_path):
-    from patchvote.objectness import trained_head
+def test_a_number_of_scenes_trains_the_same_head_every_time_a_number_of_minutes_what_fits(with_head, tmp_path):
+    shutil.copytree(with_head / "obj_000001", tmp_path / "obj_000001")
+    folder = tmp_path / "obj_000001"
+    first = train_objectness(folder, scenes=12, progress=False)
+    head = load_file(str(folder / FILE))
+    again = train_objectness(folder, scenes=12, progress=False)
+    assert first["steps"] == again["steps"] == 12 and first["budget"] == again["budget"] == "12 scenes"
+    assert all(torch.equal(head[k], v) for k, v in load_file(str(folder / FILE)).items())  # bit for bit
+    assert first["auroc"] == again["auroc"]
+    timed = train_objectness(folder, minutes=0.1, progress=False)
+    assert timed["budget"] == "0.1 min" and timed["steps"] >= 1 and 6 <= timed["seconds"] < 60
+    assert trained_head(folder) == {"steps": timed["steps"], "seconds": round(timed["seconds"], 1),
+                                    "auroc": round(timed["auroc"], 4), "budget": "0.1 min"}
 
+
+def test_a_budget_of_both_scenes_and_minutes_or_of_no_scenes_is_refused(with_head, tmp_path):
+    res = _objectness_cli(with_head, "--scenes", "10", "--minutes", "1")
+    assert res.returncode == 2 and "not allowed with argument" in res.stderr
+    res = _objectness_cli(with_head, "--scenes", "0")
+    assert res.returncode != 0 and "--scenes must be an integer >= 1, got 0" in res.stderr and "Traceback" not in res.stderr
+    with pytest.raises(ConfigError, match="not both"):
+        train_objectness(with_head / "obj_000001", scenes=10, minutes=1.0)
+
+
+def test_trained_head_records_its_training_and_goes_stale_with_the_weights(with_head, tmp_path):
     head = trained_head(with_head / "obj_000001")
-    assert head["steps"] > 0 and 30 < head["seconds"] < 120 and 0.5 < head["auroc"] <= 1
+    assert head["steps"] == 200 and head["budget"] == "200 scenes" and head["seconds"] > 0 and 0.5 < head["auroc"] <= 1
     shutil.copytree(with_head / "obj_000001", tmp_path / "obj_000001")
     weights = tmp_path / "obj_000001" / "weights.safetensors"
     state = load_file(str(weights))

@@ -16,8 +16,8 @@ Stages, each reused when its output is present and complete, so a killed run res
    The targets (``test_targets_bop19.json``) are restricted to the benchmarked objects; the generator's
    own list is kept as ``test_targets_all.json``.
 2. Training (``OUT/checkpoints/CONFIG_HASH/obj_XXXXXX``): 3DPVNet per object, resumed or reused,
-   ``workers`` objects at a time, then each one's objectness head (``objectness_minutes``; reused
-   when it fits the network's weights), which weights the votes in the whole scene; with
+   ``workers`` objects at a time, then each one's objectness head (``objectness_scenes``; reused
+   when trained so on the network's weights), which weights the votes in the whole scene; with
    ``segmenter``, the Mask R-CNN of the ``lmo-predicted`` run
    (:mod:`patchvote.bench.segmentation`) and its masks of the ``lmo`` frames; with ``real_images``, its
    detections on those real images, scored (AP50, top-1 recall, mask IoU per object).
@@ -44,7 +44,7 @@ import datetime
 from pathlib import Path
 
 from patchvote.bench.config import (BASELINES, BIN_INSTANCES, K_SWEEP, LM_MIN_VISIB, METHODS, PAPER_SUFFIX, RUNS,
-                                    TINY_OBJECTNESS_MINUTES, TINY_TRAIN, BenchConfig, config_hash, say, training_record)
+                                    TINY_OBJECTNESS_SCENES, TINY_TRAIN, BenchConfig, config_hash, say, training_record)
 from patchvote.bench.data import chosen_objects, dataset_configs, make_datasets, merged_masks, model_ids, restrict_targets
 from patchvote.bench.evaluation import compare, estimate_and_evaluate, method_hash, summary
 from patchvote.bench.segmentation import ensure_segmenter, predicted_masks, real_segmentation
@@ -99,7 +99,7 @@ def run_bench(cfg: BenchConfig, command: str = "patchvote bench") -> dict:
     main_root = out / "checkpoints" / config_hash(training_record(tcfg))
     if any(uses_checkpoints(m) for m in cfg.methods):
         results["training"]["main"] = ensure_trained(models, obj_ids, {main_root: tcfg}, infos, cfg.workers)[main_root]
-        ensure_objectness(results["training"]["main"], TINY_OBJECTNESS_MINUTES if cfg.tiny else cfg.objectness_minutes,
+        ensure_objectness(results["training"]["main"], TINY_OBJECTNESS_SCENES if cfg.tiny else cfg.objectness_scenes,
                           cfg.workers)
 
     if cfg.segmenter:

@@ -11,9 +11,10 @@ from pathlib import Path
 from patchvote.config import Config
 from patchvote.errors import ConfigError
 from patchvote.methods import METHODS
+from patchvote.objectness import SCENES
 
 __all__ = ["RUNS", "DATASET_TITLES", "METHODS", "BASELINES", "LM_MIN_VISIB", "BIN_INSTANCES", "K_SWEEP", "PAPER_TABLE4",
-           "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "TINY_OBJECTNESS_MINUTES", "BenchConfig", "say", "training_record", "config_hash"]
+           "PAPER_NETWORK", "PAPER_SUFFIX", "TINY_TRAIN", "TINY_OBJECTNESS_SCENES", "BenchConfig", "say", "training_record", "config_hash"]
 
 # What is estimated: (name, dataset, masks); "merged" = one mask per object and image; "predicted" =
 # the segmenter's masks (only with --segmenter).
@@ -60,7 +61,7 @@ TINY_TRAIN = dict(patch={"radius": 0.3, "points": 32, "patches": 24, "neighbours
                   net={"backbone": (16, 32), "head": (64, 32)},
                   data={"views": 8, "distance_mm": (500.0, 700.0)},
                   train={"epochs": 1, "lr_steps": (100,)})
-TINY_OBJECTNESS_MINUTES = 0.05  # and its objectness head's training budget
+TINY_OBJECTNESS_SCENES = 10  # and its objectness head's training scenes
 
 
 @dataclass(frozen=True)
@@ -82,8 +83,8 @@ class BenchConfig:
     segmenter_minutes: the training budget of 'train'; real_images: a BOP dataset of real RGB images
     with ground truth of the benchmarked objects (e.g. 50 real LM-O test images), on which the
     segmenter's detections are scored (AP50, top-1 recall, ...; with ``segmenter`` only; None: not
-    measured); objectness_minutes: each 3DPVNet checkpoint's
-    objectness head's (``patchvote objectness``; the whole-scene run weights its votes by it); results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
+    measured); objectness_scenes: the rendered scenes each 3DPVNet checkpoint's objectness head trains
+    on (``patchvote objectness``; the whole-scene run weights its votes by it); results_md: the page to write (None: OUT/RESULTS.md); scene_gt: a BOP scene_gt.json for the
     ``lmo`` layout (None: MODELS/../test/000002/scene_gt.json when it exists); workers: estimation
     processes; seed: data seed.
     """
@@ -105,7 +106,7 @@ class BenchConfig:
     segmenter: str | None = None
     segmenter_minutes: float = 60.0
     settings: tuple[str, ...] = ()
-    objectness_minutes: float = 3.0
+    objectness_scenes: int = SCENES
     real_images: str | None = None
 
     def check(self) -> None:
@@ -129,8 +130,8 @@ class BenchConfig:
                                   "scenes with rgb/ and scene_gt.json)")
         if self.segmenter_minutes <= 0:
             raise ConfigError(f"bench: --segmenter-minutes must be > 0, got {self.segmenter_minutes}")
-        if self.objectness_minutes <= 0:
-            raise ConfigError(f"bench: --objectness-minutes must be > 0, got {self.objectness_minutes}")
+        if self.objectness_scenes < 1:
+            raise ConfigError(f"bench: --objectness-scenes must be >= 1, got {self.objectness_scenes}")
         if self.workers < 1:
             raise ConfigError(f"bench: --workers must be >= 1, got {self.workers}")
 

@@ -87,31 +87,31 @@ def ensure_trained(models: Path, obj_ids: tuple[int, ...], roots: dict[Path, Con
             for root, tcfg in roots.items()}
 
 
-def _objectness_one(folder: str, minutes: float) -> None:
+def _objectness_one(folder: str, scenes: int) -> None:
     """In a worker: one checkpoint's objectness head (patchvote.objectness.train_objectness)."""
     from patchvote.objectness import train_objectness
     from patchvote.workers import die_with_parent, use_threads
 
     die_with_parent()
     use_threads(1)
-    train_objectness(folder, minutes, progress=False)
+    train_objectness(folder, scenes, progress=False)
 
 
-def ensure_objectness(trained: dict, minutes: float, workers: int = 1) -> None:
+def ensure_objectness(trained: dict, scenes: int, workers: int = 1) -> None:
     """Give each checkpoint of ``trained`` (``ensure_trained``'s obj_id -> record, completed in place
-    with "objectness": {"steps", "seconds", "auroc", "reused"}) its objectness head
-    (patchvote.objectness, ``minutes`` of training each), unless it has one trained on its weights;
-    ``workers`` at a time, in processes of one torch thread each, as the estimation's."""
+    with "objectness": {"steps", "seconds", "auroc", "budget", "reused"}) its objectness head
+    (patchvote.objectness, trained on ``scenes`` rendered scenes each), unless it has one trained so on
+    its weights; ``workers`` at a time, in processes of one torch thread each, as the estimation's."""
     import multiprocessing as mp
 
     from patchvote.objectness import trained_head
 
-    todo = [o for o, t in trained.items() if trained_head(t["folder"]) is None]
+    todo = [o for o, t in trained.items() if (trained_head(t["folder"]) or {}).get("budget") != f"{scenes} scenes"]
     for o in trained:
-        say(f"objectness obj {o}: " + (f"{minutes:g} min into " if o in todo else "reusing ") + trained[o]["folder"])
+        say(f"objectness obj {o}: " + (f"{scenes} scenes into " if o in todo else "reusing ") + trained[o]["folder"])
     if todo:
         with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
-            pool.starmap(_objectness_one, [(trained[o]["folder"], minutes) for o in todo])
+            pool.starmap(_objectness_one, [(trained[o]["folder"], scenes) for o in todo])
     for o, t in trained.items():
         t["objectness"] = {**trained_head(t["folder"]), "reused": o not in todo}
 
